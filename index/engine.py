@@ -338,7 +338,8 @@ class Index:
 
     def key_stats(self) -> dict[str, Any]:
         """Database symbol statistics for query building (``capture.keyselect.KeyStats``):
-        per key, keyframes holding each symbol; keyframes per motion. Counted once, lazily,
+        per key, keyframes holding each symbol; keyframes per motion; the build's noise
+        sensitivity per key when the index has one. Counted once, lazily,
         from the memory-mapped arrays (one bincount per key)."""
         if self._key_stats is None:
             f = self.files
@@ -346,7 +347,10 @@ class Index:
                                      minlength=ka.alphabet.size)[:ka.alphabet.size].tolist()
                       for k, ka in f.keys.items()}
             self._key_stats = {"motions": len(f.offsets) - 1, "counts": counts,
-                               "keyframes": np.diff(np.asarray(f.offsets)).tolist()}
+                               "keyframes": np.diff(np.asarray(f.offsets)).tolist(),
+                               # per key, sensor-noise sensitivity measured at build time
+                               # (manifest "key_noise", optional; capture.keyselect.KeyStats)
+                               "noise": dict(f.manifest.get("key_noise", {}))}
         return self._key_stats
 
     def motion_keys(self, motion_id: int):
