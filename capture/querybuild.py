@@ -19,7 +19,8 @@ The steps, per selected key:
 
 :func:`build_query` joins the atoms of the different keys into one text with ``OR``
 (``combine="or"``), ``AND`` or the soft AND; the fused search sends each atom on its own and
-fuses the results per motion (:func:`fuse_results`), which measured best.
+fuses the results per motion (:func:`fuse_results`, from ``index.fuse``, where the server's
+``fuse`` op runs it too), which measured best.
 """
 from __future__ import annotations
 
@@ -30,6 +31,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from index import fuse as _fuse
+from index.fuse import LENGTH_ALPHA, fuse_results  # noqa: F401  (re-exported: the fusion lives in index.fuse)
 from keys.alphabet import Alphabet
 from keys.errors import MotionkeysError
 from keys.sequence import KeySequence
@@ -267,46 +270,6 @@ def build_atoms(sequences: dict[str, KeySequence], keys: list[str], alphabets: d
     return [a for a in atoms if a is not None]
 
 
-#: fused ranking divides a motion's score by ``(keyframes / median keyframes) ** LENGTH_ALPHA``
-#: when it is longer than the median: a long clip holds every short pattern somewhere (on
-#: Bandai the one long dance clip was the first result of 108 of 171 queries without it)
-LENGTH_ALPHA = 0.5
-
-
-def fuse_results(result_lists: list, limit: int = 100, keyframes: np.ndarray | None = None,
-                 alpha: float = LENGTH_ALPHA) -> list:
-    """Per-motion soft AND of several atoms' ranked results (``index.api.Result`` lists).
-
-    A motion scores the mean over atoms of its best match score (0 where an atom did not
-    match), so motions that match more of the performance's keys, and more closely, rank
-    first; with ``keyframes`` (int ``[motions]``, per motion id) motions longer than the
-    median are discounted by ``(length / median) ** alpha``. Each fused result keeps the
-    span of the motion's best single match. Ties: more atoms matched, then motion id."""
-    from dataclasses import replace
-
-    n = max(len(result_lists), 1)
-    total: dict[int, float] = {}
-    hits: dict[int, int] = {}
-    best: dict[int, object] = {}
-    for results in result_lists:
-        seen: dict[int, float] = {}
-        for r in results:
-            if r.score > seen.get(r.motion_id, -1.0):
-                seen[r.motion_id] = r.score
-                if r.motion_id not in best or r.score > best[r.motion_id].score:
-                    best[r.motion_id] = r
-        for m, v in seen.items():
-            total[m] = total.get(m, 0.0) + v
-            hits[m] = hits.get(m, 0) + 1
-    if keyframes is not None and len(keyframes):
-        median = max(float(np.median(keyframes)), 1.0)
-        for m in total:
-            if 0 <= m < len(keyframes):
-                total[m] /= max(1.0, keyframes[m] / median) ** alpha
-    order = sorted(total, key=lambda m: (-total[m], -hits[m], m))[:limit]
-    return [replace(best[m], score=round(total[m] / n, 6)) for m in order]
-
-
 #: the fused search's default segment window (short pieces recur in more clips of the same
 #: content; docs/quality.md)
 FUSED_MAX_SEGMENTS = 3
@@ -336,22 +299,13 @@ def plan_performance(sequences: dict[str, KeySequence], keys: list[str] | None, 
 def search_atoms(search, atoms: list[str], *, stats: "KeyStats | None" = None, limit: int = 100,
                  atom_limit: int = 10000):
     """Search each atom on its own (``search(text, limit) -> SearchPage``; a None page counts
-    as no results) and fuse the lists per motion (:func:`fuse_results`). The fused
+    as no results) and fuse the lists per motion: ``index.fuse.search_atoms`` with the
+    length discount of ``stats.keyframes`` (none without statistics). The fused
     ``SearchPage`` holds the best ``limit`` motions; its ``total`` counts every motion any atom
-    matched and its ``elapsed_ms`` is the searcher's own time summed over atoms."""
-    from index.api import SearchPage
-
-    lists, elapsed = [], 0.0
-    for atom in atoms:
-        page = search(atom, atom_limit)
-        if page is None:
-            lists.append(())
-            continue
-        elapsed += float(getattr(page, "elapsed_ms", 0.0))
-        lists.append(page.results)
-    fused = fuse_results(lists, limit, None if stats is None else stats.keyframes)
-    motions = len({r.motion_id for results in lists for r in results})  # the page's total: motions matched
-    return SearchPage(tuple(fused), motions, 0, elapsed, {"atoms": len(atoms)})
+    matched and its ``elapsed_ms`` is the searcher's own time summed over atoms. The server's
+    ``fuse`` op runs the same fusion where the data is (``index.fuse.fuse_search``)."""
+    return _fuse.search_atoms(search, atoms, limit=limit, atom_limit=atom_limit,
+                              keyframes=None if stats is None else stats.keyframes)
 
 
 def search_performance(search, sequences: dict[str, KeySequence], keys: list[str] | None,

@@ -1,0 +1,160 @@
+"""Fused search: several atomic queries, one ranked list of motions (docs/querybuild.md,
+"Fused search"; the server's ``fuse`` op, docs/protocol.md).
+
+Query by performance sends one atom per selected key (``capture.querybuild.plan_performance``)
+and ranks motions by a per-motion soft AND of the atoms' results: a motion scores the mean
+over atoms of its best match (0 where an atom did not match), motions longer than the
+database's median are discounted. This module is that fusion, over any ``index.api.Searcher``
+(``index.engine.Index``, ``index.oracle.Oracle``, a fake) or any ``search(text, limit)``
+callable (a server client's ``query``), so that the server can fuse where the data is and
+the client-side path, the benchmarks and the tests run the very same code.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from index.api import ElementMatch, Result, SearchPage, Searcher
+from keys.errors import MotionkeysError
+
+#: a motion longer than the median is divided by ``(keyframes / median) ** LENGTH_ALPHA``: a
+#: long clip holds every short pattern somewhere (on Bandai the one long dance clip was the
+#: first result of 108 of 171 queries without it)
+LENGTH_ALPHA = 0.5
+
+#: results asked per atom before fusing, by default: fusion needs each atom's matches beyond
+#: the few shown (the server's ``max_limit``, docs/protocol.md)
+DEFAULT_ATOM_LIMIT = 1000
+
+#: bounds of one ``fuse`` request (docs/protocol.md): atoms per request, results per atom
+MAX_ATOMS = 16
+MAX_ATOM_LIMIT = 10_000
+
+SearchFn = Callable[[Any, int], "SearchPage | None"]  # (atom query, limit) -> page; None = no results
+
+
+class AtomError(MotionkeysError):
+    """One atom of a fused search failed: ``atom`` (0-based), its ``query`` and the ``cause``
+    (the engine's error, whose class gives the reply's error code)."""
+
+    def __init__(self, atom: int, atoms: int, query: Any, cause: BaseException):
+        self.atom = atom
+        self.query = query
+        self.cause = cause
+        text = query if isinstance(query, str) else "(a JSON tree)"
+        super().__init__(f"atom {atom + 1} of {atoms} ({text[:80]!r}): {cause}")
+
+
+def _atom_matches(atom: int, r: Result) -> tuple[ElementMatch, ...]:
+    """``r``'s element matches with their paths moved under atom ``atom``: the atom's own
+    top element (path ``"0"``) becomes ``"<atom>"``, ``"0.2"`` becomes ``"<atom>.2"``."""
+    out = []
+    for m in r.matches:
+        head, _, rest = m.path.partition(".")
+        path = str(atom) + ("." + rest if rest else "") if head == "0" else f"{atom}.{m.path}"
+        out.append(replace(m, path=path))
+    return tuple(out)
+
+
+def fuse_results(result_lists: Sequence[Sequence[Result]], limit: int = 100,
+                 keyframes: np.ndarray | None = None, alpha: float = LENGTH_ALPHA) -> list[Result]:
+    """Per-motion soft AND of several atoms' ranked results (one ``Result`` list per atom).
+
+    A motion scores the mean over atoms of its best match score (0 where an atom did not
+    match), so motions that match more of the performance's keys, and more closely, rank
+    first; with ``keyframes`` (int ``[motions]``, keyframes per motion id) motions longer than
+    the median are discounted by ``(length / median) ** alpha``. Each fused result keeps the
+    span of the motion's best single match, and its ``matches`` hold, for every atom that
+    matched the motion, that atom's best match there (paths ``"<atom>"``, ``"<atom>.<k>"``, by
+    atom index). Ties: more atoms matched, then motion id. Scores are rounded to 6 places.
+    """
+    n = max(len(result_lists), 1)
+    total: dict[int, float] = {}
+    hits: dict[int, int] = {}
+    best: dict[int, Result] = {}
+    per_atom: dict[int, list[tuple[int, Result]]] = {}
+    for atom, results in enumerate(result_lists):
+        seen: dict[int, Result] = {}
+        for r in results:
+            if r.motion_id not in seen or r.score > seen[r.motion_id].score:
+                seen[r.motion_id] = r
+                if r.motion_id not in best or r.score > best[r.motion_id].score:
+                    best[r.motion_id] = r
+        for m, r in seen.items():
+            total[m] = total.get(m, 0.0) + r.score
+            hits[m] = hits.get(m, 0) + 1
+            per_atom.setdefault(m, []).append((atom, r))
+    if keyframes is not None and len(keyframes):
+        median = max(float(np.median(keyframes)), 1.0)
+        for m in total:
+            if 0 <= m < len(keyframes):
+                total[m] /= max(1.0, keyframes[m] / median) ** alpha
+    order = sorted(total, key=lambda m: (-total[m], -hits[m], m))[:limit]
+    return [replace(best[m], score=round(total[m] / n, 6),
+                    matches=tuple(e for atom, r in per_atom[m] for e in _atom_matches(atom, r)))
+            for m in order]
+
+
+def fuse_pages(pages: Sequence["SearchPage | None"], *, limit: int = 100, keyframes: np.ndarray | None = None,
+               alpha: float = LENGTH_ALPHA) -> SearchPage:
+    """Fuse the atoms' pages (one per atom, in atom order; None = no results) per motion
+    (:func:`fuse_results`).
+
+    The fused ``SearchPage`` holds the best ``limit`` motions; its ``total`` counts every
+    motion any atom matched, its ``elapsed_ms`` is the searcher's own time summed over atoms,
+    and ``stats`` has ``atoms`` (how many) and per atom ``atom_totals`` (its results' total,
+    0 for a None page) and ``atom_ms`` (its searcher's own time).
+    """
+    lists = [() if p is None else p.results for p in pages]
+    totals = [0 if p is None else int(p.total) for p in pages]
+    times = [0.0 if p is None else float(getattr(p, "elapsed_ms", 0.0)) for p in pages]
+    fused = fuse_results(lists, limit, keyframes, alpha)
+    motions = len({r.motion_id for results in lists for r in results})
+    return SearchPage(tuple(fused), motions, 0, sum(times),
+                      {"atoms": len(pages), "atom_totals": totals, "atom_ms": times})
+
+
+def search_atoms(search: SearchFn, atoms: Sequence[Any], *, limit: int = 100, atom_limit: int = MAX_ATOM_LIMIT,
+                 keyframes: np.ndarray | None = None, alpha: float = LENGTH_ALPHA) -> SearchPage:
+    """Search each atom on its own (``search(atom, atom_limit) -> SearchPage``; a None page
+    counts as no results), one after the other, and fuse the pages (:func:`fuse_pages`)."""
+    return fuse_pages([search(atom, atom_limit) for atom in atoms], limit=limit, keyframes=keyframes, alpha=alpha)
+
+
+def motion_keyframes(searcher: Searcher) -> np.ndarray | None:
+    """Keyframes per motion id (int64 ``[motions]``) from ``searcher.info()["key_stats"]``
+    (``index.engine.Index`` counts them), or None when the searcher reports none."""
+    stats = searcher.info().get("key_stats") or {}
+    kf = stats.get("keyframes")
+    return None if kf is None else np.asarray(kf, dtype=np.int64)
+
+
+def fuse_search(searcher: Searcher, atoms: Sequence[Any], *, limit: int = 100,
+                atom_limit: int = DEFAULT_ATOM_LIMIT, keyframes: np.ndarray | None = None,
+                alpha: float = LENGTH_ALPHA, time_budget_s: float | None = None) -> SearchPage:
+    """The fused search of ``atoms`` (query texts or JSON trees) on ``searcher``, in process.
+
+    Equal to :func:`search_atoms` over ``searcher.search`` (same results, same order): this is
+    what the server's ``fuse`` op runs. ``keyframes`` (see :func:`motion_keyframes`; None = no
+    length discount) and ``alpha`` as for :func:`fuse_results`. ``time_budget_s`` is shared by
+    all atoms: each gets what the ones before it left. ``elapsed_ms`` is the wall time of the
+    whole call, fusion included. An atom's error is raised as :class:`AtomError` naming it
+    (its ``cause`` is the engine's error); a budget spent before an atom starts raises the
+    searcher's timeout through the atom's own search with a tiny budget.
+    """
+    t0 = time.perf_counter()
+    deadline = None if time_budget_s is None else time.monotonic() + float(time_budget_s)
+    pages = []
+    for i, atom in enumerate(atoms):
+        # the budget is shared: each atom gets what the ones before it left (a spent budget
+        # still reaches the searcher, which then raises its own timeout)
+        budget = None if deadline is None else max(deadline - time.monotonic(), 1e-6)
+        try:
+            pages.append(searcher.search(atom, limit=atom_limit, time_budget_s=budget))
+        except MotionkeysError as exc:
+            raise AtomError(i, len(atoms), atom, exc) from exc
+    page = fuse_pages(pages, limit=limit, keyframes=keyframes, alpha=alpha)
+    return replace(page, elapsed_ms=(time.perf_counter() - t0) * 1000.0)

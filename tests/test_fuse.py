@@ -1,0 +1,170 @@
+"""index.fuse: the fused search of several atoms, on any Searcher (index, oracle, callable)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from index.api import ElementMatch, Result, SearchPage
+from index.fuse import (
+    AtomError, LENGTH_ALPHA, fuse_pages, fuse_results, fuse_search, motion_keyframes, search_atoms,
+)
+from keys.errors import MotionkeysError
+
+
+def _result(mid: int, score: float, start: int = 0, key: str = "support") -> Result:
+    matches = (ElementMatch(key, "0", start, start + 3, start / 10, (start + 3) / 10),
+               ElementMatch(key, "0.1", start + 1, start + 2, (start + 1) / 10, (start + 2) / 10))
+    return Result(mid, f"m{mid}", start, start + 3, start / 10, (start + 3) / 10, score, matches)
+
+
+def test_fused_scores_ties_and_per_atom_spans():
+    a = [_result(1, 1.0), _result(2, 0.9), _result(2, 0.95, 5)]
+    b = [_result(2, 0.8, 9, "com_disp"), _result(3, 1.0, 2, "com_disp")]
+    fused = fuse_results([a, b])
+    # motion 2: (0.95 + 0.8) / 2; motions 1 and 3 tie at 0.5: motion id decides
+    assert [(r.motion_id, r.score) for r in fused] == [(2, 0.875), (1, 0.5), (3, 0.5)]
+    top = fused[0]
+    assert (top.start_keyframe, top.end_keyframe) == (5, 8)  # the span of its best single match
+    # one entry per atom's best match in the motion, paths moved under the atom's index
+    assert [(m.key, m.path, m.start_keyframe) for m in top.matches] == [
+        ("support", "0", 5), ("support", "0.1", 6), ("com_disp", "1", 9), ("com_disp", "1.1", 10)]
+    assert [m.path for m in fused[2].matches] == ["1", "1.1"]
+    assert fuse_results([a, b], limit=1) == fused[:1] and fuse_results([]) == []
+
+
+def test_more_atoms_matched_breaks_equal_scores():
+    a = [_result(4, 0.5), _result(5, 1.0)]
+    b = [_result(4, 0.5)]
+    assert [r.motion_id for r in fuse_results([a, b])] == [4, 5]  # both 0.5; motion 4 matched twice
+
+
+def test_long_motions_are_discounted():
+    a = [_result(0, 1.0), _result(1, 1.0)]
+    lengths = np.array([400, 40, 40, 40])  # motion 0 is ten times the median
+    assert [r.motion_id for r in fuse_results([a])] == [0, 1]
+    fused = fuse_results([a], keyframes=lengths)
+    assert [r.motion_id for r in fused] == [1, 0] and fused[1].score == pytest.approx(10 ** -LENGTH_ALPHA)
+    assert fuse_results([a], keyframes=lengths, alpha=0.0)[0].motion_id == 0
+
+
+def test_pages_none_pages_and_stats():
+    pages = [SearchPage((_result(7, 0.8),), 12, 0, 2.5), None, SearchPage((_result(8, 0.6),), 3, 0, 1.0)]
+    page = fuse_pages(pages, limit=5)
+    assert [(r.motion_id, r.score) for r in page.results] == [(7, round(0.8 / 3, 6)), (8, 0.2)]
+    assert page.total == 2 and page.elapsed_ms == 3.5
+    assert page.stats == {"atoms": 3, "atom_totals": [12, 0, 3], "atom_ms": [2.5, 0.0, 1.0]}
+    asked = []
+    got = search_atoms(lambda q, n: asked.append((q, n)) or pages[len(asked) - 1], ["a", "b", "c"], limit=5,
+                       atom_limit=77)
+    assert asked == [("a", 77), ("b", 77), ("c", 77)] and got == page
+
+
+@st.composite
+def result_lists(draw):
+    n_atoms = draw(st.integers(1, 4))
+    return [[_result(draw(st.integers(0, 9)), draw(st.integers(0, 20)) / 20, draw(st.integers(0, 5)))
+             for _ in range(draw(st.integers(0, 12)))] for _ in range(n_atoms)]
+
+
+@settings(max_examples=150, deadline=None)
+@given(result_lists(), st.integers(0, 12), st.booleans())
+def test_fusion_is_the_mean_of_best_scores(lists, limit, discount):
+    """Against the definition, motion by motion: mean over atoms of the best score (0 where
+    an atom missed), discounted by length, ranked by (score, atoms matched, id)."""
+    keyframes = np.array([10, 20, 30, 40, 50, 60, 200, 80, 90, 10]) if discount else None
+    median = float(np.median(keyframes)) if discount else 1.0
+    want = {}
+    for m in {r.motion_id for rs in lists for r in rs}:
+        best = [max((r.score for r in rs if r.motion_id == m), default=None) for rs in lists]
+        hits = sum(b is not None for b in best)
+        s = sum(b for b in best if b is not None)
+        if discount:
+            s /= max(1.0, keyframes[m] / median) ** LENGTH_ALPHA
+        want[m] = (s, hits)
+    order = sorted(want, key=lambda m: (-want[m][0], -want[m][1], m))[:limit]
+    fused = fuse_results(lists, limit, keyframes)
+    assert [r.motion_id for r in fused] == order
+    for r in fused:
+        assert r.score == pytest.approx(want[r.motion_id][0] / len(lists), abs=1e-6)
+        atoms = {int(m.path.split(".")[0]) for m in r.matches}
+        assert atoms == {i for i, rs in enumerate(lists) if any(x.motion_id == r.motion_id for x in rs)}
+
+
+# --- on real searchers ----------------------------------------------------------------------
+
+def _golden():
+    """tests/golden/make_golden.py (synthetic key databases made in code)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent / "golden" / "make_golden.py"
+    spec = importlib.util.spec_from_file_location("make_golden", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+ATOMS = ["support: BF+ RF+", "com_disp: (2~1)+ (3~1)+", "support: LF+", "disp.right_hand: _* (7~1) _*"]
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    """A small real index and the oracle over the same synthetic database."""
+    from index.build import build_index
+    from index.engine import open_index
+    from index.oracle import Oracle
+
+    golden = _golden()
+    db = golden.synthetic_database(3, motions=40)
+    idx = open_index(build_index(db, golden.ALPHABETS, tmp_path_factory.mktemp("fuse") / "small.idx"))
+    yield idx, Oracle(db, golden.ALPHABETS)
+    idx.close()
+
+
+def test_fuse_search_is_search_atoms_on_index_and_oracle(small):
+    idx, oracle = small
+    kf = motion_keyframes(idx)
+    assert kf is not None and len(kf) == 40 and motion_keyframes(oracle) is None
+    for discount in (None, kf):
+        local = search_atoms(lambda q, n: idx.search(q, limit=n), ATOMS, limit=15, atom_limit=1000,
+                             keyframes=discount)
+        fused = fuse_search(idx, ATOMS, limit=15, atom_limit=1000, keyframes=discount)
+        assert fused.results == local.results and fused.results, discount is None
+        assert fused.total == local.total and fused.stats["atom_totals"] == local.stats["atom_totals"]
+        assert fuse_search(oracle, ATOMS, limit=15, atom_limit=1000, keyframes=discount).results == fused.results
+
+
+def test_an_atom_error_names_the_atom_and_keeps_its_cause(small):
+    from index.query import QuerySyntaxError, UnknownKeyError
+
+    idx, _ = small
+    with pytest.raises(AtomError) as err:
+        fuse_search(idx, ["support: BF+", "suport: BF+"])
+    assert err.value.atom == 1 and isinstance(err.value.cause, UnknownKeyError)
+    assert "atom 2 of 2 ('suport: BF+')" in str(err.value) and isinstance(err.value, MotionkeysError)
+    with pytest.raises(AtomError) as err:
+        fuse_search(idx, ["support: BF+ ("])
+    assert isinstance(err.value.cause, QuerySyntaxError)
+
+
+def test_the_time_budget_is_shared_by_the_atoms():
+    budgets = []
+
+    class Slow:
+        def info(self):
+            return {}
+
+        def search(self, q, *, limit=100, offset=0, time_budget_s=None):
+            budgets.append(time_budget_s)
+            import time
+            time.sleep(0.05)
+            return SearchPage((), 0)
+
+    fuse_search(Slow(), ["a", "b", "c"], time_budget_s=1.0)
+    assert budgets[0] == pytest.approx(1.0, abs=0.01)
+    assert budgets[0] > budgets[1] + 0.04 and budgets[1] > budgets[2] + 0.04
+    budgets.clear()
+    fuse_search(Slow(), ["a", "b"])
+    assert budgets == [None, None]
