@@ -8,7 +8,8 @@ once, and a runaway query (one that ignores its time budget, or crashes) can be 
 its worker replaced without touching anybody else.
 
 The broker (this module, one thread) does only cheap things: it reads and validates every
-request (``server.protocol``), answers ``ping`` and ``info`` itself, queues queries and hands
+request (``server.protocol``), answers ``ping`` and ``info`` itself, queues queries (``query``
+and ``fuse``: a fuse runs all its atoms in one worker, where the index is) and hands
 each to an idle worker of the current *generation*, forwards the worker's reply frame
 untouched, and watches deadlines, worker exits and signals. ``reload`` (or SIGHUP) starts a
 new generation of workers on the new index; only when all of them have opened it does the
@@ -305,6 +306,7 @@ class Server:
             "index": gen.info,
             "server": {
                 "protocol": protocol.VERSION,
+                "ops": list(protocol.OPS),  # what this server answers: clients check before using fuse
                 "generation": gen.number,
                 "index_path": gen.index_path,
                 "workers": self.config.workers,
@@ -314,7 +316,8 @@ class Server:
                 "queued": len(self._queue),
                 "in_flight": len(self._in_flight),
                 "limits": {"max_request_bytes": limits.max_request_bytes, "max_limit": limits.max_limit,
-                           "max_offset": limits.max_offset, "max_time_budget_s": limits.max_time_budget_s},
+                           "max_offset": limits.max_offset, "max_time_budget_s": limits.max_time_budget_s,
+                           "max_atoms": limits.max_atoms, "max_atom_limit": limits.max_atom_limit},
             },
         }
 
@@ -336,7 +339,8 @@ class Server:
                 continue
             params["time_budget_s"] = remaining
             try:
-                payload = protocol.dumps({"id": job.request.id, "params": params, "encoding": job.request.encoding})
+                payload = protocol.dumps({"id": job.request.id, "op": job.request.op, "params": params,
+                                          "encoding": job.request.encoding})
             except (TypeError, ValueError) as exc:
                 self._reply(job.envelope, protocol.error_reply(
                     job.request.id, "bad_request", f"query tree is not JSON data: {exc}", job.request.encoding))

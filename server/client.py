@@ -16,6 +16,7 @@ from typing import Any
 import zmq
 
 from index.api import SearchPage
+from index.fuse import LENGTH_ALPHA
 from keys.errors import MotionkeysError
 from server import protocol
 from server.protocol import RemoteError
@@ -69,6 +70,23 @@ class Client:
         if time_budget_ms is not None:
             params["time_budget_ms"] = time_budget_ms
         return protocol.page_from_json(self.request("query", params))
+
+    def fuse(self, atoms: list, limit: int | None = None, atom_limit: int | None = None,
+             length_alpha: float | None = LENGTH_ALPHA, time_budget_ms: float | None = None) -> SearchPage:
+        """The fused search of ``atoms`` (query texts or JSON trees) done by the server
+        (``index.fuse.fuse_search``): the best ``limit`` motions (None: the server's default
+        page size), each atom searched with ``atom_limit`` results (None: the server's default,
+        1000); ``length_alpha`` None = no length discount. The page's ``stats`` hold per atom
+        ``atom_totals`` and ``atom_ms``. A server older than the op answers ``unknown_op``
+        (``RemoteError``): ``"fuse" in info()["server"].get("ops", ())`` tells beforehand."""
+        params: dict[str, Any] = {"atoms": list(atoms), "length_alpha": length_alpha}
+        if limit is not None:
+            params["limit"] = limit
+        if atom_limit is not None:
+            params["atom_limit"] = atom_limit
+        if time_budget_ms is not None:
+            params["time_budget_ms"] = time_budget_ms
+        return protocol.page_from_json(self.request("fuse", params))
 
     def info(self) -> dict:
         """The index's and the server's description (see docs/protocol.md)."""

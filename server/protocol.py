@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from index import fuse
 from index.api import ElementMatch, Result, SearchPage
 from keys.errors import MotionkeysError
 
@@ -31,8 +32,9 @@ except ImportError:  # pragma: no cover - depends on the environment
 #: that an old peer would misread.
 VERSION = 1
 
-#: the ops a server answers.
-OPS = ("query", "info", "ping", "reload")
+#: the ops a server answers (``info`` lists them under ``server.ops``: ``fuse`` was added to
+#: v1 later, so a client asks before it uses it).
+OPS = ("query", "fuse", "info", "ping", "reload")
 
 #: every error code a reply can carry, declared once (docs/protocol.md lists the same table;
 #: tests/test_protocol.py checks that they agree).
@@ -40,7 +42,7 @@ ERROR_CODES: dict[str, str] = {
     "bad_encoding": "the request frame is not UTF-8 JSON (nor msgpack)",
     "bad_request": "the request is not an object, or a field is missing or has the wrong type",
     "bad_version": "the request's protocol version is not one this server speaks",
-    "unknown_op": "the op is not one of query, info, ping, reload",
+    "unknown_op": "the op is not one of query, fuse, info, ping, reload",
     "bad_frames": "the message does not have exactly one body frame after its envelope",
     "too_large": "the request frame is larger than the server's request size limit",
     "limit": "limit, offset or another parameter lies outside the server's bounds",
@@ -82,7 +84,10 @@ class Limits:
     the peer's connection, since reading it would already cost the memory).
     default_limit/max_limit: results per page; max_offset: deepest page start.
     default_time_budget_s/max_time_budget_s: per-query wall-clock budget in seconds; a request
-    may ask for less than the maximum (more is clamped to it).
+    may ask for less than the maximum (more is clamped to it). A ``fuse`` request is one query
+    for the budget (its atoms share it).
+    max_atoms: atoms per ``fuse`` request; max_atom_limit: results per atom before fusing (they
+    stay in the worker, so the bound is the engine's, not the page size).
     """
 
     max_request_bytes: int = 64 * 1024
@@ -92,6 +97,8 @@ class Limits:
     max_offset: int = 1_000_000
     default_time_budget_s: float = 2.0
     max_time_budget_s: float = 10.0
+    max_atoms: int = fuse.MAX_ATOMS
+    max_atom_limit: int = fuse.MAX_ATOM_LIMIT
 
 
 class ProtocolError(MotionkeysError):
@@ -279,12 +286,44 @@ def _query_params(params: dict, limits: Limits, request_id: Any) -> dict:
                             request_id)
     limit = _int_param(params, "limit", limits.default_limit, 0, limits.max_limit, request_id)
     offset = _int_param(params, "offset", 0, 0, limits.max_offset, request_id)
+    return {"q": q, "limit": limit, "offset": offset, "time_budget_s": _budget_param(params, limits, request_id)}
+
+
+def _budget_param(params: dict, limits: Limits, request_id: Any) -> float:
+    """``time_budget_ms`` (default: the server's) -> seconds, clamped to the server's maximum."""
     budget_ms = params.get("time_budget_ms", limits.default_time_budget_s * 1000.0)
     if type(budget_ms) not in (int, float) or not math.isfinite(budget_ms) or budget_ms <= 0:
         raise ProtocolError("bad_request", "param 'time_budget_ms' must be a positive number, "
                             f"got {_describe(budget_ms)}", request_id)
-    budget_s = min(float(budget_ms) / 1000.0, limits.max_time_budget_s)
-    return {"q": q, "limit": limit, "offset": offset, "time_budget_s": budget_s}
+    return min(float(budget_ms) / 1000.0, limits.max_time_budget_s)
+
+
+def _fuse_params(params: dict, limits: Limits, request_id: Any) -> dict:
+    """``atoms`` (query texts or JSON trees), ``limit``, ``atom_limit``, ``length_alpha`` and
+    ``time_budget_ms`` -> normalised params (``index.fuse.fuse_search``'s arguments)."""
+    extra = sorted(set(params) - {"atoms", "limit", "atom_limit", "length_alpha", "time_budget_ms"})
+    if extra:
+        raise ProtocolError("bad_request", f"unknown fuse param(s): {', '.join(map(str, extra))[:200]}", request_id)
+    atoms = params.get("atoms")
+    if not isinstance(atoms, list) or not atoms:
+        raise ProtocolError("bad_request", "fuse param 'atoms' must be a non-empty array of queries, "
+                            f"got {_describe(atoms)}", request_id)
+    if len(atoms) > limits.max_atoms:
+        raise ProtocolError("limit", f"fuse asks for {len(atoms)} atoms; the limit is {limits.max_atoms}", request_id)
+    for i, q in enumerate(atoms):
+        if not (isinstance(q, str) and q.strip()) and not (isinstance(q, dict) and q):
+            raise ProtocolError("bad_request", f"fuse atom {i} must be non-empty text or an object, "
+                                f"got {_describe(q)}", request_id)
+    limit = _int_param(params, "limit", limits.default_limit, 0, limits.max_limit, request_id)
+    atom_limit = _int_param(params, "atom_limit", min(fuse.DEFAULT_ATOM_LIMIT, limits.max_atom_limit), 1,
+                            limits.max_atom_limit, request_id)
+    alpha = params.get("length_alpha", fuse.LENGTH_ALPHA)
+    if alpha is not None and (type(alpha) not in (int, float) or not math.isfinite(alpha) or not 0 <= alpha <= 4):
+        raise ProtocolError("bad_request", "fuse param 'length_alpha' must be null or a number in [0, 4], "
+                            f"got {_describe(alpha)}", request_id)
+    return {"atoms": atoms, "limit": limit, "atom_limit": atom_limit,
+            "length_alpha": None if alpha is None else float(alpha),
+            "time_budget_s": _budget_param(params, limits, request_id)}
 
 
 def _reload_params(params: dict, limits: Limits, request_id: Any) -> dict:
@@ -301,6 +340,7 @@ def _reload_params(params: dict, limits: Limits, request_id: Any) -> dict:
 
 _VALIDATORS = {
     "query": _query_params,
+    "fuse": _fuse_params,
     "info": _no_params("info"),
     "ping": _no_params("ping"),
     "reload": _reload_params,
@@ -329,6 +369,8 @@ def error_code_for(exc: BaseException) -> str:
     ``error``; anything else is a bug: ``internal``."""
     if isinstance(exc, ProtocolError):
         return exc.code
+    if isinstance(exc, fuse.AtomError):  # one atom of a fuse failed: its own error's code
+        return error_code_for(exc.cause)
     if not isinstance(exc, MotionkeysError):
         return "internal"
     for cls in type(exc).__mro__:
@@ -359,7 +401,8 @@ def decode_reply(frame: bytes) -> Reply:
 
 
 def page_from_json(doc: dict) -> SearchPage:
-    """Rebuild a ``SearchPage`` from ``SearchPage.to_json()`` (the ``result`` of a query reply)."""
+    """Rebuild a ``SearchPage`` from ``SearchPage.to_json()`` (the ``result`` of a query reply)
+    or from :func:`fused_to_json` (a fuse reply: its per-atom figures go back into ``stats``)."""
     results = tuple(
         Result(
             motion_id=int(r["motion_id"]),
@@ -373,7 +416,21 @@ def page_from_json(doc: dict) -> SearchPage:
         )
         for r in doc["results"]
     )
-    return SearchPage(results, int(doc["total"]), int(doc.get("offset", 0)), float(doc.get("elapsed_ms", 0.0)))
+    stats: dict[str, Any] = {}
+    if isinstance(doc.get("atoms"), list):
+        stats = {"atoms": len(doc["atoms"]), "atom_totals": [int(a["total"]) for a in doc["atoms"]],
+                 "atom_ms": [float(a["elapsed_ms"]) for a in doc["atoms"]]}
+    return SearchPage(results, int(doc["total"]), int(doc.get("offset", 0)), float(doc.get("elapsed_ms", 0.0)),
+                      stats)
+
+
+def fused_to_json(page: SearchPage) -> dict:
+    """The ``result`` of a fuse reply: the fused page's ``to_json()`` plus ``atoms``, per atom
+    its ``total`` and the engine's ``elapsed_ms`` (from ``index.fuse.fuse_pages``' stats)."""
+    doc = page.to_json()
+    doc["atoms"] = [{"total": t, "elapsed_ms": round(ms, 3)}
+                    for t, ms in zip(page.stats.get("atom_totals", ()), page.stats.get("atom_ms", ()))]
+    return doc
 
 
 # --- frames -------------------------------------------------------------------------------

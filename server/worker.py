@@ -6,7 +6,8 @@ talks to the broker over a DEALER socket on a private ipc:// endpoint:
     worker -> broker   "R" + json{generation, pid, info}      index opened (ready)
                        "F" + json{code, message}              index refused; the worker exits
                        "D" + token + reply-frame              one job done
-    broker -> worker   "J" + token + json{id, params, encoding}   one job (token: 8 bytes)
+    broker -> worker   "J" + token + json{id, op, params, encoding}   one job (token: 8 bytes;
+                                                              op "query" or "fuse")
                        "S"                                    finish and exit (stop)
 
 One frame each way: a query costs the broker and the worker one send and one receive.
@@ -26,8 +27,10 @@ import signal
 import sys
 from typing import Any, Callable
 
+import numpy as np
 import zmq
 
+from index.fuse import fuse_search
 from server import protocol
 
 log = logging.getLogger("motionkeys.worker")
@@ -44,18 +47,26 @@ def load_factory(spec: str) -> Callable[[str], Any]:
     return getattr(importlib.import_module(module), name)
 
 
-def answer(searcher: Any, job: dict) -> bytes:
-    """Run one query job and return its reply frame; never raises."""
+def answer(searcher: Any, job: dict, keyframes: Any = None) -> bytes:
+    """Run one job (``op`` ``query``, the default, or ``fuse``) and return its reply frame;
+    never raises. ``keyframes``: keyframes per motion of the served index, for the length
+    discount of ``fuse`` (``index.fuse.motion_keyframes``; None = the index has none)."""
     request_id, encoding = job.get("id"), job.get("encoding", "json")
     params = job["params"]
     try:
+        if job.get("op", "query") == "fuse":
+            alpha = params["length_alpha"]
+            page = fuse_search(searcher, params["atoms"], limit=params["limit"], atom_limit=params["atom_limit"],
+                               keyframes=keyframes if alpha is not None else None,
+                               alpha=alpha if alpha is not None else 0.0, time_budget_s=params["time_budget_s"])
+            return protocol.ok_reply(request_id, protocol.fused_to_json(page), encoding)
         page = searcher.search(params["q"], limit=params["limit"], offset=params["offset"],
                                time_budget_s=params["time_budget_s"])
         return protocol.ok_reply(request_id, page.to_json(), encoding)
     except Exception as exc:  # every failure becomes an error reply, the worker keeps serving
         code = protocol.error_code_for(exc)
         if code == "internal":
-            log.exception("query %r failed", params.get("q"))
+            log.exception("%s %r failed", job.get("op", "query"), params.get("q", params.get("atoms")))
             message = f"{type(exc).__name__}: {exc}"
         else:
             message = str(exc)
@@ -75,6 +86,8 @@ def serve(connect: str, identity: bytes, searcher_spec: str, index_path: str, ge
             searcher = load_factory(searcher_spec)(index_path)
             info = searcher.info()
             ready = protocol.dumps({"generation": generation, "pid": os.getpid(), "info": info})
+            stats = (info.get("key_stats") or {}) if isinstance(info, dict) else {}
+            keyframes = np.asarray(stats["keyframes"], np.int64) if stats.get("keyframes") is not None else None
         except Exception as exc:
             code = protocol.error_code_for(exc)
             message = str(exc) if code != "internal" else f"{type(exc).__name__}: {exc}"
@@ -93,7 +106,7 @@ def serve(connect: str, identity: bytes, searcher_spec: str, index_path: str, ge
             if message[:1] == b"S":
                 return 0
             if message[:1] == b"J":
-                reply = answer(searcher, json.loads(message[9:]))
+                reply = answer(searcher, json.loads(message[9:]), keyframes)
                 sock.send(b"D" + message[1:9] + reply)
     finally:
         close = getattr(locals().get("searcher"), "close", None)

@@ -43,6 +43,35 @@ def test_good_requests_decode_with_defaults():
     assert p.decode_request(req(op="reload")).params == {}
 
 
+def test_fuse_requests_decode_with_defaults_and_bounds():
+    r = p.decode_request(req(op="fuse", params={"atoms": ["support: BF+", {"op": "atom"}]}))
+    assert r.op == "fuse" and r.params == {"atoms": ["support: BF+", {"op": "atom"}], "limit": 100,
+                                           "atom_limit": 1000, "length_alpha": 0.5, "time_budget_s": 2.0}
+    r = p.decode_request(req(op="fuse", params={"atoms": ["a: 1"] * 16, "limit": 0, "atom_limit": 10_000,
+                                                "length_alpha": None, "time_budget_ms": 60_000}))
+    assert r.params["length_alpha"] is None and r.params["atom_limit"] == 10_000 and r.params["time_budget_s"] == 10.0
+    limits = p.Limits(max_atoms=2, max_atom_limit=50, max_limit=5, default_limit=5)
+    assert p.decode_request(req(op="fuse", params={"atoms": ["a: 1"]}), limits).params["atom_limit"] == 50
+    assert code_of(req(op="fuse", params={"atoms": ["a: 1"] * 3}), limits) == "limit"
+    assert code_of(req(op="fuse", params={"atoms": ["a: 1"], "limit": 6}), limits) == "limit"
+    with pytest.raises(p.ProtocolError, match="17 atoms; the limit is 16"):
+        p.decode_request(req(op="fuse", params={"atoms": ["a: 1"] * 17}))
+
+
+def test_fused_page_round_trip_and_atom_errors():
+    from index.fuse import AtomError
+    from index.query import UnknownKeyError
+
+    page = SearchPage((Result(3, "walk_01", 2, 9, 0.5, 2.25, 0.75, (ElementMatch("support", "1", 2, 4, 0.5, 1.0),)),),
+                      total=12, elapsed_ms=1.5, stats={"atoms": 2, "atom_totals": [4, 9], "atom_ms": [0.5, 1.0]})
+    doc = json.loads(json.dumps(p.fused_to_json(page)))
+    assert doc["atoms"] == [{"total": 4, "elapsed_ms": 0.5}, {"total": 9, "elapsed_ms": 1.0}]
+    back = p.page_from_json(doc)
+    assert back.results == page.results and back.stats == page.stats and back.total == 12
+    cause = UnknownKeyError.__new__(UnknownKeyError)
+    assert p.error_code_for(AtomError(1, 3, "suport: BF+", cause)) == "unknown_key"
+
+
 def test_budget_is_clamped_to_the_server_maximum():
     limits = p.Limits(max_time_budget_s=1.5)
     r = p.decode_request(req(op="query", params={"q": "a: 1", "time_budget_ms": 60_000}), limits)
@@ -84,6 +113,22 @@ def test_budget_is_clamped_to_the_server_maximum():
         (req(op="query", params={"q": "a: 1", "time_budget_ms": 0}), "bad_request"),
         (req(op="query", params={"q": "a: 1", "turbo": True}), "bad_request"),
         (req(op="reload", params={"index": 5}), "bad_request"),
+        (req(op="fuse", params={}), "bad_request"),
+        (req(op="fuse", params={"atoms": "support: BF+"}), "bad_request"),
+        (req(op="fuse", params={"atoms": []}), "bad_request"),
+        (req(op="fuse", params={"atoms": ["a: 1", ""]}), "bad_request"),
+        (req(op="fuse", params={"atoms": ["a: 1", 5]}), "bad_request"),
+        (req(op="fuse", params={"atoms": ["a: 1"] * 17}), "limit"),
+        (req(op="fuse", params={"atoms": ["a: 1"], "limit": 1001}), "limit"),
+        (req(op="fuse", params={"atoms": ["a: 1"], "atom_limit": 0}), "limit"),
+        (req(op="fuse", params={"atoms": ["a: 1"], "atom_limit": 10_001}), "limit"),
+        (req(op="fuse", params={"atoms": ["a: 1"], "atom_limit": 2.5}), "bad_request"),
+        (req(op="fuse", params={"atoms": ["a: 1"], "length_alpha": -1}), "bad_request"),
+        (req(op="fuse", params={"atoms": ["a: 1"], "length_alpha": True}), "bad_request"),
+        (req(op="fuse", params={"atoms": ["a: 1"], "length_alpha": "0.5"}), "bad_request"),
+        (req(op="fuse", params={"atoms": ["a: 1"], "time_budget_ms": -5}), "bad_request"),
+        (req(op="fuse", params={"atoms": ["a: 1"], "offset": 3}), "bad_request"),
+        (req(op="fuse", params={"q": "a: 1"}), "bad_request"),
     ],
 )
 def test_bad_requests_get_their_code(frame, code):
@@ -211,7 +256,8 @@ def test_random_bytes_only_ever_raise_protocol_errors(frame):
 @given(st.dictionaries(st.sampled_from(["v", "id", "op", "params", "x"]), json_values, max_size=5)
        | st.fixed_dictionaries({"v": st.just(1), "id": st.text(max_size=5), "op": st.sampled_from(p.OPS),
                                 "params": st.dictionaries(st.sampled_from(["q", "limit", "offset", "time_budget_ms",
-                                                                           "index"]), json_values)}))
+                                                                           "index", "atoms", "atom_limit",
+                                                                           "length_alpha"]), json_values)}))
 def test_random_documents_decode_or_raise_protocol_errors(doc):
     try:
         r = p.decode_request(json.dumps(doc).encode())

@@ -14,6 +14,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zmq
 
@@ -117,6 +118,9 @@ def request(op: str = "ping", **fields) -> bytes:
     ([request(op="query", params={"q": "x", "limit": 10_000})], "limit"),
     ([request(op="query", params={"q": "x" * 5000})], "too_large"),
     ([request(), request()], "bad_frames"),
+    ([request(op="fuse", params={"atoms": []})], "bad_request"),
+    ([request(op="fuse", params={"atoms": ["x"] * 17})], "limit"),
+    ([request(op="fuse", params={"atoms": ["x"], "atom_limit": 0})], "limit"),
 ])
 def test_bad_requests_get_error_replies(shared_server, frames, code):
     reply = raw(shared_server.endpoint, frames)
@@ -190,6 +194,37 @@ def test_query_info_ping_and_paging(shared_server):
         with pytest.raises(RemoteError) as err:
             c.query("raise")
         assert err.value.code == "internal" and "fake bug" in str(err.value)
+
+
+def test_fuse_is_the_client_side_fusion_done_by_the_server(shared_server):
+    from index.fuse import search_atoms
+
+    atoms = ["support: BF+", "com_disp: 1+", "disp.right_hand: 7"]
+    with shared_server.client() as c:
+        info = c.info()["server"]
+        assert "fuse" in info["ops"] and info["limits"]["max_atoms"] == 16
+        want = search_atoms(lambda q, n: results_for("A", q, limit=n), atoms, limit=5, atom_limit=1000)
+        got = c.fuse(atoms, limit=5)
+        assert got.results == want.results and len(got.results) == 5 and got.total == want.total
+        assert got.stats["atom_totals"] == [results_for("A", q).total for q in atoms]
+        # the page size limit (--max-results 50) bounds the fused page, not the atoms' pages
+        with pytest.raises(RemoteError) as err:
+            c.fuse(atoms, limit=51)
+        assert err.value.code == "limit"
+        assert c.fuse(atoms, atom_limit=2).results == search_atoms(
+            lambda q, n: results_for("A", q, limit=n), atoms, limit=50, atom_limit=2).results
+        with pytest.raises(RemoteError) as err:
+            c.fuse(["support: BF+", "syntax"])
+        assert err.value.code == "query_syntax" and "atom 2 of 2" in str(err.value)
+        with pytest.raises(RemoteError) as err:
+            c.fuse(["raise"])
+        assert err.value.code == "internal"
+        t0 = time.monotonic()
+        with pytest.raises(RemoteError) as err:  # the atoms share one budget
+            c.fuse(["sleep 0.3", "sleep 0.3", "sleep 0.3"], time_budget_ms=500)
+        assert err.value.code == "query_timeout" and "atom 2 of 3" in str(err.value)
+        assert time.monotonic() - t0 < 2.0
+        assert c.fuse(atoms, limit=5).results == want.results  # and the workers keep serving
 
 
 def test_msgpack_requests(shared_server):
@@ -490,6 +525,20 @@ def test_real_index_is_served_as_the_oracle_answers(tmp_path):
                 want = oracle.search(q, limit=1000)
                 got = all_results(lambda q, n, o: c.query(q, limit=n, offset=o), q)
                 assert got == want.results, q
+            # fuse == each atom queried and fused in the client == the oracle, fused in process
+            from index.fuse import fuse_search, search_atoms
+
+            atoms = ["support: BF+ RF+", "com_disp: (2~1)+ (3~1)+", "disp.right_hand: _* (7~1) _*"]
+            keyframes = np.asarray(c.info()["index"]["key_stats"]["keyframes"])
+            for alpha, discount in ((0.5, keyframes), (None, None)):
+                want = search_atoms(lambda q, n: c.query(q, limit=n), atoms, limit=20, atom_limit=1000,
+                                    keyframes=discount)
+                got = c.fuse(atoms, limit=20, length_alpha=alpha)
+                assert got.results == want.results and got.total == want.total and len(got.results) == 20
+                assert got.results == fuse_search(oracle, atoms, limit=20, keyframes=discount).results
+            with pytest.raises(RemoteError) as err:
+                c.fuse(["support: BF+", "suport: BF+"])
+            assert err.value.code == "unknown_key" and "atom 2 of 2" in str(err.value)
             with pytest.raises(RemoteError) as err:
                 c.query("support: BF+ (")
             assert err.value.code == "query_syntax" and "^" in str(err.value)
