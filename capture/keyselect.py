@@ -1,14 +1,21 @@
 """Automatic key selection: which keys characterise a performance (the paper leaves it open).
 
 A key is worth querying when, over the active part of the performance, its sequence *varies*
-(several segments; a constant key matches nearly everything) and what it shows is *rare in the
-database* (a segment whose values most clips share tells the clips apart poorly). We score a
-key by the information its query would carry: the summed surprisal, in bits, of the segments
-``capture.querybuild`` would put into its atom, under the database's symbol frequencies
-(:class:`KeyStats`). Keys are then picked greedily, skipping keys that change at the same
-keyframes as one already picked (redundant views of one movement), so the query looks at the
-motion from several sides. Without statistics every segment counts one bit, i.e. the keys that
-vary most win. ``motionkeys perform`` calls :func:`select_keys` when ``--keys`` is not given.
+(several segments; a constant key matches nearly everything), the variation is *lasting*
+(segments of a single keyframe are sensor jitter and are not counted) and what it shows is
+*rare in the database*. We score a key by the information its atom would carry under the
+database's symbol frequencies (:class:`KeyStats`): the surprisal, in bits, of the *rarest*
+segment of the window ``capture.querybuild`` would put into the atom -- a sequence of
+segments is at most as frequent in the database as its rarest segment, and summing the
+segments' surprisals (treating them as independent) over-rates cyclic keys such as the
+gait's ``support: LF BF RF``, whose segments always follow one another. Keys are then picked
+greedily, skipping keys that change at the same keyframes as one already picked (redundant
+views of one movement), and a key joins after the first two only when it carries at least
+``min_share`` of the best key's information: the fused search gives every atom the same
+weight, so a weak atom dilutes a strong one (a walk to the right is its ``travel``; two gait
+atoms that every walk matches drown it). Without statistics every segment counts one bit,
+i.e. the keys that vary most win. ``motionkeys perform`` calls :func:`select_keys` when
+``--keys`` is not given. The measured effect is in docs/quality.md.
 """
 from __future__ import annotations
 
@@ -173,16 +180,27 @@ def divergence(counts: np.ndarray, symbols: np.ndarray) -> float:
     return float(np.sum(perf * np.log2(perf / db)))
 
 
+#: keys are judged on segments lasting at least this many keyframes (one-keyframe segments are
+#: jitter: a diagonal walk flickering between ``right`` and ``forward`` is a walk to the right)
+SELECT_MIN_RUN = 2
+
+
 def score_keys(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet], *,
                stats: KeyStats | None = None, params: QueryParams | None = None,
-               method: str = "bits", select_min_run: int = 1) -> list[KeyScore]:
+               method: str = "rarest", select_min_run: int = SELECT_MIN_RUN) -> list[KeyScore]:
     """Score every key of the performance that has an alphabet, best first.
 
-    method "bits": summed surprisal of the segments the atom would hold (variation x rarity);
+    method "rarest": surprisal of the rarest segment of the window the atom would hold (an
+    upper bound on how often the atom's sequence occurs; the default); "bits": the summed
+    surprisal of the window's segments (variation x rarity, segments taken as independent);
     "kl": divergence of the key's value distribution from the database's, times the segment
-    count (capped at ``max_segments``): unusual values that also vary. Without ``stats``
-    both reduce to the segment count."""
+    count (capped at ``max_segments``). Without ``stats`` every method reduces to the
+    segment count. Segments shorter than ``select_min_run`` keyframes are not counted; a key
+    left with fewer than ``params.min_segments`` segments scores 0. Each score is discounted
+    by the key's :func:`robustness` under sensor noise."""
     p = params or QueryParams()
+    if method not in ("rarest", "bits", "kl"):
+        raise ValueError(f"unknown key scoring method {method!r} (rarest, bits, kl)")
     first, last = active_span(sequences, p.stillness)
     out = []
     for key, seq in sequences.items():
@@ -196,9 +214,9 @@ def score_keys(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet]
         if len(segs) < p.min_segments:
             out.append(KeyScore(key, 0.0, len(segs)))
             continue
+        robust = robustness(stats, key)
         if method == "kl" and stats is not None and key in stats.counts:
             kl = divergence(stats.counts[key], seq.symbols[first:last + 1])
-            robust = robustness(stats, key)
             out.append(KeyScore(key, kl * min(len(segs), p.max_segments) * robust, len(segs)))
             continue
         if stats is None:
@@ -206,8 +224,11 @@ def score_keys(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet]
         else:
             bits = [stats.band_surprisal(key, max(g.centre - tol, 0), g.centre + tol) for g in segs]
         a, b = choose_window(bits, p.max_segments)
-        robust = robustness(stats, key)
-        out.append(KeyScore(key, float(sum(bits[a:b])) * robust, b - a))
+        if stats is not None and method == "rarest":
+            info = max(bits[a:b])
+        else:
+            info = float(sum(bits[a:b]))
+        out.append(KeyScore(key, float(info) * robust, b - a))
     out.sort(key=lambda s: (-s.bits, s.key))
     return out
 
@@ -217,39 +238,52 @@ def _changes(seq: KeySequence, span: tuple[int, int]) -> np.ndarray:
     return (s[1:] != s[:-1]) if len(s) > 1 else np.zeros(0, dtype=bool)
 
 
+#: keys after the first two join only with at least this share of the best key's information
+MIN_SHARE = 0.7
+
+
 def select_keys(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet], *,
                 stats: KeyStats | None = None, params: QueryParams | None = None,
-                n_keys: int = 3, max_overlap: float = 0.8, method: str = "bits",
-                select_min_run: int = 1) -> list[str]:
-    """The ``n_keys`` keys that characterise this performance, best first.
+                n_keys: int = 3, max_overlap: float = 0.8, method: str = "rarest",
+                select_min_run: int = SELECT_MIN_RUN, min_share: float = MIN_SHARE) -> list[str]:
+    """Up to ``n_keys`` keys that characterise this performance, best first.
 
     Greedy on :func:`score_keys`; a candidate whose symbol changes coincide with those of a
     key already chosen for more than ``max_overlap`` of its changes (Jaccard) is skipped.
-    Falls back to the best-scoring keys when fewer remain. Never returns a zero-score key
-    unless every key scores zero (a still performance: then ``build_query`` reports it).
+    Falls back to the best-scoring keys when fewer remain. The first two keys are always
+    kept; a further key only when its score is at least ``min_share`` of the best one's (an
+    atom the fused search averages in with the same weight must not dilute the others).
+    When no key varies over lasting segments (a very short performance), every segment
+    counts. Never returns a zero-score key unless every key scores zero (a still
+    performance: then ``build_query`` reports it).
     """
     p = params or QueryParams()
     scores = score_keys(sequences, alphabets, stats=stats, params=p, method=method, select_min_run=select_min_run)
+    if select_min_run > 1 and not any(s.bits > 0 for s in scores):
+        scores = score_keys(sequences, alphabets, stats=stats, params=p, method=method, select_min_run=1)
     span = active_span(sequences, p.stillness)
     useful = [s for s in scores if s.bits > 0] or scores[:n_keys]
-    chosen: list[str] = []
+    chosen: list[KeyScore] = []
     for cand in useful:
         if len(chosen) == n_keys:
             break
         c = _changes(sequences[cand.key], span)
         redundant = False
         for k in chosen:
-            d = _changes(sequences[k], span)
+            d = _changes(sequences[k.key], span)
             union = np.count_nonzero(c | d)
             if union and np.count_nonzero(c & d) / union > max_overlap:
                 redundant = True
                 break
         if not redundant:
-            chosen.append(cand.key)
+            chosen.append(cand)
     for cand in useful:  # fill up when redundancy removed too many
         if len(chosen) == n_keys:
             break
-        if cand.key not in chosen:
-            chosen.append(cand.key)
-    log.debug("selected keys %s from %s", chosen, [(s.key, round(s.bits, 1)) for s in scores[:8]])
-    return chosen
+        if cand not in chosen:
+            chosen.append(cand)
+    if chosen:
+        best = chosen[0].bits
+        chosen = chosen[:2] + [c for c in chosen[2:] if c.bits >= min_share * best]
+    log.debug("selected keys %s from %s", [c.key for c in chosen], [(s.key, round(s.bits, 1)) for s in scores[:8]])
+    return [c.key for c in chosen]

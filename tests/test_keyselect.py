@@ -46,7 +46,7 @@ def test_database_rarity_beats_mere_variation():
     db = [motion(f"m{i}", common=list(rng.integers(0, 3, 40)), rare=[1] * 40) for i in range(20)]
     al = {"common": NUMERIC, "rare": NUMERIC}
     st = KeyStats.from_motion_keys(db, al)
-    perf = motion("p", common=[0, 1, 2, 0, 1, 2, 0, 1], rare=[1, 1, 1, 8, 8, 8, 1, 1])
+    perf = motion("p", common=[0, 0, 1, 1, 2, 2, 0, 0, 1, 1, 2, 2, 0, 0], rare=[1, 1, 1, 8, 8, 8, 8, 8, 1, 1, 1, 1, 1, 1])
     assert select_keys(perf.sequences, al, params=P, n_keys=1) == ["common"]  # no stats: variation
     assert select_keys(perf.sequences, al, stats=st, params=P, n_keys=1) == ["rare"]
 
@@ -80,8 +80,11 @@ def test_noise_sensitivity_measures_and_discounts_fragile_keys():
     noise = noise_sensitivity([clean.sequences], [noisy.sequences], al)
     assert noise["steady"] == 0.0 and noise["fragile"] > 0.5
     st = KeyStats.from_motion_keys([clean], al)
-    assert select_keys(noisy.sequences, al, stats=st, params=P, n_keys=1) == ["fragile"]  # varies most
-    assert select_keys(noisy.sequences, al, stats=st.with_noise(noise), params=P, n_keys=1) == ["steady"]
+    # judged on every segment (select_min_run=1), "fragile" varies most; noise discounts it
+    assert select_keys(noisy.sequences, al, stats=st, params=P, n_keys=1, select_min_run=1) == ["fragile"]
+    assert select_keys(noisy.sequences, al, stats=st.with_noise(noise), params=P, n_keys=1, select_min_run=1) == ["steady"]
+    # by default one-keyframe segments are jitter: "fragile" says nothing even without noise figures
+    assert select_keys(noisy.sequences, al, stats=st, params=P, n_keys=1) == ["steady"]
     assert KeyStats.from_json(st.with_noise(noise).to_json()).noise == noise
 
 
@@ -99,3 +102,50 @@ def test_stats_from_an_index_info_reply(tmp_path):
         assert np.array_equal(st.counts["k"], expected.counts["k"]) and st.motions == 2
         assert st.keyframes.tolist() == [4, 5]
     assert KeyStats.from_info({"index": {"motions": 2}}) is None  # an index without statistics
+
+
+def _gait_db(rng, n=30):
+    """A database where ``cyc`` cycles 0-1-2 in every motion (a gait) and ``dir`` is mostly 0,
+    with a run of 5 (a rare direction) in a few motions."""
+    db = []
+    for i in range(n):
+        cyc = np.repeat(np.tile([0, 1, 2], 6), 2)
+        d = np.zeros(len(cyc), dtype=int)
+        if i % 10 == 0:
+            d[10:20] = 5
+        db.append(motion(f"m{i}", cyc=list(cyc), dir=list(d), other=list(rng.integers(0, 2, len(cyc)).repeat(1))))
+    return db
+
+
+def test_rarest_segment_beats_many_common_segments():
+    # "cyc" has six segments of common values, "dir" two, one of them rare: summed bits
+    # favour the cycle, the rarest segment (the sequence's frequency bound) the direction
+    rng = np.random.default_rng(2)
+    al = {"cyc": NUMERIC, "dir": NUMERIC, "other": NUMERIC}
+    st = KeyStats.from_motion_keys(_gait_db(rng), al)
+    perf = motion("p", cyc=[0, 0, 1, 1, 2, 2] * 2, dir=[0, 0, 0, 5, 5, 5, 5, 5, 5, 5, 5, 5], other=[0] * 12)
+    assert select_keys(perf.sequences, al, stats=st, params=P, n_keys=1, method="bits") == ["cyc"]
+    assert select_keys(perf.sequences, al, stats=st, params=P, n_keys=1) == ["dir"]
+    scores = {s.key: s.bits for s in score_keys(perf.sequences, al, stats=st, params=P)}
+    assert scores["dir"] == max(st.band_surprisal("dir", 0, 0), st.band_surprisal("dir", 5, 5)) * 1.0
+
+
+def test_weak_third_key_does_not_dilute_the_fused_query():
+    a = [0, 0, 3, 3, 6, 6, 3, 3, 0, 0, 3, 3]
+    b = [0, 0, 0, 5, 5, 5, 2, 2, 2, 2, 2, 2]
+    c = [1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 2, 2]
+    db = [motion(f"m{i}", a=[9] * 12, b=[9] * 12, c=[1] * 6 + [2] * 6) for i in range(20)]
+    al = {k: NUMERIC for k in "abc"}
+    st = KeyStats.from_motion_keys(db, al)
+    perf = motion("p", a=a, b=b, c=c)
+    scores = {s.key: s.bits for s in score_keys(perf.sequences, al, stats=st, params=P)}
+    assert scores["c"] > 0 and scores["c"] < 0.7 * scores["a"]  # "c" varies among common values
+    assert select_keys(perf.sequences, al, stats=st, params=P, n_keys=3) == ["a", "b"]
+    assert set(select_keys(perf.sequences, al, stats=st, params=P, n_keys=3, min_share=0.0)) == {"a", "b", "c"}
+
+
+def test_short_performance_falls_back_to_every_segment():
+    perf = motion("p", k=[0, 3, 6, 3, 0, 3], flat=[2] * 6)  # no segment lasts two keyframes
+    al = {"k": NUMERIC, "flat": NUMERIC}
+    assert score_keys(perf.sequences, al, params=P)[0].bits == 0
+    assert select_keys(perf.sequences, al, params=P, n_keys=1) == ["k"]
