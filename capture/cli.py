@@ -40,8 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Subscribe to pose frames (or read a recording), find each performance "
                                    "(motion after stillness, stillness after motion, or --window; or Enter "
                                    "presses with --trigger key), extract its "
-                                   "keys with the streaming extractor, send one query per selected key and print "
-                                   "the results fused per motion (docs/perform.md).")
+                                   "keys with the streaming extractor, search one atomic query per selected key and "
+                                   "print the results fused per motion, by the server when it can "
+                                   "(docs/perform.md).")
     f.add_argument("--source", default=DEFAULT_PUBLISH, metavar="tcp://...|REC",
                    help=f"pose publisher endpoint (default {DEFAULT_PUBLISH}) or a file replay accepts")
     f.add_argument("--server", default="tcp://127.0.0.1:5555", metavar="ENDPOINT", help="index server (motionkeys serve)")
@@ -215,8 +216,8 @@ def _perform(args: argparse.Namespace) -> int:
     import time
 
     from capture.perform import (
-        ATOM_LIMIT, KeySegmenter, PerformParams, Performer, Segmenter, alphabets_from_info, check_keys,
-        format_result, stats_from_info,
+        KeySegmenter, PerformParams, Performer, Segmenter, alphabets_from_info, atom_limit_from_info, check_keys,
+        format_result, server_fuses, stats_from_info,
     )
     from keys.errors import MotionkeysError
 
@@ -237,8 +238,10 @@ def _perform(args: argparse.Namespace) -> int:
     stats = stats_from_info(info, alphabets)  # the index's symbol statistics + noise: key selection, ranking
     if stats is None:
         log.warning("the index served at %s reports no key statistics: keys chosen without them", args.server)
-    # each atom's page must hold its matches beyond the few printed, within the server's limit
-    atom_limit = min(ATOM_LIMIT, int(info.get("server", {}).get("limits", {}).get("max_limit", ATOM_LIMIT)))
+    # a server that lists the fuse op fuses the atoms where the index is (one round trip of the
+    # printed results); an older one gets one query per atom, fused here (the same ranking)
+    fuses = server_fuses(info)
+    atom_limit = atom_limit_from_info(info, fuses)
     keys = check_keys([k.strip() for k in args.keys.split(",") if k.strip()], alphabets) if args.keys else None
     params = PerformParams(window_s=args.window)
     if args.trigger == "key":
@@ -252,7 +255,8 @@ def _perform(args: argparse.Namespace) -> int:
         segmenter = Segmenter(params)
     performer = Performer(alphabets, lambda q, n: client.query(q, limit=n), keys=keys, params=params,
                           tolerance=args.tolerance, edits=args.edits, stats=stats, limit=max(args.limit, 1),
-                          atom_limit=atom_limit, segmenter=segmenter)
+                          atom_limit=atom_limit, segmenter=segmenter,
+                          fuse_fn=client.fuse if fuses else None)
     sub = None
     if "://" in args.source:
         from capture.perform import subscribed_frames
@@ -286,7 +290,7 @@ def _perform(args: argparse.Namespace) -> int:
                 page = res.page
                 print(json.dumps({"performance": res.index, "frames": res.frames, "keyframes": res.keyframes,
                                   "duration_s": res.duration_s, "keys": res.keys, "queries": res.queries,
-                                  "error": res.error, "timings_ms": res.timings,
+                                  "error": res.error, "timings_ms": res.timings, "fused_by": res.fused_by,
                                   "results": page.to_json()["results"][:args.limit] if page is not None else []}), flush=True)
             else:
                 print(format_result(res, args.limit), flush=True)

@@ -15,8 +15,10 @@ Three stages, each a small class over plain arrays so they test without sockets:
    ``KeySegmenter`` is the same interface driven by explicit start/end events instead (a key
    press, ``--trigger key``): the frame after an event starts or ends the performance.
 3. ``Performer``: runs ``keys.stream.StreamingExtractor`` (the offline extractor, run
-   incrementally) on each performance as it happens, then sends one query per selected key
-   and fuses the results per motion (``capture.querybuild.search_performance``).
+   incrementally) on each performance as it happens, then searches one atomic query per
+   selected key and fuses the results per motion (``index.fuse``): in the server, with one
+   ``fuse`` request, when it has the op, else by one query per atom fused here
+   (``capture.querybuild.search_atoms``; the same ranking).
 """
 from __future__ import annotations
 
@@ -321,7 +323,8 @@ class PerformanceResult:
     """One performance and what the server answered; times in milliseconds.
 
     queries: the atomic query texts sent, one per selected key that varies; ``page``: their
-    results fused per motion (``capture.querybuild.search_atoms``), best first."""
+    results fused per motion (``index.fuse``), best first; ``fused_by``: ``"server"`` (one
+    ``fuse`` request) or ``"client"`` (one query per atom, fused here)."""
 
     index: int
     frames: int
@@ -332,9 +335,12 @@ class PerformanceResult:
     page: object | None = None
     error: str = ""
     timings: dict[str, float] = field(default_factory=dict)
+    fused_by: str = ""
 
 
 QueryFn = Callable[[str, int], object]  # (query text, limit) -> index.api.SearchPage (None = no results)
+#: (atoms, limit=, atom_limit=, length_alpha=) -> the fused index.api.SearchPage: server.client.Client.fuse
+FuseFn = Callable[..., object]
 
 #: results asked per atom before fusing: the server's default ``max_limit`` (docs/protocol.md);
 #: fusion needs each atom's matches beyond the few printed
@@ -343,23 +349,29 @@ ATOM_LIMIT = 1000
 
 class Performer:
     """Run the streaming extractor over each performance and query the index with it: one
-    query per selected key, results fused per motion (``capture.querybuild.search_performance``,
-    the code docs/quality.md measures)."""
+    atom per selected key, results fused per motion (``index.fuse``; the code docs/quality.md
+    measures)."""
 
-    def __init__(self, alphabets: dict[str, Alphabet], query_fn: QueryFn, *, keys: list[str] | None = None,
+    def __init__(self, alphabets: dict[str, Alphabet], query_fn: QueryFn | None, *, keys: list[str] | None = None,
                  params: PerformParams | None = None, tolerance: int = 1, edits: float = 0.0,
                  stats=None, limit: int = 100, atom_limit: int = ATOM_LIMIT,
-                 segmenter: Segmenter | KeySegmenter | None = None):
-        """stats: the database's ``capture.keyselect.KeyStats`` (``KeyStats.from_info`` of the
-        server's info) for key selection, window choice and the length discount; None = none.
-        limit: fused results kept; atom_limit: results asked per atomic query. segmenter: where
-        performances start and end (default: ``Segmenter(params)``, motion after stillness;
-        ``KeySegmenter`` for explicit events)."""
+                 segmenter: Segmenter | KeySegmenter | None = None, fuse_fn: FuseFn | None = None):
+        """query_fn: one atomic query (fused here, ``capture.querybuild.search_atoms``);
+        fuse_fn: the whole fused search in one call (``server.client.Client.fuse``), used
+        instead when given: same ranking, one round trip of ``limit`` results instead of a page
+        of ``atom_limit`` per atom. stats: the database's ``capture.keyselect.KeyStats``
+        (``KeyStats.from_info`` of the server's info) for key selection, window choice and the
+        length discount; None = none. limit: fused results kept; atom_limit: results asked per
+        atomic query. segmenter: where performances start and end (default:
+        ``Segmenter(params)``, motion after stillness; ``KeySegmenter`` for explicit events)."""
+        if query_fn is None and fuse_fn is None:
+            raise ValueError("Performer needs a query_fn or a fuse_fn")
         from keys.registry import default_registry
 
         self.registry = default_registry()
         self.alphabets = alphabets
         self.query_fn = query_fn
+        self.fuse_fn = fuse_fn
         self.keys = keys
         self.params = params or PerformParams()
         self.tolerance = tolerance
@@ -389,7 +401,7 @@ class Performer:
         self._frames += 1
 
     def _end(self) -> PerformanceResult | None:
-        from capture.querybuild import FUSED_MAX_SEGMENTS, QueryParams, plan_performance, search_atoms
+        from capture.querybuild import FUSED_MAX_SEGMENTS, QueryParams, plan_performance
         from keys.errors import MotionkeysError
 
         ext, self._extractor = self._extractor, None
@@ -419,8 +431,7 @@ class Performer:
             return res
         t2 = time.perf_counter()
         timings["build_ms"] = (t2 - t1) * 1000
-        res.page = search_atoms(self.query_fn, res.queries, stats=self.stats, limit=self.limit,
-                                atom_limit=self.atom_limit)
+        res.page, res.fused_by = self._search(res.queries), "server" if self.fuse_fn is not None else "client"
         t3 = time.perf_counter()
         timings["query_ms"] = (t3 - t2) * 1000
         timings["server_ms"] = float(getattr(res.page, "elapsed_ms", 0.0))
@@ -428,6 +439,19 @@ class Performer:
         timings["detect_wait_ms"] = self.segmenter.detect_wait_s * 1000
         res.timings = timings
         return res
+
+    def _search(self, atoms: list[str]):
+        """The fused page of ``atoms``: one ``fuse_fn`` call, or one ``query_fn`` per atom fused
+        here; both rank with ``index.fuse`` and the same length discount (the index's keyframes
+        per motion, when the statistics have them)."""
+        from capture.querybuild import search_atoms
+        from index.fuse import LENGTH_ALPHA
+
+        if self.fuse_fn is None:
+            return search_atoms(self.query_fn, atoms, stats=self.stats, limit=self.limit, atom_limit=self.atom_limit)
+        kf = None if self.stats is None else self.stats.keyframes
+        alpha = LENGTH_ALPHA if kf is not None and len(kf) else None
+        return self.fuse_fn(atoms, limit=self.limit, atom_limit=self.atom_limit, length_alpha=alpha)
 
     def feed(self, frame: PoseFrame) -> list[PerformanceResult]:
         """Push one wire frame; the performances it completes."""
@@ -484,6 +508,19 @@ def stats_from_info(info: dict, alphabets: dict[str, Alphabet]):
     return stats
 
 
+def server_fuses(info: dict) -> bool:
+    """Whether the server whose ``info`` reply this is answers the ``fuse`` op (it lists its ops
+    under ``server.ops``; a server older than the op lists none and gets one query per atom)."""
+    return "fuse" in (info.get("server") or {}).get("ops", ())
+
+
+def atom_limit_from_info(info: dict, fused_by_server: bool) -> int:
+    """Results per atom to fuse: ``ATOM_LIMIT`` within the server's bound -- ``max_atom_limit``
+    when the server fuses (the pages stay there), else ``max_limit`` (each page comes back)."""
+    limits = (info.get("server") or {}).get("limits", {})
+    return min(ATOM_LIMIT, int(limits.get("max_atom_limit" if fused_by_server else "max_limit", ATOM_LIMIT)))
+
+
 def alphabets_from_info(info: dict) -> dict[str, Alphabet]:
     """The index's alphabets from the server's ``info`` reply (docs/protocol.md)."""
     idx = info.get("index", info)
@@ -500,7 +537,9 @@ def format_result(res: PerformanceResult, limit: int = 10) -> str:
         lines.append(f"  query: {q}")
     page = res.page
     t = res.timings
-    lines.append(f"  {page.total} results (fused over {len(res.queries)} queries); {t.get('total_ms', 0):.1f} ms after the end was detected "
+    by = f" by the {res.fused_by}" if res.fused_by else ""
+    lines.append(f"  {page.total} results (fused over {len(res.queries)} queries{by}); "
+                 f"{t.get('total_ms', 0):.1f} ms after the end was detected "
                  f"(extract {t.get('finish_ms', 0):.1f}, build {t.get('build_ms', 0):.1f}, "
                  f"query {t.get('query_ms', 0):.1f}, server {t.get('server_ms', 0):.1f}); "
                  f"end detection waited {t.get('detect_wait_ms', 0) / 1000:.2f} s of stillness")

@@ -279,16 +279,26 @@ def test_perform_cli_on_a_recording(served_index, tmp_path):
     lines = proc.stdout.strip().splitlines()
     doc = json.loads(lines[0])
     assert doc["queries"] and doc["results"], doc
-    assert len(doc["results"]) <= 10 and doc["timings_ms"]["server_ms"] > 0
+    assert len(doc["results"]) <= 10 and doc["timings_ms"]["server_ms"] > 0 and doc["fused_by"] == "server"
     scores = [r["score"] for r in doc["results"]]
     assert scores == sorted(scores, reverse=True)
     assert "performance(s)" in lines[-1] and "seq gaps" in lines[-1]
 
 
+def _free_port() -> int:
+    """A loopback TCP port nobody listens on now (the replay binds it a moment later)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def test_perform_cli_over_zeromq_with_keys(served_index, tmp_path):
     path = _performance(tmp_path, "jump", 2)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    perf = subprocess.Popen([sys.executable, "-m", "server.cli", "perform", "--source", "tcp://127.0.0.1:5671",
+    source = f"tcp://127.0.0.1:{_free_port()}"
+    perf = subprocess.Popen([sys.executable, "-m", "server.cli", "perform", "--source", source,
                              "--server", served_index, "--keys", "support,com_disp,disp.right_hand"], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
@@ -297,17 +307,48 @@ def test_perform_cli_over_zeromq_with_keys(served_index, tmp_path):
         assert sel.select(60), "perform did not start"
         assert "listening for pose frames" in perf.stderr.readline()
         time.sleep(0.3)  # the SUB socket connects while the publisher binds and settles
-        rep = _cli("replay", str(path), "--publish", "tcp://127.0.0.1:5671", "--speed", "max")
+        rep = _cli("replay", str(path), "--publish", source, "--speed", "max")
         assert rep.returncode == 0, rep.stderr
         out, err = perf.communicate(timeout=60)
     finally:
         if perf.poll() is None:
             perf.kill()
     assert perf.returncode == 0, err
-    assert "query: support:" in out and "results (fused over" in out, out
+    assert "query: support:" in out and "results (fused over" in out and "by the server)" in out, out
     # the jump (with explicit keys) finds the index's jumps first
     first = [ln for ln in out.splitlines() if ln.strip().startswith("1. ")]
     assert first and "jump" in first[0], out
+
+
+def test_server_fusion_gives_the_client_side_results(served_index, tmp_path):
+    """One fuse request (a server with the op) and one query per atom fused here (an older
+    server) give the same ranked results, spans and all, for the same performance."""
+    from capture.perform import alphabets_from_info, atom_limit_from_info, server_fuses, stats_from_info
+    from server.client import Client
+
+    frames = list(open_source(_performance(tmp_path, "jump", 7))())
+    with Client(served_index, timeout_s=10, retries=0) as c:
+        info = c.info()
+        assert server_fuses(info) and not server_fuses({"index": {}, "server": {"protocol": 1}})
+        assert atom_limit_from_info(info, True) == atom_limit_from_info(info, False) == 1000
+        assert atom_limit_from_info({"server": {"limits": {"max_limit": 50, "max_atom_limit": 10000}}}, False) == 50
+        alphabets = alphabets_from_info(info)
+        stats = stats_from_info(info, alphabets)
+        runs = {}
+        for by in ("server", "client"):
+            perf = Performer(alphabets, lambda q, n: c.query(q, limit=n), stats=stats, limit=10,
+                             fuse_fn=c.fuse if by == "server" else None)
+            runs[by] = [r for r in perf.run(frames) if r.page is not None]
+    server, client = runs["server"], runs["client"]
+    assert server and [r.fused_by for r in server] == ["server"] * len(server)
+    assert [r.fused_by for r in client] == ["client"] * len(client)
+    assert [r.queries for r in server] == [r.queries for r in client]
+    for a, b in zip(server, client):
+        assert a.page.results == b.page.results and a.page.results and a.page.total == b.page.total
+        assert a.page.stats["atom_totals"] == b.page.stats["atom_totals"]
+        assert {m.path.split(".")[0] for r in a.page.results for m in r.matches} <= {str(i) for i in range(len(a.queries))}
+    with pytest.raises(ValueError):
+        Performer(alphabets, None)
 
 
 def test_perform_server_down_is_a_clear_error(tmp_path):
