@@ -92,14 +92,15 @@ def extract_all(motions: list[Motion]):
     return registry, alphabets, mks
 
 
-def open_searcher(motion_keys, alphabets, workdir: Path):
-    """The engine when it is there (built into ``workdir``), else the brute-force oracle."""
+def open_searcher(motion_keys, alphabets, workdir: Path, key_noise=None):
+    """The engine when it is there (built into ``workdir``, with the build-time noise
+    sensitivity ``key_noise`` in its manifest when given), else the brute-force oracle."""
     try:
         from index.build import build_index
         from index.engine import open_index
 
         path = workdir / "bandai.idx"
-        build_index(motion_keys, alphabets, path)
+        build_index(motion_keys, alphabets, path, key_noise=key_noise)
         return open_index(path), "index.engine"
     except ImportError as exc:
         log.warning("index.engine not available (%s): using index.oracle.Oracle", exc)
@@ -338,8 +339,8 @@ def live_sequences(motion: Motion, registry, alphabets, seed: int):
 def run_fused(name, searcher, sequences_per_query, alphabets, queries, *, n_keys, params, stats, limit,
               keys=None) -> Run:
     """capture.querybuild.search_performance: each selected key's atom searched on its own,
-    results fused per motion (mean of best scores). Not yet what perform calls (it sends one
-    query text); see docs/quality.md."""
+    results fused per motion (mean of best scores): what ``motionkeys perform`` runs, timed
+    with key selection included."""
     from capture.querybuild import search_performance
 
     def search(text, lim):
@@ -408,7 +409,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-live", action="store_true")
     ap.add_argument("--no-fixed", action="store_true")
     ap.add_argument("--no-soft", action="store_true", help="skip the (slow) soft-AND run")
-    ap.add_argument("--no-noise-stats", action="store_true", help="key statistics without sensor-noise sensitivity")
+    ap.add_argument("--noise", choices=("index", "synthetic", "none"), default="index",
+                    help="sensor-noise sensitivity for key selection: measured on the database's clips and "
+                         "stored in the index as `motionkeys index build` does (default), perform's start-up "
+                         "estimate on synthetic motions (an index without it), or none offline (live "
+                         "perform then estimates it on synthetic motions)")
     ap.add_argument("--queries", type=int, default=0, help="only N queries spread over the clips (0 = all)")
     ap.add_argument("--show", type=int, default=0, help="print the first N query texts")
     ap.add_argument("-v", "--verbose", action="store_true")
@@ -425,19 +430,30 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     registry, alphabets, mks = extract_all([c.motion for c in clips])
     t_extract = time.perf_counter() - t0
-    stats = KeyStats.from_motion_keys(mks, alphabets)
-    if not args.no_noise_stats:
-        # label-free: every 4th clip of the database replayed through the simulated sensor
-        # (seeds unlike the live runs') tells how much noise moves each key
-        from capture.keyselect import noise_sensitivity
+    key_noise = None
+    t0 = time.perf_counter()
+    if args.noise == "index":
+        # label-free, as `motionkeys index build` does: a seeded sample of the database's own
+        # clips replayed through the simulated sensor (capture.noisestats; stored in the index)
+        from capture.noisestats import motions_noise
 
-        sample = list(range(0, len(clips), 4))
-        noisy = [live_sequences(clips[i].motion, registry, alphabets, seed=10_000 + i) for i in sample]
-        stats = stats.with_noise(noise_sensitivity([mks[i].sequences for i in sample], noisy, alphabets))
-        fragile = sorted(stats.noise, key=stats.noise.get, reverse=True)[:6]
-        print("noise sensitivity (most fragile keys): " + ", ".join(f"{k} {stats.noise[k]:.2f}" for k in fragile))
+        key_noise = motions_noise([c.motion for c in clips], alphabets)
+    elif args.noise == "synthetic":
+        from capture.keyselect import synthetic_noise
+
+        key_noise_offline = synthetic_noise(alphabets)
+    t_noise = time.perf_counter() - t0
     workdir = Path(tempfile.mkdtemp(prefix="motionkeys-quality-"))
-    searcher, engine = open_searcher(mks, alphabets, workdir)
+    searcher, engine = open_searcher(mks, alphabets, workdir, key_noise)
+    # the statistics perform gets from the index (counts, lengths, build-time noise if any)
+    stats = KeyStats.from_info(searcher.info()) if engine == "index.engine" else None
+    stats = stats or KeyStats.from_motion_keys(mks, alphabets)
+    if args.noise == "synthetic":
+        stats = stats.with_noise(key_noise_offline)
+    if stats.noise:
+        fragile = sorted(stats.noise, key=stats.noise.get, reverse=True)[:6]
+        print(f"noise sensitivity ({args.noise}, {t_noise:.1f} s; most fragile keys): "
+              + ", ".join(f"{k} {stats.noise[k]:.2f}" for k in fragile))
     counts = np.bincount(labels, minlength=len(names))
     queries = [i for i in range(len(clips)) if counts[labels[i]] > 1]  # a lone clip has nothing to find
     if args.queries:  # an evenly spread subset (every content represented)

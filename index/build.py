@@ -28,12 +28,14 @@ def build_index(
     keys: Sequence[str] | None = None,
     meanings: dict[str, str] | None = None,
     build_info: dict[str, Any] | None = None,
+    key_noise: dict[str, float] | None = None,
 ) -> Path:
     """Index ``keys`` (default: every key of ``alphabets``) of ``motion_keys`` into ``out``.
 
     Every motion must carry every indexed key, and all keys of a motion must share its
     keyframes (MotionKeys' contract); symbols must lie in the key's alphabet. Motion ids are
-    the positions in ``motion_keys``. Returns the index path.
+    the positions in ``motion_keys``. ``key_noise``: per key, its sensor-noise sensitivity in
+    [0, 1] (``capture.noisestats``), stored in the manifest. Returns the index path.
     """
     motions = list(motion_keys)
     names = list(keys) if keys is not None else list(alphabets)
@@ -64,7 +66,7 @@ def build_index(
     ]
     del motions
     return build_index_arrays(motion_table, offsets, times, frames, symbols, alphabets, out,
-                              meanings=meanings, build_info=build_info, t0=t0)
+                              meanings=meanings, build_info=build_info, t0=t0, key_noise=key_noise)
 
 
 def build_index_arrays(
@@ -79,11 +81,13 @@ def build_index_arrays(
     meanings: dict[str, str] | None = None,
     build_info: dict[str, Any] | None = None,
     t0: float | None = None,
+    key_noise: dict[str, float] | None = None,
 ) -> Path:
     """Index key sequences given as concatenated arrays (what ``build_index`` gathers).
 
     motions: ``{name, source, duration, fps}`` per motion; offsets int64 ``[M + 1]``;
-    times float64 ``[n]``; frames int ``[n]``; symbols: key -> int ``[n]`` in its alphabet.
+    times float64 ``[n]``; frames int ``[n]``; symbols: key -> int ``[n]`` in its alphabet;
+    key_noise: optional per-key noise sensitivity (only indexed keys are kept).
     """
     t0 = time.monotonic() if t0 is None else t0
     offsets = np.asarray(offsets, dtype=np.int64)
@@ -111,8 +115,9 @@ def build_index_arrays(
         key_arrays.append(KeyArrays(k, (meanings or {}).get(k, ""), alphabet, stored, suffix))
         log.debug("key %s: %d keyframes, %d runs, %.2f s", k, len(syms), len(suffix.sa), time.monotonic() - tk)
     info = {"seconds": round(time.monotonic() - t0, 3), **(build_info or {})}
+    noise = None if key_noise is None else {k: v for k, v in key_noise.items() if k in symbols}
     path = write_index(out, motions=motions, offsets=offsets, times=times, frames=frames,
-                       keys=key_arrays, build_info=info)
+                       keys=key_arrays, build_info=info, key_noise=noise)
     log.info("index %s: %d motions, %d keys, %d keyframes in %.1f s", path, len(motions), len(key_arrays),
              len(times), time.monotonic() - t0)
     return path
@@ -177,13 +182,16 @@ def build_from_files(
     keys: Sequence[str] | str = "all",
     jobs: int | None = None,
     mapping: str | Path | None = None,
+    noise: bool = True,
 ) -> tuple[Path, list[tuple[str, str]]]:
     """Load every motion file under ``paths``, build the database's alphabets (vocabulary
     pass), extract key sequences and index ``keys`` ("all" or names) into ``out``.
 
     Unreadable files are skipped with a warning; returns (index path, skipped [(file, why)]).
     ``mapping``: a rig mapping file (docs/rigs.md) applied to every file, for rigs the name
-    heuristics do not know.
+    heuristics do not know. ``noise``: also measure each key's sensor-noise sensitivity on a
+    bounded, seeded sample of the files (``capture.noisestats``; at most 4 minutes of motion)
+    and store it in the manifest (``key_noise``), so ``perform`` need not estimate it.
     """
     from keys.extract import motion_keys
     from keys.io import find_motion_files
@@ -232,8 +240,20 @@ def build_from_files(
     meanings = {k: _meaning(registry, k) for k in names}
     if skipped:
         log.warning("skipped %d of %d files", len(skipped), len(files))
+    build_info: dict[str, Any] = {"files": len(files), "skipped": len(skipped)}
+    key_noise = None
+    if noise:
+        from capture.noisestats import NoisePlan, database_noise
+
+        tn, plan = time.monotonic(), NoisePlan()
+        key_noise = database_noise(good, [mk.duration for mk in motions], {k: alphabets[k] for k in names},
+                                   plan=plan, mapping=mapping,
+                                   run=lambda fn, items, *extra: _run(fn, items, jobs, *extra)) or None
+        build_info["noise"] = {"every": plan.every, "max_seconds": plan.max_seconds, "seed": plan.seed,
+                               "seconds": round(time.monotonic() - tn, 3)}
+        log.info("noise sensitivity of %d keys measured in %.1f s", len(key_noise or {}), time.monotonic() - tn)
     path = build_index(motions, alphabets, out, keys=names, meanings=meanings,
-                       build_info={"files": len(files), "skipped": len(skipped)})
+                       build_info=build_info, key_noise=key_noise)
     return path, skipped
 
 

@@ -96,11 +96,14 @@ def write_index(
     frames: np.ndarray,
     keys: list[KeyArrays],
     build_info: dict[str, Any] | None = None,
+    key_noise: dict[str, float] | None = None,
 ) -> Path:
     """Write an index directory at ``out`` atomically (replacing an older index there).
 
     motions: one dict per motion ``{name, source, duration, fps}``; the arrays as in
-    ``IndexFiles``. Refuses to replace a directory that is not an index.
+    ``IndexFiles``. key_noise: optional per-key sensor-noise sensitivity in [0, 1], written
+    as the manifest's ``key_noise`` (omitted when None). Refuses to replace a directory that
+    is not an index.
     """
     out = Path(out)
     if out.exists() and not (out / MANIFEST).is_file() and (not out.is_dir() or any(out.iterdir())):
@@ -143,6 +146,8 @@ def write_index(
             "motions": motions,
             "arrays": table,
         }
+        if key_noise is not None:  # optional and additive: v1 readers ignore it
+            manifest["key_noise"] = {k: round(float(v), 4) for k, v in key_noise.items()}
         with open(tmp / MANIFEST, "w") as f:
             json.dump(manifest, f, indent=1)
             f.write("\n")
@@ -195,6 +200,10 @@ def read_manifest(path: str | Path) -> dict[str, Any]:
             Alphabet.from_json(entry["alphabet"])
         except (KeyError, TypeError, ValueError) as exc:
             raise IndexFormatError(f"{mf}: key {entry['name']!r} has a bad alphabet: {exc}") from None
+    noise = manifest.get("key_noise")  # optional (docs/index-format.md): per key, a number in [0, 1]
+    if noise is not None and (not isinstance(noise, dict) or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and 0.0 <= v <= 1.0 for v in noise.values())):
+        raise IndexFormatError(f"{mf}: 'key_noise' must map key names to numbers in [0, 1]")
     return manifest
 
 
