@@ -11,6 +11,7 @@ the client-side path, the benchmarks and the tests run the very same code.
 """
 from __future__ import annotations
 
+import heapq
 import time
 from dataclasses import replace
 from typing import Any, Callable, Sequence
@@ -75,26 +76,32 @@ def fuse_results(result_lists: Sequence[Sequence[Result]], limit: int = 100,
     total: dict[int, float] = {}
     hits: dict[int, int] = {}
     best: dict[int, Result] = {}
-    per_atom: dict[int, list[tuple[int, Result]]] = {}
-    for atom, results in enumerate(result_lists):
-        seen: dict[int, Result] = {}
+    per_atom: list[dict[int, Result]] = []
+    for results in result_lists:
+        seen: dict[int, Result] = {}  # motion -> the atom's first result with its best score there
         for r in results:
-            if r.motion_id not in seen or r.score > seen[r.motion_id].score:
+            prev = seen.get(r.motion_id)
+            if prev is None or r.score > prev.score:
                 seen[r.motion_id] = r
-                if r.motion_id not in best or r.score > best[r.motion_id].score:
-                    best[r.motion_id] = r
+        per_atom.append(seen)
         for m, r in seen.items():
+            # atoms in order, so the sums add up in one order wherever this runs
             total[m] = total.get(m, 0.0) + r.score
             hits[m] = hits.get(m, 0) + 1
-            per_atom.setdefault(m, []).append((atom, r))
-    if keyframes is not None and len(keyframes):
+            b = best.get(m)
+            if b is None or r.score > b.score:  # ties: the earliest atom's match
+                best[m] = r
+    if keyframes is not None and len(keyframes) and total:
         median = max(float(np.median(keyframes)), 1.0)
-        for m in total:
-            if 0 <= m < len(keyframes):
-                total[m] /= max(1.0, keyframes[m] / median) ** alpha
-    order = sorted(total, key=lambda m: (-total[m], -hits[m], m))[:limit]
+        kf = np.asarray(keyframes)
+        motions = [m for m in total if 0 <= m < len(kf)]
+        # Python floats (one gather): the same IEEE divisions and pow() as numpy scalars, 20x faster
+        for m, k in zip(motions, kf[motions].tolist()):
+            total[m] /= max(1.0, k / median) ** alpha
+    order = heapq.nsmallest(limit, total, key=lambda m: (-total[m], -hits[m], m)) if limit > 0 else []
     return [replace(best[m], score=round(total[m] / n, 6),
-                    matches=tuple(e for atom, r in per_atom[m] for e in _atom_matches(atom, r)))
+                    matches=tuple(e for atom, seen in enumerate(per_atom) if m in seen
+                                  for e in _atom_matches(atom, seen[m])))
             for m in order]
 
 
