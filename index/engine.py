@@ -111,6 +111,7 @@ class IndexSource:
         self._times = np.asarray(files.times).view(np.ndarray)
         self._symbols = {k: np.asarray(ka.symbols).view(np.ndarray) for k, ka in files.keys.items()}
         self._texts: dict[str, tuple[str, list[int]]] = {}
+        self._runs: dict[str, Any] = {}
 
     def motion_ids(self) -> np.ndarray:
         return self._all
@@ -195,6 +196,43 @@ class IndexSource:
             hit = self._texts[key] = (encode(self._symbols[key], self.files.keys[key].alphabet.size), self._offsets)
         return hit
 
+    def run_arrays(self, key: str):
+        """``index.query.chain.RunArrays`` of one key (built on first use from the
+        memory-mapped symbols, about 40 ms per 350 h key, and kept), with the key's suffix
+        index as its anchors: the runs where a factor of run sets starts."""
+        ra = self._runs.get(key)
+        if ra is not None:
+            return ra
+        from .query.chain import RunArrays
+
+        suffix = self.files.keys[key].suffix
+        sa = np.asarray(suffix.sa).view(np.ndarray)
+        sa_motion = np.asarray(suffix.sa_motion).view(np.ndarray)
+        found: OrderedDict[tuple, list] = OrderedDict()
+
+        def ranges(factor) -> list:
+            f = tuple(factor)
+            hit = found.get(f)
+            if hit is None:
+                self.stats["factor_lookups"] += 1
+                hit = found[f] = suffix.ranges(f, self.max_states)
+                if len(found) > COMPILE_CACHE:
+                    found.popitem(last=False)
+            return hit
+
+        def anchors(factor) -> np.ndarray:
+            rs = ranges(factor)
+            if not rs:
+                return np.zeros(0, dtype=np.int64)
+            idx = np.concatenate([np.arange(a, b) for a, b in rs]) if len(rs) > 1 else np.arange(*rs[0])
+            # text position t of motion m's runs is the run's index plus m separators
+            return sa[idx].astype(np.int64) - sa_motion[idx]
+
+        ra = self._runs[key] = RunArrays.from_symbols(
+            self._symbols[key], np.asarray(self.files.offsets), self._times, self.files.keys[key].alphabet.size,
+            anchors=anchors, anchor_count=lambda factor: sum(b - a for a, b in ranges(factor)))
+        return ra
+
     def sequence(self, key: str, motion_id: int) -> tuple[np.ndarray, np.ndarray]:
         """(symbols int16 ``[n]``, times float64 ``[n]``) of one motion and key."""
         self.stats["sequences"] += 1
@@ -210,6 +248,7 @@ class _Narrowed:
         self._source, self._cands = source, cands
         self.motion_ids, self.sequence, self.motion_name = source.motion_ids, source.sequence, source.motion_name
         self.key_text = source.key_text
+        self.run_arrays = source.run_arrays
 
     def candidates(self, atom) -> np.ndarray:
         return self._cands[id(atom)]

@@ -29,6 +29,7 @@ import regex
 from keys.alphabet import Alphabet
 
 from index.query import ast
+from index.query.chain import chain_spec
 from index.query.errors import QueryLimitError, QueryTimeout, QueryValueError
 from index.query.factors import necessary_factors
 from index.query.regexgen import Emitter, encode, is_gap, min_len, safe_for_re, unbounded_gap
@@ -149,11 +150,13 @@ class CompiledAtomic:
             self.regex_text = f"(?se){look_b}(?:{body}){{e<={self.edits}}}{look_a}"
             self._pieces = [_Piece(regex.compile(self.regex_text), True, None, em.groups, None, 0, None)]
             self._re2_args = None
+            self.chain = None
         else:
             # each top-level element's text without groups, shared by the pieces and regex_text
             self._bare = {path: Emitter(self._sets).emit(it, path, False, "regex", record=False) for path, it in items}
             self._pieces = self._split(items, look_b, look_a)
             self._re2_args = (items, look_b, look_a)
+            self.chain = chain_spec(items, self._sets, self._size, before, after)
             self.regex_text = self._texts(items, look_b, look_a)
         self._after = after  # keyframes the trailing open gap needs after the match
         # one piece whose groups only report elements or measure tolerance: its matches are

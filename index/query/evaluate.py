@@ -23,6 +23,7 @@ import numpy as np
 
 from index.api import ElementMatch, Result
 from index.query import ast
+from index.query.chain import match_chain
 from index.query.compile import CompiledAtomic
 from index.query.errors import QueryLimitError, QueryTimeout
 
@@ -130,19 +131,33 @@ class CompiledQuery:
         the end). Every match is found and ranked, but ``Result`` objects are built only
         for the page asked for."""
         key_text = getattr(source, "key_text", None)  # optional: whole keys pre-encoded
+        run_arrays = getattr(source, "run_arrays", None)  # optional: keys as runs (chain atoms)
         cand = {}
+        chains: dict[int, _ChainHits] = {}
         for a in self.atoms:
-            ids = np.asarray(source.candidates(a)).tolist()
+            ids = np.asarray(source.candidates(a))
+            if run_arrays is not None and a.chain is not None:
+                # every match at once, as arrays (index/query/chain.py): an exact filter too
+                ra = run_arrays(a.key)
+                cm = match_chain(a.chain, ra, ids, a.key, a._local_labels, deadline=deadline,
+                                 max_matches=max_results)
+                chains[id(a)] = _ChainHits(a, cm, ra)
+                cand[id(a)] = set(np.unique(cm.motion).tolist())
+                continue
+            ids = ids.tolist()
             if key_text is not None and ids:
                 ids = a.motions_with_start(*key_text(a.key), ids, deadline=deadline)
             cand[id(a)] = set(ids)
+        expr = self.tree.expr
+        if isinstance(expr, ast.Atom) and id(self._by_node[id(expr)]) in chains:
+            return self._chain_page(chains[id(self._by_node[id(expr)])], source, offset, limit, max_results)
         root = self._candidates(self.tree.expr, cand)
         ids = sorted(root) if root is not None else np.asarray(source.motion_ids()).tolist()
         found: list[tuple[int, _Hit]] = []
         for mid in ids:
             if deadline is not None and time.monotonic() > deadline:
                 raise QueryTimeout(f"query ran past its time budget after {len(found)} results")
-            ctx = _Motion(source, mid, cand, deadline, key_text)
+            ctx = _Motion(source, mid, cand, deadline, key_text, chains)
             found.extend((mid, h) for h in self._eval(self.tree.expr, ctx) if not h.refs)
             # (a hit with refs left names a label that was never bound: an untaken OR branch)
             if len(found) > max_results:
@@ -159,6 +174,21 @@ class CompiledQuery:
             page.append(Result(mid, source.motion_name(mid), h.start, h.end, h.t0, h.t1, -keys[i][0],
                                tuple(ElementMatch(*e) for e in els)))
         return page, len(found)
+
+    @staticmethod
+    def _chain_page(ch: "_ChainHits", source, offset: int, limit: int | None,
+                    max_results: int) -> tuple[list[Result], int]:
+        """``evaluate_page`` of a query that is one chain atom: its matches are arrays, ranked
+        as arrays (the same keys as ``evaluate_page``); only the page's rows become
+        ``Result``s."""
+        cm = ch.cm
+        total = len(cm.motion)
+        if total > max_results:
+            raise QueryLimitError(f"query matches more than {max_results} sub-clips; make it more specific")
+        order = np.lexsort((cm.start, cm.motion, cm.start - cm.end, -np.round(cm.score, 6)))
+        stop = total if limit is None else offset + limit
+        page = [ch.result(i, source.motion_name(int(cm.motion[i]))) for i in order[offset:stop].tolist()]
+        return page, total
 
     # -- candidates: a set of motion ids, or None for "every motion"
     def _candidates(self, e, cand) -> set | None:
@@ -382,11 +412,49 @@ class _Elements:
         return els + tuple((key, f"{top}.{p}", s, e, t[s], t[e]) for p, s, e in m.elements)
 
 
+class _ChainHits:
+    """The matches of one chain atom (``index.query.chain.ChainMatches``) as the evaluator
+    uses them: a motion's ``_Hit``s for the composite join, a row's ``Result`` for a page."""
+
+    def __init__(self, ca: CompiledAtomic, cm, ra):
+        self.ca, self.cm, self.ra = ca, cm, ra
+
+    def _fields(self, i: int, base: int, t) -> tuple:
+        """(start, end, t0, t1, elements, labels, refs) of row ``i`` (``t``: the key's times)."""
+        cm, key, top = self.cm, self.ca.key, str(self.ca.index)
+        s, e = int(cm.start[i]), int(cm.end[i])
+        els = sorted((int(a[i]), int(b[i]), p) for p, a, b in cm.elements if a[i] >= 0)
+        elements = ((key, top, s, e, float(t[base + s]), float(t[base + e])),) + tuple(
+            (key, f"{top}.{p}", a, b, float(t[base + a]), float(t[base + b])) for a, b, p in els)
+        labels = tuple((lab, int(a[i]), int(b[i])) for lab, a, b in cm.labels)
+        refs = tuple((lab, int(a[i]), int(b[i])) for lab, a, b in cm.refs)
+        return s, e, float(t[base + s]), float(t[base + e]), elements, labels, refs
+
+    def hits(self, mid: int) -> list[_Hit]:
+        """The ``_Hit``s of motion ``mid``."""
+        cm = self.cm
+        a, b = np.searchsorted(cm.motion, [mid, mid + 1]).tolist()
+        base, t = int(self.ra.offsets[mid]), self.ra.times
+        ca = self.ca
+        out = []
+        for i in range(a, b):
+            s, e, t0, t1, els, labels, refs = self._fields(i, base, t)
+            out.append(_Hit(s, e, t0, t1, ca.open_left, ca.open_right, float(cm.score[i]), 1, els, labels, refs))
+        return out
+
+    def result(self, i: int, name: str) -> Result:
+        mid = int(self.cm.motion[i])
+        s, e, t0, t1, els, _, _ = self._fields(i, int(self.ra.offsets[mid]), self.ra.times)
+        return Result(mid, name, s, e, t0, t1, round(float(self.cm.score[i]), 6), tuple(ElementMatch(*x) for x in els))
+
+
 class _Motion:
     """Per-motion caches: key sequences and atom matches."""
 
-    def __init__(self, source: MatchSource, mid: int, cand: dict, deadline: float | None, key_text=None):
+    def __init__(self, source: MatchSource, mid: int, cand: dict, deadline: float | None, key_text=None,
+                 chains: dict | None = None):
         self.source, self.mid, self.cand, self.deadline, self.key_text = source, mid, cand, deadline, key_text
+        self.chains = chains or {}
         self._seq: dict[str, tuple] = {}
         self._hits: dict[int, list] = {}
 
@@ -399,6 +467,10 @@ class _Motion:
         if id(ca) in self._hits:
             return self._hits[id(ca)]
         hits: list[_Hit] = []
+        ch = self.chains.get(id(ca))
+        if ch is not None:
+            hits = self._hits[id(ca)] = ch.hits(self.mid) if self.mid in self.cand[id(ca)] else []
+            return hits
         if self.mid in self.cand[id(ca)]:
             symbols, times = self.sequence(ca.key)
             text = None

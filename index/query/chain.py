@@ -1,0 +1,625 @@
+"""Vectorised matching of *chain* atoms over many motions at once.
+
+Most atoms a user or a performance writes are chains: elements one after the other, each a
+single keyframe of a value set (``BF``, ``[LF RF]``, ``(4~1)``, ``2..5``) or a possessive
+repetition of one (``BF+``, ``(4~1)+``, ``[LF RF]{2,3}``), optionally tagged (``$a``,
+``@0.5s``, ``@#3``, ``@$a``), cut into pieces by unbounded gaps (``_*``, ``_+``, ``_{m,}``),
+with open ends. For those, the rules of docs/query-language.md ("Semantics of an atom")
+can be followed with array operations over the key's *runs* instead of a regular expression
+per motion, so the cost follows the places where the atom can start, not the motions:
+
+- A piece matches at a place or not, independently of where the scan came from (rule 3),
+  and from every place inside one maximal stretch of its first element's set (when that
+  element is an unbounded repetition ``S{m,}``) it matches the same way: the repetition
+  takes the rest of the stretch. So a piece's matches are *intervals* of starts
+  ``[lo, hi]`` with one end each; elsewhere single places.
+- The stretch starts are found from the suffix index (the last run of a stretch followed by
+  a run of the next element's set: a two-run factor) or, when fewer, from the runs of the
+  candidate motions; the pieces are then walked forward run by run for all starts at once.
+- A time constraint or a label that rejects a match at the start of an interval rejects it
+  at every later start of the interval (the first element's span only shrinks), so the
+  scan's "try one keyframe later" never finds another match there. The leftmost,
+  non-overlapping selection is then a comparison of each match with the previous one, and
+  where a match's interval begins inside the previous match (overlapping sets), a pass row
+  by row over those motions (all at once) starts it where the previous one ended.
+
+The results are the plain matcher's (``CompiledAtomic.find``), score and elements included;
+tests/test_chain.py holds the two equal on random data.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from index.query import ast
+from index.query.regexgen import is_gap, min_len, unbounded_gap
+
+#: score weights: the same as compile.py's (imported there from here would be circular)
+GAP_WEIGHT = 0.5
+TOLERANCE_WEIGHT = 0.5
+
+
+@dataclass(frozen=True)
+class Element:
+    """One element of a chain: ``min..max`` keyframes (possessive) of the set ``lut``.
+
+    lut: bool ``[size + 1]`` (the last entry, False, stands for "past the end");
+    path: the element's tree path when reported, else None; tol: (center, eps) when its
+    keyframes' distance to ``center`` counts against the score; label/at: as ``ast.Tagged``.
+    """
+
+    lut: np.ndarray
+    symbols: frozenset
+    min: int
+    max: int | None
+    path: str | None
+    tol: tuple | None
+    label: str | None
+    at: tuple
+
+    @property
+    def unbounded(self) -> bool:
+        return self.max is None
+
+
+@dataclass(frozen=True)
+class Piece:
+    """A gap-free stretch of elements; ``gap_min``/``gap_path``: the unbounded gap before it."""
+
+    elements: tuple
+    gap_min: int
+    gap_path: str | None
+
+
+@dataclass(frozen=True)
+class ChainSpec:
+    """A chain atom: its pieces, open-end minimums (keyframes needed before / after)."""
+
+    pieces: tuple
+    before: int
+    after: int
+    size: int
+
+    @property
+    def elements(self) -> list[Element]:
+        return [e for p in self.pieces for e in p.elements]
+
+
+def _element(path: str, node, sets: dict, size: int, single: bool) -> Element | None:
+    label, at = None, ()
+    if isinstance(node, ast.Tagged):
+        label, at, node = node.label, node.at, node.item
+    leaf = (ast.Value, ast.Range, ast.Tolerance, ast.Set)
+    if isinstance(node, leaf):
+        item, lo, hi = node, 1, 1
+    elif isinstance(node, ast.Repeat) and isinstance(node.item, leaf) and node.min >= 1:
+        item, lo, hi = node.item, node.min, node.max
+    else:
+        return None
+    if hi is not None and hi < lo:
+        return None
+    s = sets[id(item)]
+    lut = np.zeros(size + 1, dtype=bool)
+    lut[[x for x in s if 0 <= x < size]] = True
+    tol = (item.center, item.eps) if isinstance(item, ast.Tolerance) and item.eps > 0 else None
+    return Element(lut, frozenset(s), lo, hi, path or None, tol, label, tuple(at))
+
+
+def chain_spec(items: list, sets: dict, size: int, before: int, after: int) -> ChainSpec | None:
+    """The chain form of an atom's core (``items``: (path, node) of its top level, as
+    ``CompiledAtomic._top_items``), or None when the core is not a chain. Unbounded gaps
+    and bounded gaps next to them merge into one gap, as ``CompiledAtomic._split`` does."""
+    pieces: list[list] = [[]]
+    gaps: list[tuple[int, str | None]] = [(0, None)]
+    prev_gap = False
+    for path, it in items:
+        if unbounded_gap(it) or (prev_gap and is_gap(it)):
+            if prev_gap:
+                gaps[-1] = (gaps[-1][0] + min_len(it), gaps[-1][1])
+            else:
+                pieces.append([])
+                gaps.append((min_len(it), path))
+            prev_gap = True
+            continue
+        prev_gap = False
+        pieces[-1].append((path, it))
+    out = []
+    for chunk, (gmin, gpath) in zip(pieces, gaps):
+        if not chunk:
+            return None
+        els = [_element(path, it, sets, size, len(chunk) == 1) for path, it in chunk]
+        if any(e is None for e in els):
+            return None
+        out.append(Piece(tuple(els), gmin, gpath))
+    return ChainSpec(tuple(out), before, after, size)
+
+
+@dataclass
+class RunArrays:
+    """One key of a database as runs (all motions back to back, ``R`` runs, ``M`` motions).
+
+    sym: int16 ``[R + 1]`` run values (the last entry, ``size``, is a sentinel);
+    start: int64 ``[R + 2]`` first keyframe of each run (``start[R] = start[R + 1] = N``);
+    motion: int64 ``[R]`` the motion of each run; motion_runs: int64 ``[M + 1]``;
+    offsets: int64 ``[M + 1]`` keyframe offsets; symbols: the keyframe symbols ``[N]``;
+    times: float64 ``[N]`` seconds into each motion.
+    anchors: optional ``factor -> run indices`` (a superset of the runs where a factor of
+    run sets starts, from a suffix index) and ``anchor_count`` (its size, cheap) to choose
+    between it and the candidate motions' runs.
+    """
+
+    sym: np.ndarray
+    start: np.ndarray
+    motion: np.ndarray
+    motion_runs: np.ndarray
+    offsets: np.ndarray
+    symbols: np.ndarray
+    times: np.ndarray
+    size: int
+    anchors: Callable | None = None
+    anchor_count: Callable | None = None
+    _time_cache: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_symbols(cls, symbols: np.ndarray, offsets: np.ndarray, times: np.ndarray, size: int, **kw) -> "RunArrays":
+        symbols = np.asarray(symbols)
+        offsets = np.asarray(offsets, dtype=np.int64)
+        n = len(symbols)
+        is_start = np.zeros(n, dtype=bool)
+        if n:
+            is_start[0] = True
+            is_start[1:] = symbols[1:] != symbols[:-1]
+            inner = offsets[(offsets > 0) & (offsets < n)]
+            is_start[inner] = True
+        starts = np.flatnonzero(is_start).astype(np.int64)
+        motion_runs = np.searchsorted(starts, offsets, side="left").astype(np.int64)
+        sym = np.empty(len(starts) + 1, dtype=np.int16)
+        sym[:-1] = symbols[starts]
+        sym[-1] = size
+        motion = np.repeat(np.arange(len(offsets) - 1, dtype=np.int64), np.diff(motion_runs))
+        return cls(sym, np.r_[starts, n, n].astype(np.int64), motion, motion_runs, offsets, symbols,
+                   np.asarray(times, dtype=np.float64), size, **kw)
+
+
+@dataclass
+class ChainMatches:
+    """Every match of a chain atom in the motions asked for, as arrays of one row per match,
+    sorted by motion and start. start/end: keyframes within the motion (end inclusive).
+    elements: ``(path, starts, ends)`` per reported element (-1 where a gap element is
+    empty); labels, refs: ``(label, starts, ends)``."""
+
+    motion: np.ndarray
+    start: np.ndarray
+    end: np.ndarray
+    score: np.ndarray
+    elements: list
+    labels: list
+    refs: list
+
+
+def _walk_element(el: Element, ra: RunArrays, p, r, mend):
+    """Take ``el`` at keyframes ``p`` (run ``r``) for every row at once.
+    Returns (ok, p, r, taken, tolerance deviation sum)."""
+    p, r = p.copy(), r.copy()
+    taken = np.zeros(len(p), dtype=np.int64)
+    dev = np.zeros(len(p), dtype=np.int64)
+    cap = np.int64(el.max) if el.max is not None else np.int64(1) << 62
+    active = np.flatnonzero((p < mend) & el.lut[ra.sym[r]])
+    while len(active):
+        pa, ra_ = p[active], r[active]
+        rend = ra.start[ra_ + 1]
+        take = np.minimum(np.minimum(rend, mend[active]) - pa, cap - taken[active])
+        if el.tol is not None:
+            dev[active] += take * np.abs(ra.sym[ra_].astype(np.int64) - el.tol[0])
+        taken[active] += take
+        pa = pa + take
+        p[active] = pa
+        stepped = pa == rend
+        r[active] = ra_ + stepped
+        if el.max is not None and el.max == 1:
+            break
+        keep = stepped & (pa < mend[active]) & (taken[active] < cap)
+        active = active[keep]
+        active = active[el.lut[ra.sym[r[active]]]]
+    ok = taken >= el.min
+    return ok, p, r, taken, dev
+
+
+def _walk_piece(piece: Piece, ra: RunArrays, p, r, mend):
+    """Walk a whole piece from starts ``p``: (ok, end, end run, per-element (start, taken,
+    dev)). Rows that fail an element are dropped from the walk (their later values are 0)."""
+    n = len(p)
+    alive = np.arange(n)
+    parts = []
+    for el in piece.elements:
+        ok_e, p2, r2, taken, dev = _walk_element(el, ra, p, r, mend[alive])
+        s_full, t_full, d_full = (np.zeros(n, dtype=np.int64) for _ in range(3))
+        s_full[alive], t_full[alive], d_full[alive] = p, taken, dev
+        parts.append((s_full, t_full, d_full))
+        keep = np.flatnonzero(ok_e)
+        alive, p, r = alive[keep], p2[keep], r2[keep]
+    ok = np.zeros(n, dtype=bool)
+    ok[alive] = True
+    end = np.zeros(n, dtype=np.int64)
+    end[alive] = p
+    end_r = np.zeros(n, dtype=np.int64)
+    end_r[alive] = r
+    return ok, end, end_r, parts
+
+
+def _run_of(ra: RunArrays, p: np.ndarray) -> np.ndarray:
+    return np.searchsorted(ra.start[:-1], p, side="right") - 1
+
+
+def _motion_runs(ra: RunArrays, motions: np.ndarray) -> np.ndarray:
+    """Every run index of ``motions`` (sorted int64)."""
+    a, b = ra.motion_runs[motions], ra.motion_runs[motions + 1]
+    n = b - a
+    tot = int(n.sum())
+    if not tot:
+        return np.zeros(0, dtype=np.int64)
+    return np.repeat(a - np.cumsum(n) + n, n) + np.arange(tot, dtype=np.int64)
+
+
+def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray, mask: np.ndarray, first: bool,
+                 before: int) -> tuple[np.ndarray, np.ndarray]:
+    """Candidate starts of ``piece`` in ``motions`` (``mask``: bool ``[M]`` of the same):
+    (lo, hi) keyframe intervals, sorted: the piece can start only at ``lo`` ... ``hi``, and
+    (for an unbounded first element) matches alike from every place of an interval."""
+    e0 = piece.elements[0]
+    last = ra.sym.shape[0] - 1
+    nruns = int((ra.motion_runs[motions + 1] - ra.motion_runs[motions]).sum())
+    runs = None
+    if ra.anchors is not None and e0.unbounded:
+        # the stretch's last run, followed by a run the next element can start with
+        nxt = piece.elements[1].symbols - e0.symbols if len(piece.elements) > 1 else None
+        if nxt is not None and not nxt:
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        factor = (e0.symbols,) if nxt is None else (e0.symbols, frozenset(nxt))
+        if ra.anchor_count(factor) <= nruns:
+            cand = ra.anchors(factor)
+            cand = cand[mask[ra.motion[cand]]]
+            same_next = (cand + 1 < last)
+            same_next[same_next] = ra.motion[cand[same_next] + 1] == ra.motion[cand[same_next]]
+            ends_stretch = ~(same_next & e0.lut[ra.sym[np.minimum(cand + 1, last)]])
+            cand = _sorted_unique(cand[ends_stretch & e0.lut[ra.sym[cand]]], last)
+            # walk back to the stretch's first run
+            first_run = ra.motion_runs[ra.motion[cand]]
+            cur = cand.copy()
+            act = np.flatnonzero(cur > first_run)
+            act = act[e0.lut[ra.sym[cur[act] - 1]]]
+            while len(act):
+                cur[act] -= 1
+                act = act[cur[act] > first_run[act]]
+                act = act[e0.lut[ra.sym[cur[act] - 1]]]
+            runs = cur
+    if runs is None:
+        rr = _motion_runs(ra, motions)
+        inset = e0.lut[ra.sym[rr]]
+        if e0.unbounded:
+            prev_in = np.zeros(len(rr), dtype=bool)
+            if len(rr):
+                prev_in[1:] = inset[:-1] & (ra.motion[rr[1:]] == ra.motion[rr[:-1]])
+            runs = rr[inset & ~prev_in]
+        else:
+            runs = rr[inset]
+    lo = ra.start[runs]
+    if e0.unbounded:
+        return lo, lo  # the walk finds where the interval ends (``_PieceMatches``)
+    # single places: every keyframe of the runs
+    n = ra.start[runs + 1] - ra.start[runs]
+    pos = np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()), dtype=np.int64)
+    if first and before:
+        pos = pos[pos - ra.offsets[ra.motion[_run_of(ra, pos)]] >= before]
+    return pos, pos
+
+
+class _PieceMatches:
+    """The regex-level matches of one piece: intervals ``[lo, hi]`` of starts (sorted,
+    disjoint), each walked from ``walk`` (the stretch's start, ``<= lo``; ``lo`` is later
+    when the atom needs keyframes before its first piece)."""
+
+    def __init__(self, piece: Piece, ra: RunArrays, lo: np.ndarray, before: int = 0):
+        self.piece = piece
+        r = _run_of(ra, lo)
+        mend = ra.offsets[ra.motion[r] + 1] if len(lo) else lo
+        ok, end, _, parts = _walk_piece(piece, ra, lo, r, mend)
+        e0 = piece.elements[0]
+        hi = lo.copy()
+        eff = lo
+        if e0.unbounded and len(lo):
+            hi = lo + parts[0][1] - e0.min
+            if before:
+                eff = np.maximum(lo, ra.offsets[ra.motion[r]] + before)
+        keep = np.flatnonzero(ok & (hi >= eff))
+        self.lo, self.hi, self.end, self.mend = eff[keep], hi[keep], end[keep], mend[keep]
+        self.parts = [(s[keep], t[keep], d[keep]) for s, t, d in parts]
+
+    def next_at(self, p: np.ndarray, mend: np.ndarray):
+        """For each place ``p``: the index of the first match at or after it in the same
+        motion (-1: none) and the start it is at."""
+        j = np.searchsorted(self.hi, p, side="left")
+        valid = j < len(self.hi)
+        jj = np.where(valid, j, 0)
+        q = np.maximum(self.lo[jj] if len(self.lo) else p, p)
+        valid &= q < mend
+        return np.where(valid, jj, -1), q
+
+
+#: first-piece starts walked at once (bounds the memory of one step: ~40 arrays of this size)
+BLOCK_STARTS = 1 << 18
+
+
+def match_chain(spec: ChainSpec, ra: RunArrays, motions: np.ndarray, key: str = "",
+                local_labels: frozenset = frozenset(), *, deadline: float | None = None,
+                max_matches: int | None = None) -> ChainMatches:
+    """Every match of the chain ``spec`` in ``motions`` (sorted int64 ids).
+
+    The first piece's starts are walked in blocks of whole motions; ``deadline``
+    (``time.monotonic()``) and ``max_matches`` are checked between blocks
+    (``QueryTimeout`` / ``QueryLimitError``).
+    """
+    import time
+
+    from index.query.errors import QueryLimitError, QueryTimeout
+
+    motions = np.asarray(motions, dtype=np.int64)
+    n_m = len(ra.offsets) - 1
+    mask = np.zeros(n_m, dtype=bool)
+    mask[motions] = True
+    def check_time():
+        if deadline is not None and time.monotonic() > deadline:
+            raise QueryTimeout(f"query ran past its time budget matching key {key!r}")
+
+    check_time()
+    if ra.anchor_count is not None and _impossible(spec, ra):
+        lo = np.zeros(0, dtype=np.int64)
+    else:
+        lo, _ = piece_starts(spec.pieces[0], ra, motions, mask, True, spec.before)
+    if len(lo) <= BLOCK_STARTS:
+        out = _match_block(spec, ra, lo, local_labels)
+        check_time()
+        return out
+    m_of = ra.motion[_run_of(ra, lo)]
+    parts: list[ChainMatches] = []
+    total = 0
+    i = 0
+    while i < len(lo):
+        j = min(i + BLOCK_STARTS, len(lo))
+        if j < len(lo):  # end the block at a motion boundary
+            j = int(np.searchsorted(m_of, m_of[j - 1], side="right"))
+        check_time()
+        part = _match_block(spec, ra, lo[i:j], local_labels)
+        parts.append(part)
+        total += len(part.motion)
+        if max_matches is not None and total > max_matches:
+            raise QueryLimitError(f"query matches more than {max_matches} sub-clips; make it more specific")
+        i = j
+    cat = np.concatenate
+    return ChainMatches(cat([p.motion for p in parts]), cat([p.start for p in parts]), cat([p.end for p in parts]),
+                        cat([p.score for p in parts]),
+                        [(x[0], cat([p.elements[k][1] for p in parts]), cat([p.elements[k][2] for p in parts]))
+                         for k, x in enumerate(parts[0].elements)],
+                        [(x[0], cat([p.labels[k][1] for p in parts]), cat([p.labels[k][2] for p in parts]))
+                         for k, x in enumerate(parts[0].labels)],
+                        [(x[0], cat([p.refs[k][1] for p in parts]), cat([p.refs[k][2] for p in parts]))
+                         for k, x in enumerate(parts[0].refs)])
+
+
+def _match_block(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, local_labels: frozenset) -> ChainMatches:
+    """``match_chain`` for the first-piece starts ``lo`` (whole motions)."""
+    n_m = len(ra.offsets) - 1
+    pieces = spec.pieces
+    pm = [_PieceMatches(pieces[0], ra, lo, spec.before)]
+    first = pm[0]
+    rows = np.arange(len(first.lo))
+    # chain the later pieces from each first-piece interval (same for every start in it)
+    end = first.end.copy()
+    mend = first.mend
+    ok = np.ones(len(rows), dtype=bool)
+    placed = [(first.lo, rows)]  # per piece: its start per row, index into its matches
+    for i in range(1, len(pieces)):
+        alive = np.flatnonzero(ok)
+        ms = np.unique(ra.motion[_run_of(ra, end[alive] - 1)]) if len(alive) else np.zeros(0, dtype=np.int64)
+        mk = np.zeros(n_m, dtype=bool)
+        mk[ms] = True
+        lo_i, _ = piece_starts(pieces[i], ra, ms, mk, False, 0)
+        pmi = _PieceMatches(pieces[i], ra, lo_i)
+        pm.append(pmi)
+        j, q = pmi.next_at(end + pieces[i].gap_min, mend)
+        ok &= j >= 0
+        jj = np.maximum(j, 0)
+        end = np.where(ok, pmi.end[jj] if len(pmi.end) else end, end)
+        placed.append((q, jj))
+    if spec.after:  # the open end's minimum, after the last piece's final place
+        ok &= mend - end >= spec.after
+    # rows: first-piece intervals whose chain succeeded (regex level); now constraints
+    start = first.lo
+    row_motion = ra.motion[_run_of(ra, start)] if len(start) else start
+    mstart = ra.offsets[row_motion]
+    # element spans per row: (path, s, e_exclusive), tolerance deviations in element order
+    spans, devs = [], []
+    gaps_kf = np.zeros(len(start), dtype=np.int64)
+    gap_spans = []
+    for i, piece in enumerate(pieces):
+        q, jj = placed[i]
+        pmi = pm[i]
+        if i > 0:
+            prev_end = placed_end
+            gaps_kf = gaps_kf + (q - prev_end)
+            gap_spans.append((piece.gap_path, prev_end, q))
+        for k, el in enumerate(piece.elements):
+            if len(pmi.lo):
+                s, taken, dev = (x[jj] for x in pmi.parts[k])
+            else:
+                s = taken = dev = np.zeros(len(q), dtype=np.int64)
+            if k == 0:
+                # the interval's start may be later than where the walk was made: the first
+                # element then takes fewer keyframes (its end is the same)
+                shift = q - s
+                s = q
+                w = np.flatnonzero((shift > 0) & ok)
+                if el.tol is not None and len(w):
+                    dev = dev.copy()
+                    dev[w] = _tol_dev(ra, el, q[w], s[w] + taken[w] - shift[w])
+                taken = taken - shift
+            spans.append((el, s, s + taken))
+            if el.tol is not None:
+                devs.append(dev / el.tol[1])
+        placed_end = spans[-1][2]
+    spans = [(el, x.copy(), e) if i == 0 else (el, x, e) for i, (el, x, e) in enumerate(spans)]
+    all_rows = np.arange(len(start))
+    ok &= _constraints(spans, all_rows, row_motion, mstart, ra, local_labels)
+    keep = np.flatnonzero(ok)
+    start = start.copy()
+    # leftmost, non-overlapping (rule 1): a match whose interval begins inside the previous
+    # match starts where that one ended, if its interval reaches that far
+    m_of = row_motion[keep]
+    if len(keep) > 1:
+        same = m_of[1:] == m_of[:-1]
+        clash = same & (start[keep][1:] < end[keep][:-1])
+        if np.any(clash):
+            keep = _greedy(keep, m_of, np.isin(m_of, np.unique(m_of[1:][clash])), start, end, first.hi,
+                           spans, devs, row_motion, mstart, ra, local_labels)
+            m_of = row_motion[keep]
+    st, en = start[keep], end[keep]
+    ms = mstart[keep]
+    length = en - st
+    penalty = GAP_WEIGHT * gaps_kf[keep]
+    tol_total = np.zeros(len(keep), dtype=np.float64)
+    for d in devs:
+        tol_total = tol_total + d[keep]
+    penalty = penalty + TOLERANCE_WEIGHT * tol_total + 0.0
+    score = np.maximum(0.0, 1.0 - penalty / length)
+    elements = []
+    gi = 0
+    for i, piece in enumerate(pieces):
+        if i > 0:
+            path, a, b = gap_spans[i - 1]
+            if path is not None:
+                a, b = a[keep], b[keep]
+                empty = b <= a
+                elements.append((path, np.where(empty, -1, a - ms), np.where(empty, -1, b - 1 - ms)))
+        for el in piece.elements:
+            _, s, e = spans[gi]
+            gi += 1
+            if el.path is not None:
+                elements.append((el.path, s[keep] - ms, e[keep] - 1 - ms))
+    labels, refs = [], []
+    for el, s, e in spans:
+        if el.label is not None:
+            labels.append((el.label, s[keep] - ms, e[keep] - 1 - ms))
+        for c in el.at:
+            if isinstance(c, ast.AtLabel) and c.label not in local_labels:
+                refs.append((c.label, s[keep] - ms, e[keep] - 1 - ms))
+    return ChainMatches(m_of, st - ms, en - 1 - ms, score, elements, labels, refs)
+
+
+
+def _impossible(spec: ChainSpec, ra: RunArrays) -> bool:
+    """True when some boundary of the chain occurs nowhere in the key: after an unbounded
+    repetition of S the next element starts with a value outside S (rule 2), so the runs
+    (S, next set - S) must follow each other somewhere (one suffix-index count each)."""
+    for piece in spec.pieces:
+        els = piece.elements
+        for a, b in zip(els, els[1:]):
+            if a.unbounded and ra.anchor_count((a.symbols, frozenset(b.symbols - a.symbols))) == 0:
+                return True
+    return False
+
+
+def _sorted_unique(x: np.ndarray, n: int) -> np.ndarray:
+    """Sorted unique values of ``x`` (all in ``[0, n)``): a sort when few, a bitmap when many."""
+    if len(x) * 32 < n:
+        return np.unique(x)
+    seen = np.zeros(n, dtype=bool)
+    seen[x] = True
+    return np.flatnonzero(seen)
+
+
+def _constraints(spans: list, rows: np.ndarray, row_motion, mstart, ra: RunArrays, local_labels) -> np.ndarray:
+    """Rule 6 on rows ``rows``: every element's ``@`` constraints hold (bool per row)."""
+    ok = np.ones(len(rows), dtype=bool)
+    rm, m0 = row_motion[rows], mstart[rows]
+    for el, s, e in spans:
+        if not el.at:
+            continue
+        s, e = s[rows], e[rows]
+        for c in el.at:
+            if isinstance(c, ast.AtTime):
+                x = _time_index(ra, rm, c.seconds)
+                ok &= (s - m0 <= x) & (x < e - m0)
+            elif isinstance(c, ast.AtKeyframe):
+                ok &= (s - m0 <= c.index) & (c.index < e - m0)
+            elif c.label in local_labels:
+                other = [(s2[rows], e2[rows]) for el2, s2, e2 in spans if el2.label == c.label]
+                if not other:
+                    ok &= False
+                else:
+                    s2, e2 = other[0]
+                    ok &= (s < e2) & (s2 < e)
+    return ok
+
+
+def _greedy(keep, m_of, clashing, start, end, hi, spans, devs, row_motion, mstart, ra, local_labels):
+    """Rule 1 in the motions where an accepted match begins inside the previous one
+    (``clashing``: per kept row). Row by row within each motion (all such motions at once):
+    a row whose interval ``[start, hi]`` lies before the last taken end is skipped; one that
+    reaches past it starts there (the first element's span shrinks: its constraints are
+    checked again and its tolerance measured again) and is taken if they still hold.
+    ``start``, the first element's span and its deviation are updated in place."""
+    rows = keep[clashing]
+    motions = m_of[clashing]
+    firsts = np.r_[0, np.flatnonzero(motions[1:] != motions[:-1]) + 1]
+    rank = np.arange(len(rows)) - np.repeat(firsts, np.diff(np.r_[firsts, len(rows)]))
+    slot = np.repeat(np.arange(len(firsts)), np.diff(np.r_[firsts, len(rows)]))
+    prev_end = np.full(len(firsts), -1, dtype=np.int64)
+    taken = np.zeros(len(rows), dtype=bool)
+    el0, s0, e0 = spans[0]
+    tol_i = 0 if el0.tol is not None else None
+    for k in range(int(rank.max()) + 1):
+        sel = np.flatnonzero(rank == k)
+        r, sl = rows[sel], slot[sel]
+        pe = prev_end[sl]
+        fresh = start[r] >= pe
+        moved = ~fresh & (hi[r] >= pe)
+        take = fresh.copy()
+        if np.any(moved):
+            mv = r[moved]
+            q = pe[moved]
+            start[mv] = q
+            s0[mv] = q
+            if tol_i is not None:
+                devs[tol_i][mv] = _tol_dev(ra, el0, q, e0[mv]) / el0.tol[1]
+            take[moved] = _constraints(spans, mv, row_motion, mstart, ra, local_labels)
+        taken[sel] = take
+        prev_end[sl[take]] = end[r[take]]
+    out = np.concatenate([keep[~clashing], rows[taken]])
+    out.sort()
+    return out
+
+def _tol_dev(ra: RunArrays, el: Element, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Sum of |symbol - center| over keyframes [a, b) per row."""
+    n = b - a
+    idx = np.repeat(a - np.cumsum(n) + n, n) + np.arange(int(n.sum()), dtype=np.int64)
+    d = np.abs(ra.symbols[idx].astype(np.int64) - el.tol[0])
+    out = np.zeros(len(a), dtype=np.int64)
+    nz = np.flatnonzero(n > 0)
+    if len(nz):
+        out[nz] = np.add.reduceat(d, (np.cumsum(n) - n)[nz])
+    return out
+
+
+def _time_index(ra: RunArrays, motions: np.ndarray, seconds: float) -> np.ndarray:
+    """Per row: the keyframe (within its motion) covering ``seconds``: the last at or before."""
+    out = np.empty(len(motions), dtype=np.int64)
+    for m in np.unique(motions).tolist():
+        k = (m, seconds)
+        x = ra._time_cache.get(k)
+        if x is None:
+            a, b = ra.offsets[m], ra.offsets[m + 1]
+            x = ra._time_cache[k] = int(np.searchsorted(ra.times[a:b], seconds + 1e-9, side="right")) - 1
+        out[motions == m] = x
+    return out

@@ -1,0 +1,145 @@
+"""The vectorised chain matcher (index/query/chain.py) against the plain matcher
+(``CompiledAtomic.find``): the same matches, scores, elements, labels and refs."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from keys.alphabet import Alphabet
+
+from index.query import compile_query
+from index.query.chain import RunArrays, match_chain
+
+SMALL = {"k": Alphabet(0.0, 3.0, 1.0)}  # symbols 0..3
+SIZE = SMALL["k"].size
+
+
+def _db(motions: list[list[int]], fps: float = 10.0):
+    symbols = np.array([x for m in motions for x in m], dtype=np.int16)
+    offsets = np.r_[0, np.cumsum([len(m) for m in motions])].astype(np.int64)
+    times = np.concatenate([np.arange(len(m)) / fps for m in motions]) if symbols.size else np.zeros(0)
+    return symbols, offsets, times
+
+
+def _anchors(symbols, offsets):
+    """A brute-force ``anchors``: every run where a factor of run sets starts."""
+    ra = RunArrays.from_symbols(symbols, offsets, np.zeros(len(symbols)), SIZE)
+    R = len(ra.motion)
+
+    def runs(factor):
+        out = []
+        for r in range(R):
+            if all(r + i < R and ra.motion[r + i] == ra.motion[r] and int(ra.sym[r + i]) in s
+                   for i, s in enumerate(factor)):
+                out.append(r)
+        return np.array(out, dtype=np.int64)
+
+    return runs, (lambda factor: len(runs(factor)))  # never more than the runs: anchors used
+
+
+def _plain(ca, symbols, offsets, times, motions):
+    out = []
+    for m in motions:
+        a, b = offsets[m], offsets[m + 1]
+        for x in ca.find(symbols[a:b].astype(np.int16), times[a:b]):
+            out.append((m, x.start, x.end, round(x.score, 9), tuple(sorted(x.elements)), x.labels, x.refs))
+    return out
+
+
+def _chain(ca, symbols, offsets, times, motions, anchors: bool):
+    kw = {}
+    if anchors:
+        kw["anchors"], kw["anchor_count"] = _anchors(symbols, offsets)
+    ra = RunArrays.from_symbols(symbols, offsets, times, SIZE, **kw)
+    cm = match_chain(ca.chain, ra, np.asarray(motions, dtype=np.int64), ca.key, ca._local_labels)
+    out = []
+    for i in range(len(cm.motion)):
+        els = tuple(sorted((p, int(s[i]), int(e[i])) for p, s, e in cm.elements if s[i] >= 0))
+        labels = tuple((lab, int(s[i]), int(e[i])) for lab, s, e in cm.labels)
+        refs = tuple((lab, int(s[i]), int(e[i])) for lab, s, e in cm.refs)
+        out.append((int(cm.motion[i]), int(cm.start[i]), int(cm.end[i]), round(float(cm.score[i]), 9), els, labels, refs))
+    return sorted(out)
+
+
+def check(query: str, motions: list[list[int]], anchors: bool = False):
+    cq = compile_query(query, SMALL)
+    ca = cq.atoms[0]
+    assert ca.chain is not None, query
+    symbols, offsets, times = _db(motions)
+    ids = list(range(len(motions)))
+    want = sorted(_plain(ca, symbols, offsets, times, ids))
+    got = _chain(ca, symbols, offsets, times, ids, anchors)
+    assert got == want, query
+    return got
+
+
+@pytest.mark.parametrize("anchors", [False, True])
+@pytest.mark.parametrize("query,motions,spans", [
+    ("k: 1+", [[1, 1, 2, 1, 0, 1, 1]], [(0, 0, 1), (0, 3, 3), (0, 5, 6)]),
+    ("k: 1+ 2+", [[1, 1, 2, 2, 0, 1, 2], [2, 1]], [(0, 0, 3), (0, 5, 6)]),
+    ("k: 1{2,3}", [[1, 1, 1, 1, 1]], [(0, 0, 2), (0, 3, 4)]),
+    ("k: (1~1)+ 3+", [[0, 1, 2, 3, 3, 2, 3]], [(0, 0, 4), (0, 5, 6)]),
+    ("k: 1+ _* 3+", [[1, 0, 0, 3, 1, 3], [3, 1]], [(0, 0, 3), (0, 4, 5)]),
+    ("k: _+ 1+ _{2,}", [[1, 1, 0, 1, 0, 0, 1]], [(0, 1, 1), (0, 3, 3)]),
+    ("k: 1+ @#3 2", [[1, 2, 1, 1, 2, 1, 2]], [(0, 2, 4)]),
+    ("k: 0..1+ 2", [[0, 1, 2, 3, 1, 2]], [(0, 0, 2), (0, 4, 5)]),
+])
+def test_examples(query, motions, spans, anchors):
+    got = check(query, motions, anchors)
+    assert [g[:3] for g in got] == spans
+
+
+def test_a_match_starting_inside_the_previous_one():
+    # overlapping sets: the second stretch of [0 1] begins inside the first match, so the
+    # second match starts where the first ended (5), not where the stretch began (3)
+    assert [g[:3] for g in check("k: [0 1]+ [1 2]+", [[0, 1, 2, 1, 1, 0, 1, 2]])] == [(0, 0, 4), (0, 5, 7)]
+    assert [g[:3] for g in check("k: (1~1)+ @#5 0", [[1, 2, 0, 1, 2, 0, 1, 1, 0]])] == []
+    check("k: [1 2]+ 0+ [0 1]+", [[1, 0, 1, 2, 0, 0, 1, 2, 0, 1]])
+
+
+def test_labels_refs_and_times():
+    check("k: 1+ $a 2+ @$b AND k: 2+ $b", [[1, 1, 2, 3, 1, 2, 2]])
+    check("k: 1+ $a 2+ @$a", [[1, 1, 2, 3, 1, 2, 2]])
+    check("k: 1+ @0.3s 2+", [[1, 1, 1, 1, 2, 1, 2]])
+
+
+_val = st.integers(0, 3).map(str)
+_leaf = st.one_of(
+    _val,
+    st.builds(lambda a, b: f"{min(a, b)}..{max(a, b)}", st.integers(0, 3), st.integers(0, 3)),
+    st.builds(lambda c, e: f"({c}~{e})", st.integers(0, 3), st.integers(0, 2)),
+    st.lists(_val, min_size=1, max_size=3).map(lambda xs: "[" + " ".join(xs) + "]"),
+    st.lists(_val, min_size=1, max_size=2).map(lambda xs: "[^" + " ".join(xs) + "]"),
+)
+_quant = st.sampled_from(["", "", "+", "+", "+", "+", "{2}", "{1,2}", "{2,}", "{1,3}"])
+_tag = st.sampled_from([""] * 8 + [" $a", " @#2", " @0.3s", " @$z", " @$a"])
+_el = st.builds(lambda x, q, t: x + q + t, _leaf, _quant, _tag)
+_piece = st.lists(_el, min_size=1, max_size=3).map(" ".join)
+_gap = st.sampled_from([" _* ", " _+ ", " _{2,} ", " _* _{1} "])
+_lead = st.sampled_from(["", "", "_* ", "_+ ", "_{2,} "])
+_trail = st.sampled_from(["", "", " _*", " _+", " _{2,}"])
+_runs = st.lists(st.tuples(st.integers(0, 3), st.integers(1, 4)), min_size=2, max_size=25)
+_motions = st.lists(_runs.map(lambda rs: [v for v, n in rs for _ in range(n)]), min_size=1, max_size=4)
+
+
+@settings(max_examples=300)
+@given(st.lists(_piece, min_size=1, max_size=3), st.lists(_gap, min_size=2, max_size=2), _lead, _trail,
+       _motions, st.booleans())
+def test_chain_equals_the_plain_matcher(pieces, gaps, lead, trail, motions, anchors):
+    body = pieces[0]
+    for i, p in enumerate(pieces[1:]):
+        body += gaps[i % len(gaps)] + p
+    query = f"k: {lead}{body}{trail}"
+    if "@$z" in body:
+        query += " AND k: 0 $z"  # a label of another atom: the chain reports the ref
+    if body.count("$a") > 1:
+        return  # a label is bound once per atom
+    try:
+        cq = compile_query(query, SMALL)
+    except Exception:
+        return  # refused (e.g. ``@$a`` without ``$a`` is fine, a label in a repetition is not)
+    if cq.atoms[0].chain is None:
+        return
+    check(query, motions, anchors)
