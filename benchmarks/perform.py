@@ -1,6 +1,7 @@
 """Query-by-performance latency: end of performance -> printed results, and extractor load.
 
     python benchmarks/perform.py [--index IDX] [--performances 20] [--per-kind 3] [--path both|server|client]
+    python benchmarks/perform.py --index IDX --atoms-in-process [--performances 16]
 
 Without --index it builds a small index of synthetic motions (keys.synth.sample_corpus) in a
 temporary folder. It serves the index with `motionkeys serve` (1 worker) on loopback, then
@@ -17,6 +18,12 @@ and prints:
   neither always finds the other's compiled atoms in the server's cache;
 - how long end detection waits (the stillness it needs, s);
 - the streaming extractor's CPU per frame and its share of one core at 30 Hz.
+
+``--atoms-in-process`` instead opens the index in this process (no server) and runs each
+performance's ``fuse`` as the server's worker does (``index.fuse.fuse_search``), then prints
+what every atom costs the engine (ms at the fused search's 1,000 results and at 10, its
+total matches, candidate motions and sequences the matcher read) and the fuse's time besides
+the atoms (fusion): where the server's own time goes.
 """
 from __future__ import annotations
 
@@ -79,6 +86,65 @@ def _performances(n: int):
         yield m.name, frames
 
 
+def _atoms_in_process(index: Path, n: int, repeats: int = 3) -> None:
+    """Per-atom engine cost of each performance's fused search, in process (see the docstring).
+    Every figure is the median of ``repeats`` warm runs (the machine is shared)."""
+    import time
+
+    from capture.perform import Performer, stats_from_info
+    from index.engine import open_index
+    from index.fuse import fuse_pages, fuse_search, motion_keyframes
+
+    idx = open_index(index)
+    info = idx.info()
+    stats = stats_from_info({"index": info}, idx.alphabets)
+    keyframes = motion_keyframes(idx)
+    planned: list[list[str]] = []
+
+    def fuse_fn(atoms, *, limit, atom_limit, length_alpha):
+        planned.append(list(atoms))
+        return fuse_search(idx, atoms, limit=limit, atom_limit=atom_limit,
+                           keyframes=keyframes if length_alpha is not None else None)  # warms the caches
+
+    def median_ms(fn) -> float:
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fn()
+            times.append((time.perf_counter() - t0) * 1000)
+        return float(np.median(times))
+
+    print(f"index: {info['motions']} motions, {info['hours']:.3f} h, {len(idx.alphabets)} keys; in process, "
+          f"warm, median of {repeats}")
+    print(f"{'performance':<20} {'ms@1000':>8} {'ms@10':>7} {'matches':>8} {'cands':>6}  atom")
+    rows, fuses = [], []
+    for name, frames in _performances(n):
+        before = len(planned)
+        list(Performer(idx.alphabets, None, stats=stats, limit=10, fuse_fn=fuse_fn).run(frames))
+        for atoms in planned[before:]:
+            for q in atoms:
+                page = idx.search(q, limit=1000)
+                ms = median_ms(lambda: idx.search(q, limit=1000))
+                ms10 = median_ms(lambda: idx.search(q, limit=10))
+                rows.append((q, ms, ms10))
+                print(f"{name:<20} {ms:8.1f} {ms10:7.1f} {page.total:8d} {page.stats.get('candidates', 0):6d}  {q}")
+            whole = median_ms(lambda: fuse_search(idx, atoms, limit=10, keyframes=keyframes))
+            fusion = median_ms(lambda: fuse_pages([idx.search(q, limit=1000) for q in atoms], limit=10,
+                                                  keyframes=keyframes)) - sum(r[1] for r in rows[-len(atoms):])
+            fuses.append((whole, fusion))
+            print(f"{'':<20} fuse {whole:.1f} ms (fusion about {max(fusion, 0.0):.1f})")
+    print(f"{len(fuses)} fuses: p50 {np.percentile([f[0] for f in fuses], 50):.1f} ms, "
+          f"p99 {np.percentile([f[0] for f in fuses], 99):.1f} ms; atoms at limit 1000 p50 "
+          f"{np.percentile([r[1] for r in rows], 50):.1f} ms, at limit 10 p50 {np.percentile([r[2] for r in rows], 50):.1f} ms")
+    by_key: dict[str, list[float]] = {}
+    for q, ms, _ in rows:
+        by_key.setdefault(q.split(":", 1)[0], []).append(ms)
+    total = sum(r[1] for r in rows)
+    for key, ms in sorted(by_key.items(), key=lambda kv: -sum(kv[1])):
+        print(f"  {key:<20} {len(ms):3d} atoms, median {np.median(ms):6.1f} ms, {sum(ms) / total:5.1%} of all atom time")
+    idx.close()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--index")
@@ -86,7 +152,14 @@ def main() -> None:
     ap.add_argument("--per-kind", type=int, default=3)
     ap.add_argument("--path", choices=("both", "server", "client"), default="both",
                     help="where the atoms are fused: both side by side (default), server (fuse op), client")
+    ap.add_argument("--atoms-in-process", action="store_true",
+                    help="no server: what each performance's atoms cost the engine, in process (needs --index)")
     args = ap.parse_args()
+    if args.atoms_in_process:
+        if not args.index:
+            raise SystemExit("--atoms-in-process needs --index")
+        _atoms_in_process(Path(args.index), args.performances)
+        return
 
     from capture.perform import Performer, alphabets_from_info, stats_from_info
     from server.client import Client
