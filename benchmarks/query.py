@@ -302,6 +302,7 @@ def bench(hours: float, base: dict, alphabets: dict, queries, workdir: Path, see
     t = time.perf_counter()
     ix = open_index(out)
     load_s = time.perf_counter() - t
+    warm_s = ix.warm()  # per-key runs for the chain matcher, as a server does after loading
     info = ix.info()
     per_key = [k["bytes"] for k in info["keys"]]
     times: dict[str, dict[str, list]] = {c: {"cold": [], "warm": [], "lookup": [], "re2": [], "total": [], "agree": [],
@@ -342,7 +343,7 @@ def bench(hours: float, base: dict, alphabets: dict, queries, workdir: Path, see
             d["agree"].append({r.motion_id for r in page.results} <= got)  # index motions are re2's too
     ix.close()
     return {"hours": real_h, "motions": n_motions, "keyframes": n_kf, "gen_s": gen_s, "build_s": build_s,
-            "load_s": load_s, "bytes_per_key": float(np.mean(per_key)), "shared_bytes": info["shared_bytes"],
+            "load_s": load_s, "warm_s": warm_s, "bytes_per_key": float(np.mean(per_key)), "shared_bytes": info["shared_bytes"],
             "bytes_per_key_per_35h": float(np.mean(per_key)) * 35 / real_h, "times": times}
 
 
@@ -350,7 +351,7 @@ def report(r: dict) -> None:
     ms = lambda xs, p: 1e3 * float(np.percentile(xs, p))  # noqa: E731
     print(f"\n== {r['hours']:.1f} h: {r['motions']} motions, {r['keyframes']} keyframes per key; "
           f"corpus {r['gen_s']:.1f} s, build {r['build_s']:.1f} s ({len(KEYS)} keys, "
-          f"{r['build_s'] / len(KEYS):.1f} s/key), load {1e3 * r['load_s']:.0f} ms")
+          f"{r['build_s'] / len(KEYS):.1f} s/key), load {1e3 * r['load_s']:.0f} ms, warm-up {1e3 * r['warm_s']:.0f} ms")
     print(f"   index {r['bytes_per_key'] / 1e6:.2f} MB per key = {r['bytes_per_key_per_35h'] / 1e6:.2f} MB per key "
           f"per 35 h (+ {r['shared_bytes'] / 1e6:.1f} MB keyframe times/frames shared by all keys)")
     print(f"   {'class':8} {'n':>3} {'p50 ms':>8} {'p99 ms':>8} {'warm p50':>9} {'lookup':>7} {'re2 p50':>8} {'re2 p99':>8} "

@@ -356,6 +356,15 @@ class Index:
             self._compiled.popitem(last=False)
         return compiled
 
+    def warm(self, keys=None) -> float:
+        """Build the per-key structures queries use on first touch (runs of every key for the
+        chain matcher), so that the first query of a key does not pay for them; returns the
+        seconds it took. A server calls this once after loading."""
+        t0 = time.perf_counter()
+        for k in (self.files.keys if keys is None else keys):
+            self.source.run_arrays(k)
+        return time.perf_counter() - t0
+
     def info(self) -> dict[str, Any]:
         """Motions, hours, keyframes, keys (alphabet size, runs, bytes) and total bytes."""
         m = self.files.manifest

@@ -173,13 +173,18 @@ class RunArrays:
             is_start[1:] = symbols[1:] != symbols[:-1]
             inner = offsets[(offsets > 0) & (offsets < n)]
             is_start[inner] = True
-        starts = np.flatnonzero(is_start).astype(np.int64)
+        starts = np.flatnonzero(is_start)
+        R = len(starts)
         motion_runs = np.searchsorted(starts, offsets, side="left").astype(np.int64)
-        sym = np.empty(len(starts) + 1, dtype=np.int16)
+        sym = np.empty(R + 1, dtype=np.int16)
         sym[:-1] = symbols[starts]
         sym[-1] = size
-        motion = np.repeat(np.arange(len(offsets) - 1, dtype=np.int64), np.diff(motion_runs))
-        return cls(sym, np.r_[starts, n, n].astype(np.int64), motion, motion_runs, offsets, symbols,
+        # the motion of each run: +1 at every motion's first run, summed
+        motion = np.cumsum(np.bincount(motion_runs[1:-1], minlength=R)[:R]) if R else np.zeros(0, dtype=np.int64)
+        start = np.empty(R + 2, dtype=np.int64)
+        start[:R] = starts
+        start[R:] = n
+        return cls(sym, start, motion, motion_runs, offsets, symbols,
                    np.asarray(times, dtype=np.float64), size, **kw)
 
 
@@ -212,7 +217,7 @@ def _walk_element(el: Element, ra: RunArrays, p, r, mend):
         rend = ra.start[ra_ + 1]
         take = np.minimum(np.minimum(rend, mend[active]) - pa, cap - taken[active])
         if el.tol is not None:
-            dev[active] += take * np.abs(ra.sym[ra_].astype(np.int64) - el.tol[0])
+            dev[active] += take * np.abs(ra.sym[ra_] - np.int16(el.tol[0]))
         taken[active] += take
         pa = pa + take
         p[active] = pa
@@ -265,9 +270,10 @@ def _motion_runs(ra: RunArrays, motions: np.ndarray) -> np.ndarray:
 
 def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray, mask: np.ndarray, first: bool,
                  before: int) -> tuple[np.ndarray, np.ndarray]:
-    """Candidate starts of ``piece`` in ``motions`` (``mask``: bool ``[M]`` of the same):
-    (lo, hi) keyframe intervals, sorted: the piece can start only at ``lo`` ... ``hi``, and
-    (for an unbounded first element) matches alike from every place of an interval."""
+    """Candidate starts of ``piece`` in ``motions`` (``mask``: bool ``[M]`` of the same),
+    sorted: (keyframes, their runs). For an unbounded first element these are the starts of
+    its set's stretches (the piece matches alike from every later place of the stretch),
+    else every keyframe of the set."""
     e0 = piece.elements[0]
     last = ra.sym.shape[0] - 1
     nruns = int((ra.motion_runs[motions + 1] - ra.motion_runs[motions]).sum())
@@ -307,13 +313,15 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray, mask: np.ndar
             runs = rr[inset]
     lo = ra.start[runs]
     if e0.unbounded:
-        return lo, lo  # the walk finds where the interval ends (``_PieceMatches``)
+        return lo, runs  # the walk finds where the interval ends (``_PieceMatches``)
     # single places: every keyframe of the runs
-    n = ra.start[runs + 1] - ra.start[runs]
+    n = ra.start[runs + 1] - lo
     pos = np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()), dtype=np.int64)
+    runs = np.repeat(runs, n)
     if first and before:
-        pos = pos[pos - ra.offsets[ra.motion[_run_of(ra, pos)]] >= before]
-    return pos, pos
+        keep = pos - ra.offsets[ra.motion[runs]] >= before
+        pos, runs = pos[keep], runs[keep]
+    return pos, runs
 
 
 class _PieceMatches:
@@ -321,10 +329,10 @@ class _PieceMatches:
     disjoint), each walked from ``walk`` (the stretch's start, ``<= lo``; ``lo`` is later
     when the atom needs keyframes before its first piece)."""
 
-    def __init__(self, piece: Piece, ra: RunArrays, lo: np.ndarray, before: int = 0):
+    def __init__(self, piece: Piece, ra: RunArrays, lo: np.ndarray, r: np.ndarray, before: int = 0):
         self.piece = piece
-        r = _run_of(ra, lo)
-        mend = ra.offsets[ra.motion[r] + 1] if len(lo) else lo
+        motion = ra.motion[r]
+        mend = ra.offsets[motion + 1]
         ok, end, _, parts = _walk_piece(piece, ra, lo, r, mend)
         e0 = piece.elements[0]
         hi = lo.copy()
@@ -332,9 +340,10 @@ class _PieceMatches:
         if e0.unbounded and len(lo):
             hi = lo + parts[0][1] - e0.min
             if before:
-                eff = np.maximum(lo, ra.offsets[ra.motion[r]] + before)
+                eff = np.maximum(lo, ra.offsets[motion] + before)
         keep = np.flatnonzero(ok & (hi >= eff))
         self.lo, self.hi, self.end, self.mend = eff[keep], hi[keep], end[keep], mend[keep]
+        self.motion = motion[keep]
         self.parts = [(s[keep], t[keep], d[keep]) for s, t, d in parts]
 
     def next_at(self, p: np.ndarray, mend: np.ndarray):
@@ -375,14 +384,14 @@ def match_chain(spec: ChainSpec, ra: RunArrays, motions: np.ndarray, key: str = 
 
     check_time()
     if ra.anchor_count is not None and _impossible(spec, ra):
-        lo = np.zeros(0, dtype=np.int64)
+        lo = runs = np.zeros(0, dtype=np.int64)
     else:
-        lo, _ = piece_starts(spec.pieces[0], ra, motions, mask, True, spec.before)
+        lo, runs = piece_starts(spec.pieces[0], ra, motions, mask, True, spec.before)
     if len(lo) <= BLOCK_STARTS:
-        out = _match_block(spec, ra, lo, local_labels)
+        out = _match_block(spec, ra, lo, runs, local_labels)
         check_time()
         return out
-    m_of = ra.motion[_run_of(ra, lo)]
+    m_of = ra.motion[runs]
     parts: list[ChainMatches] = []
     total = 0
     i = 0
@@ -391,7 +400,7 @@ def match_chain(spec: ChainSpec, ra: RunArrays, motions: np.ndarray, key: str = 
         if j < len(lo):  # end the block at a motion boundary
             j = int(np.searchsorted(m_of, m_of[j - 1], side="right"))
         check_time()
-        part = _match_block(spec, ra, lo[i:j], local_labels)
+        part = _match_block(spec, ra, lo[i:j], runs[i:j], local_labels)
         parts.append(part)
         total += len(part.motion)
         if max_matches is not None and total > max_matches:
@@ -408,11 +417,12 @@ def match_chain(spec: ChainSpec, ra: RunArrays, motions: np.ndarray, key: str = 
                          for k, x in enumerate(parts[0].refs)])
 
 
-def _match_block(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, local_labels: frozenset) -> ChainMatches:
-    """``match_chain`` for the first-piece starts ``lo`` (whole motions)."""
+def _match_block(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.ndarray,
+                 local_labels: frozenset) -> ChainMatches:
+    """``match_chain`` for the first-piece starts ``lo`` in ``runs`` (whole motions)."""
     n_m = len(ra.offsets) - 1
     pieces = spec.pieces
-    pm = [_PieceMatches(pieces[0], ra, lo, spec.before)]
+    pm = [_PieceMatches(pieces[0], ra, lo, runs, spec.before)]
     first = pm[0]
     rows = np.arange(len(first.lo))
     # chain the later pieces from each first-piece interval (same for every start in it)
@@ -422,11 +432,11 @@ def _match_block(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, local_labels: f
     placed = [(first.lo, rows)]  # per piece: its start per row, index into its matches
     for i in range(1, len(pieces)):
         alive = np.flatnonzero(ok)
-        ms = np.unique(ra.motion[_run_of(ra, end[alive] - 1)]) if len(alive) else np.zeros(0, dtype=np.int64)
+        ms = np.unique(first.motion[alive])
         mk = np.zeros(n_m, dtype=bool)
         mk[ms] = True
-        lo_i, _ = piece_starts(pieces[i], ra, ms, mk, False, 0)
-        pmi = _PieceMatches(pieces[i], ra, lo_i)
+        lo_i, runs_i = piece_starts(pieces[i], ra, ms, mk, False, 0)
+        pmi = _PieceMatches(pieces[i], ra, lo_i, runs_i)
         pm.append(pmi)
         j, q = pmi.next_at(end + pieces[i].gap_min, mend)
         ok &= j >= 0
@@ -437,7 +447,7 @@ def _match_block(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, local_labels: f
         ok &= mend - end >= spec.after
     # rows: first-piece intervals whose chain succeeded (regex level); now constraints
     start = first.lo
-    row_motion = ra.motion[_run_of(ra, start)] if len(start) else start
+    row_motion = first.motion
     mstart = ra.offsets[row_motion]
     # element spans per row: (path, s, e_exclusive), tolerance deviations in element order
     spans, devs = [], []

@@ -187,7 +187,7 @@ class CompiledQuery:
             raise QueryLimitError(f"query matches more than {max_results} sub-clips; make it more specific")
         order = np.lexsort((cm.start, cm.motion, cm.start - cm.end, -np.round(cm.score, 6)))
         stop = total if limit is None else offset + limit
-        page = [ch.result(i, source.motion_name(int(cm.motion[i]))) for i in order[offset:stop].tolist()]
+        page = ch.results(order[offset:stop], source.motion_name)
         return page, total
 
     # -- candidates: a set of motion ids, or None for "every motion"
@@ -442,10 +442,26 @@ class _ChainHits:
             out.append(_Hit(s, e, t0, t1, ca.open_left, ca.open_right, float(cm.score[i]), 1, els, labels, refs))
         return out
 
-    def result(self, i: int, name: str) -> Result:
-        mid = int(self.cm.motion[i])
-        s, e, t0, t1, els, _, _ = self._fields(i, int(self.ra.offsets[mid]), self.ra.times)
-        return Result(mid, name, s, e, t0, t1, round(float(self.cm.score[i]), 6), tuple(ElementMatch(*x) for x in els))
+    def results(self, rows: np.ndarray, motion_name) -> list[Result]:
+        """The ``Result``s of rows ``rows`` (a page), gathered as arrays first."""
+        cm, key, top = self.cm, self.ca.key, str(self.ca.index)
+        if not len(rows):
+            return []
+        mids = cm.motion[rows]
+        base = self.ra.offsets[mids]
+        t = self.ra.times
+        cols = [(top, cm.start[rows], cm.end[rows])] + [(f"{top}.{p}", a[rows], b[rows]) for p, a, b in cm.elements]
+        lists = [(path, a.tolist(), b.tolist(), t[base + np.maximum(a, 0)].tolist(), t[base + np.maximum(b, 0)].tolist())
+                 for path, a, b in cols]
+        scores = cm.score[rows].tolist()
+        out = []
+        for i, mid in enumerate(mids.tolist()):
+            _, s, e, t0, t1 = (x[i] if not isinstance(x, str) else x for x in lists[0])
+            els = sorted((a[i], b[i], path, ta[i], tb[i]) for path, a, b, ta, tb in lists[1:] if a[i] >= 0)
+            out.append(Result(mid, motion_name(mid), s, e, t0, t1, round(scores[i], 6),
+                              (ElementMatch(key, top, s, e, t0, t1),)
+                              + tuple(ElementMatch(key, path, a, b, ta, tb) for a, b, path, ta, tb in els)))
+        return out
 
 
 class _Motion:
