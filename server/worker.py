@@ -1,4 +1,5 @@
-"""One worker process of the index server: opens the index, answers jobs one at a time.
+"""One worker process of the index server: opens the index (and warms it, when the searcher
+has a ``warm()``), answers jobs one at a time.
 
 Run by the broker (``server.app``) as ``python -m server.worker ...``; never by hand. It
 talks to the broker over a DEALER socket on a private ipc:// endpoint:
@@ -84,6 +85,9 @@ def serve(connect: str, identity: bytes, searcher_spec: str, index_path: str, ge
     try:
         try:
             searcher = load_factory(searcher_spec)(index_path)
+            warm = getattr(searcher, "warm", None)
+            if callable(warm):  # optional: build what first queries would (Index: every key's runs)
+                log.debug("worker %s warmed its index in %.3f s", identity.decode(), warm() or 0.0)
             info = searcher.info()
             ready = protocol.dumps({"generation": generation, "pid": os.getpid(), "info": info})
             stats = (info.get("key_stats") or {}) if isinstance(info, dict) else {}

@@ -62,6 +62,25 @@ def read_line(proc: subprocess.Popen, timeout: float) -> str:
     return proc.stdout.readline()
 
 
+def open_warmed_fake(path):
+    """``--searcher`` for the warm-up test: a fake whose info says whether it was warmed."""
+    from server.fake import open_fake
+
+    fake = open_fake(path)
+
+    class Warmed(type(fake)):
+        warmed = False
+
+        def warm(self):
+            self.warmed = True
+            return 0.0
+
+        def info(self):
+            return {**super().info(), "warmed": self.warmed}
+
+    return Warmed(fake.name)
+
+
 @pytest.fixture
 def fakes(tmp_path):
     return {name: write_fake(tmp_path / f"{name}.json", name.upper(), broken=(name == "bad"))
@@ -225,6 +244,16 @@ def test_fuse_is_the_client_side_fusion_done_by_the_server(shared_server):
         assert err.value.code == "query_timeout" and "atom 2 of 3" in str(err.value)
         assert time.monotonic() - t0 < 2.0
         assert c.fuse(atoms, limit=5).results == want.results  # and the workers keep serving
+
+
+def test_workers_warm_a_searcher_that_can_before_serving(fakes):
+    served = Served(fakes["a"], workers=1, searcher="tests.test_server:open_warmed_fake")
+    try:
+        with served.client() as c:
+            assert c.info()["index"]["warmed"] is True
+            assert c.query("q", limit=3).results == results_for("A", "q", limit=3).results
+    finally:
+        served.stop()
 
 
 def test_msgpack_requests(shared_server):
