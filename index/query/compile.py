@@ -22,6 +22,7 @@ from __future__ import annotations
 import re
 import time
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import regex
@@ -154,24 +155,38 @@ class CompiledAtomic:
         else:
             # each top-level element's text without groups, shared by the pieces and regex_text
             self._bare = {path: Emitter(self._sets).emit(it, path, False, "regex", record=False) for path, it in items}
-            self._pieces = self._split(items, look_b, look_a)
+            # the pieces' regexes are compiled on first use (``_pieces``): an index matches
+            # chain atoms without them
+            self._split_args = (items, look_b, look_a)
             self._re2_args = (items, look_b, look_a)
             self.chain = chain_spec(items, self._sets, self._size, before, after)
             self.regex_text = self._texts(items, look_b, look_a)
         self._after = after  # keyframes the trailing open gap needs after the match
-        # one piece whose groups only report elements or measure tolerance: its matches are
-        # the scan's finditer, the score needs at most the tolerance groups (``find_fast``)
-        # (several pieces: no tolerance groups either, the score is then the gaps between them)
-        # find_fast's tolerance groups: a group matches only values within eps of its center,
-        # so its deviation is the sum over d = 1..eps of d * (keyframes at center -/+ d)
-        self._fast_tol = [(g.number, g.tol[1], chr(g.tol[0]),
-                           [(chr(g.tol[0] - d) if g.tol[0] >= d else "", chr(g.tol[0] + d), d)
-                            for d in range(1, g.tol[1] + 1)])
-                          for g in self._pieces[0].groups if g.tol is not None and g.tol[1] > 0]
-        self.fast = not self.edits and all(
+
+    @cached_property
+    def _pieces(self) -> list[_Piece]:
+        return self._split(*self._split_args)
+
+    @cached_property
+    def _fast_tol(self) -> list:
+        """find_fast's tolerance groups: a group matches only values within eps of its
+        center, so its deviation is the sum over d = 1..eps of d * (keyframes at center -/+ d)."""
+        return [(g.number, g.tol[1], chr(g.tol[0]),
+                 [(chr(g.tol[0] - d) if g.tol[0] >= d else "", chr(g.tol[0] + d), d) for d in range(1, g.tol[1] + 1)])
+                for g in self._pieces[0].groups if g.tol is not None and g.tol[1] > 0]
+
+    @cached_property
+    def fast(self) -> bool:
+        """One piece whose groups only report elements or measure tolerance: its matches are
+        the scan's finditer, the score needs at most the tolerance groups (``find_fast``);
+        several pieces: no tolerance groups either, the score is then the gaps between them."""
+        return not self.edits and all(
             not g.gap and g.label is None and not g.at and (len(self._pieces) == 1 or g.tol is None)
             for pc in self._pieces for g in pc.groups)
-        self._time_constraints = any(isinstance(c, ast.AtTime) for pc in self._pieces for g in pc.groups for c in g.at)
+
+    @cached_property
+    def _time_constraints(self) -> bool:
+        return any(isinstance(c, ast.AtTime) for pc in self._pieces for g in pc.groups for c in g.at)
 
     def explain(self) -> dict:
         """What this atom compiled to (JSON-ready): regexes, factors as value labels, pieces."""
