@@ -55,7 +55,7 @@ def _atom_matches(atom: int, r: Result) -> tuple[ElementMatch, ...]:
     out = []
     for m in r.matches:
         head, _, rest = m.path.partition(".")
-        path = str(atom) + ("." + rest if rest else "") if head == "0" else f"{atom}.{m.path}"
+        path = (f"{atom}.{rest}" if rest else str(atom)) if head == "0" else f"{atom}.{m.path}"
         out.append(replace(m, path=path))
     return tuple(out)
 
@@ -95,7 +95,8 @@ def fuse_results(result_lists: Sequence[Sequence[Result]], limit: int = 100,
         median = max(float(np.median(keyframes)), 1.0)
         kf = np.asarray(keyframes)
         motions = [m for m in total if 0 <= m < len(kf)]
-        # Python floats (one gather): the same IEEE divisions and pow() as numpy scalars, 20x faster
+        # one gather to Python numbers: the same IEEE division and libm pow() as numpy scalars
+        # give, without a numpy scalar operation per motion (most of the fusion's time before)
         for m, k in zip(motions, kf[motions].tolist()):
             total[m] /= max(1.0, k / median) ** alpha
     order = heapq.nsmallest(limit, total, key=lambda m: (-total[m], -hits[m], m)) if limit > 0 else []
