@@ -98,6 +98,16 @@ def answer(searcher, q: str):
         return (type(exc).__name__, str(exc))
 
 
+@pytest.fixture(autouse=True, params=["arrays", "regex"])
+def chain_mode(request, monkeypatch):
+    """Every test twice: chain atoms matched as arrays (index/query/chain.py) whatever the
+    number of candidates, and never (one regular expression per motion)."""
+    from index.query import evaluate
+
+    monkeypatch.setattr(evaluate, "CHAIN_MIN_MOTIONS", 0 if request.param == "arrays" else 10 ** 9)
+    return request.param
+
+
 @pytest.fixture(scope="module")
 def databases(tmp_path_factory):
     """A few seeded databases, built once per module: (index, oracle)."""

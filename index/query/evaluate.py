@@ -33,6 +33,9 @@ _MAX_PAIRS = 20_000_000  # candidate pairs of matches one AND may compare in one
 _BLOCK_PAIRS = 500_000  # candidate pairs tested at once (bounds a join's memory)
 _MAX_JOINED = 500_000  # pairs one AND may join in one motion
 _SMALL_PAIRS = 256  # up to this many pairs of hits, a join tests them in plain Python
+#: candidate motions from which a chain atom is matched as arrays (index/query/chain.py);
+#: below, a regular expression per motion costs less than the array passes' fixed cost
+CHAIN_MIN_MOTIONS = 48
 
 
 class MatchSource(Protocol):
@@ -136,7 +139,7 @@ class CompiledQuery:
         chains: dict[int, _ChainHits] = {}
         for a in self.atoms:
             ids = np.asarray(source.candidates(a))
-            if run_arrays is not None and a.chain is not None:
+            if run_arrays is not None and a.chain is not None and len(ids) >= CHAIN_MIN_MOTIONS:
                 # every match at once, as arrays (index/query/chain.py): an exact filter too
                 ra = run_arrays(a.key)
                 cm = match_chain(a.chain, ra, ids, a.key, a._local_labels, deadline=deadline,
