@@ -143,3 +143,24 @@ def test_chain_equals_the_plain_matcher(pieces, gaps, lead, trail, motions, anch
     if cq.atoms[0].chain is None:
         return
     check(query, motions, anchors)
+
+
+def test_blocks_of_starts_give_the_same_matches(monkeypatch):
+    """Many starts are walked in blocks of whole motions: the same matches as in one."""
+    from index.query import chain
+
+    rng = np.random.default_rng(3)
+    motions = [rng.integers(0, 4, size=int(rng.integers(5, 60))).tolist() for _ in range(40)]
+    whole = check("k: (1~1)+ [2 3]+ _* 0+", motions)
+    monkeypatch.setattr(chain, "BLOCK_STARTS", 7)
+    assert check("k: (1~1)+ [2 3]+ _* 0+", motions) == whole
+    assert len(whole) > 20
+
+
+def test_past_the_deadline_is_a_timeout():
+    from index.query import QueryTimeout
+
+    ca = compile_query("k: 1+ 2+", SMALL).atoms[0]
+    symbols, offsets, times = _db([[1, 2, 1, 2]])
+    with pytest.raises(QueryTimeout):
+        match_chain(ca.chain, RunArrays.from_symbols(symbols, offsets, times, SIZE), np.array([0]), "k", deadline=0.0)
