@@ -24,7 +24,7 @@ import logging
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -130,21 +130,48 @@ def precision_at(ranked_labels: list[int], label: int, k: int) -> float:
 
 @dataclass
 class Run:
-    """One method's ranked motion ids per query (self excluded) and time per query (s)."""
+    """One method's ranked motion ids per query (self excluded) and time per query (s);
+    ``scores``: per query, the score of each ranked motion (empty = no ties to consider)."""
 
     name: str
     ranked: list[list[int]]
     seconds: list[float]
+    scores: list[list[float]] = field(default_factory=list)
 
 
 def ranked_motions(results, self_id: int) -> list[int]:
     """Motion ids in rank order, each motion once (its best-ranked match), without ``self_id``."""
-    seen, out = {self_id}, []
+    return ranked_scored(results, self_id)[0]
+
+
+def ranked_scored(results, self_id: int) -> tuple[list[int], list[float]]:
+    """:func:`ranked_motions` and each motion's score (of its best-ranked match)."""
+    seen, out, scores = {self_id}, [], []
     for r in results:
         if r.motion_id not in seen:
             seen.add(r.motion_id)
             out.append(r.motion_id)
-    return out
+            scores.append(round(float(r.score), 6))
+    return out, scores
+
+
+def shuffle_ties(run: Run, seed: int) -> Run:
+    """``run`` with the motions of equal score in each ranked list put in a random order.
+
+    Motion keys' scores tie often (every motion holding an atom's pattern exactly scores 1
+    on it), and the engine breaks ties by motion id, i.e. by file name: on Bandai the
+    walk-left clips come before the walk-right ones and every walk after the runs, which
+    flatters or hurts a content by where its files sort. Averaging the figures over a few
+    random tie orders measures the ranking itself. DTW's distances do not tie."""
+    if not run.scores:
+        return run
+    rng = np.random.default_rng(seed)
+    ranked = []
+    for ids, scores in zip(run.ranked, run.scores):
+        keys = rng.random(len(ids))
+        order = sorted(range(len(ids)), key=lambda i: (-scores[i], keys[i]))
+        ranked.append([ids[i] for i in order])
+    return Run(run.name, ranked, run.seconds, run.scores)
 
 
 def summarise(run: Run, labels: np.ndarray, queries: list[int]) -> dict:
@@ -167,6 +194,14 @@ def summarise(run: Run, labels: np.ndarray, queries: list[int]) -> dict:
         "ms/query": 1000 * float(np.median(run.seconds)) if run.seconds else float("nan"),
         "per": arr,
     }
+
+
+def tied_at(run: Run, k: int) -> float:
+    """Share of queries whose k-th and (k+1)-th ranked motions have the same score (so the
+    top-k depends on how ties are broken)."""
+    if not run.scores:
+        return 0.0
+    return float(np.mean([len(sc) > k and sc[k - 1] == sc[k] for sc in run.scores]))
 
 
 def confusion(run: Run, labels: np.ndarray, queries: list[int], n_labels: int) -> np.ndarray:
@@ -192,13 +227,14 @@ def pair_confusion(run: Run, labels: np.ndarray, queries: list[int], a: int, b: 
 
 def run_keys(name, searcher, sequences_per_query, alphabets, queries, *, keys, params, stats, limit):
     """Build each query with the perform code and search; ``keys`` None = automatic."""
-    ranked, seconds, texts, failures = [], [], [], 0
+    ranked, seconds, texts, failures, scores = [], [], [], 0, []
     for q, seqs in zip(queries, sequences_per_query):
         try:
             text = build_query(seqs, keys, alphabets, params=params, stats=stats)
         except MotionkeysError as exc:
             log.debug("query %d: no query (%s)", q, exc)
             ranked.append([])
+            scores.append([])
             seconds.append(0.0)
             texts.append("")
             failures += 1
@@ -212,9 +248,11 @@ def run_keys(name, searcher, sequences_per_query, alphabets, queries, *, keys, p
             results = ()
             failures += 1
         seconds.append(time.perf_counter() - t0)
-        ranked.append(ranked_motions(results, q))
+        ids, sc = ranked_scored(results, q)
+        ranked.append(ids)
+        scores.append(sc)
         texts.append(text)
-    run = Run(name, ranked, seconds)
+    run = Run(name, ranked, seconds, scores)
     run.texts = texts  # type: ignore[attr-defined]
     run.failures = failures  # type: ignore[attr-defined]
     return run
@@ -289,7 +327,7 @@ def run_perform_live(name, searcher, alphabets, clips, queries, *, limit, tolera
     from capture.perform import Performer
     from capture.wire import PoseFrame
 
-    ranked, seconds, splits, none = [], [], 0, 0
+    ranked, seconds, splits, none, scores = [], [], 0, 0, []
     for q in queries:
         track = live_track(clips[q].motion, seed=q)
         world = track.world_positions()
@@ -312,12 +350,15 @@ def run_perform_live(name, searcher, alphabets, clips, queries, *, limit, tolera
         if not done:
             none += 1
             ranked.append([])
+            scores.append([])
             seconds.append(0.0)
             continue
         best = max(range(len(done)), key=lambda i: done[i].frames)
-        ranked.append(ranked_motions(done[best].page.results, q))
+        ids, sc = ranked_scored(done[best].page.results, q)
+        ranked.append(ids)
+        scores.append(sc)
         seconds.append(done[best].timings.get("query_ms", 0.0) / 1000)
-    run = Run(name, ranked, seconds)
+    run = Run(name, ranked, seconds, scores)
     run.note = f"{splits} clips split into several performances, {none} gave none"  # type: ignore[attr-defined]
     return run
 
@@ -346,7 +387,7 @@ def run_fused(name, searcher, sequences_per_query, alphabets, queries, *, n_keys
     def search(text, lim):
         return searcher.search(text, limit=lim)
 
-    ranked, seconds = [], []
+    ranked, seconds, scores = [], [], []
     for q, seqs in zip(queries, sequences_per_query):
         t0 = time.perf_counter()
         try:
@@ -357,8 +398,10 @@ def run_fused(name, searcher, sequences_per_query, alphabets, queries, *, n_keys
             log.debug("fused query %d failed: %s", q, exc)
             results = ()
         seconds.append(time.perf_counter() - t0)
-        ranked.append(ranked_motions(results, q))
-    return Run(name, ranked, seconds)
+        ids, sc = ranked_scored(results, q)
+        ranked.append(ids)
+        scores.append(sc)
+    return Run(name, ranked, seconds, scores)
 
 
 # ----------------------------------------------------------------------------- report
@@ -415,6 +458,7 @@ def main(argv: list[str] | None = None) -> int:
                          "estimate on synthetic motions (an index without it), or none offline (live "
                          "perform then estimates it on synthetic motions)")
     ap.add_argument("--queries", type=int, default=0, help="only N queries spread over the clips (0 = all)")
+    ap.add_argument("--tie-orders", type=int, default=5, help="random tie orders to average over (0 = skip)")
     ap.add_argument("--show", type=int, default=0, help="print the first N query texts")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args(argv)
@@ -481,15 +525,16 @@ def main(argv: list[str] | None = None) -> int:
                     keys_per.append(select_keys(sq, alphabets, stats=st, params=p, n_keys=args.n_keys))
                 except MotionkeysError:
                     keys_per.append([])
-        ranked, seconds, texts, failures = [], [], [], 0
+        ranked, seconds, texts, failures, scores = [], [], [], 0, []
         for i, (q, sq) in enumerate(zip(queries, sequences)):
             keys = fixed if fixed is not None else keys_per[i]
             one = run_keys(name, searcher, [sq], alphabets, [q], keys=keys, params=p, stats=st, limit=args.limit)
             ranked += one.ranked
             seconds += one.seconds
+            scores += one.scores
             texts += one.texts
             failures += one.failures
-        run = Run(name, ranked, seconds)
+        run = Run(name, ranked, seconds, scores)
         run.texts, run.failures = texts, failures  # type: ignore[attr-defined]
         return run
 
@@ -575,6 +620,19 @@ def main(argv: list[str] | None = None) -> int:
     for a, b in pairs:
         if a in idx and b in idx:
             print(f"{a + ' / ' + b:<24}" + "".join(f"{pair_confusion(r, labels, queries, idx[a], idx[b]):>24.3f}" for _, _, r in runs))
+    if args.tie_orders > 0:
+        print(f"\nties in random order (mean of {args.tie_orders} orders; the tables above break ties by motion id, "
+              "i.e. file name); tied@5: share of queries whose 5th and 6th results tie")
+        print(f"{'method':<34} {'tied@5':>6} {'mAP':>6} {'P@1':>6} {'P@5':>6} " + " ".join(f"{a[:6] + '/' + b[:6]:>13}" for a, b in pairs))
+        for name, _, r in runs:
+            rows = []
+            for seed in range(args.tie_orders):
+                sr = shuffle_ties(r, seed)
+                sm = summarise(sr, labels, queries)
+                rows.append([sm["mAP"], sm["P@1"], sm["P@5"]] + [pair_confusion(sr, labels, queries, idx[a], idx[b]) for a, b in pairs])
+            m = np.mean(rows, axis=0)
+            print(f"{name:<34} {tied_at(r, 5):6.3f} " + " ".join(f"{v:6.3f}" for v in m[:3]) + " "
+                  + " ".join(f"{v:13.3f}" for v in m[3:]))
     for name, _, r in runs:
         if name in (main_run.name, "fused search + statistics", "subsequence DTW"):
             print_confusion(name, confusion(r, labels, queries, len(names)), names)

@@ -26,6 +26,7 @@ import numpy as np
 
 from capture.querybuild import (
     QueryParams,
+    Segment,
     active_span,
     choose_window,
     drop_jitter,
@@ -180,6 +181,21 @@ def divergence(counts: np.ndarray, symbols: np.ndarray) -> float:
     return float(np.sum(perf * np.log2(perf / db)))
 
 
+def run_segments(symbols: np.ndarray, tolerance: int = 0) -> list[Segment]:
+    """``capture.querybuild.segment_symbols`` computed over runs of equal symbols instead of
+    keyframes (a repeated symbol never widens a band, so the greedy bands are the same): most
+    keys hold each value for many keyframes, and key selection segments every key of every
+    performance (this was a fifth of a fused search's time)."""
+    s = np.asarray(symbols, dtype=np.int64)
+    if len(s) == 0:
+        return []
+    starts = np.flatnonzero(np.r_[True, s[1:] != s[:-1]])
+    ends = np.r_[starts[1:] - 1, len(s) - 1]
+    if len(starts) == 1:
+        return [Segment(int(s[0]), int(s[0]), 0, len(s) - 1)]
+    return [Segment(g.low, g.high, int(starts[g.start]), int(ends[g.end])) for g in segment_symbols(s[starts], tolerance)]
+
+
 #: keys are judged on segments lasting at least this many keyframes (one-keyframe segments are
 #: jitter: a diagonal walk flickering between ``right`` and ``forward`` is a walk to the right)
 SELECT_MIN_RUN = 2
@@ -187,7 +203,8 @@ SELECT_MIN_RUN = 2
 
 def score_keys(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet], *,
                stats: KeyStats | None = None, params: QueryParams | None = None,
-               method: str = "rarest", select_min_run: int = SELECT_MIN_RUN) -> list[KeyScore]:
+               method: str = "rarest", select_min_run: int = SELECT_MIN_RUN,
+               span: tuple[int, int] | None = None) -> list[KeyScore]:
     """Score every key of the performance that has an alphabet, best first.
 
     method "rarest": surprisal of the rarest segment of the window the atom would hold (an
@@ -197,11 +214,12 @@ def score_keys(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet]
     count (capped at ``max_segments``). Without ``stats`` every method reduces to the
     segment count. Segments shorter than ``select_min_run`` keyframes are not counted; a key
     left with fewer than ``params.min_segments`` segments scores 0. Each score is discounted
-    by the key's :func:`robustness` under sensor noise."""
+    by the key's :func:`robustness` under sensor noise. ``span``: the active span when the
+    caller has it (:func:`capture.querybuild.active_span`)."""
     p = params or QueryParams()
     if method not in ("rarest", "bits", "kl"):
         raise ValueError(f"unknown key scoring method {method!r} (rarest, bits, kl)")
-    first, last = active_span(sequences, p.stillness)
+    first, last = span if span is not None else active_span(sequences, p.stillness)
     out = []
     for key, seq in sequences.items():
         alphabet = alphabets.get(key)
@@ -210,7 +228,7 @@ def score_keys(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet]
         tol = 0 if alphabet.names is not None else int(p.tolerance)
         # a key is judged on the segments that last (sensor jitter makes one-keyframe
         # segments, and a key that varies only by jitter characterises nothing)
-        segs = drop_jitter(segment_symbols(seq.symbols[first:last + 1], tol), max(p.min_run, select_min_run), tol)
+        segs = drop_jitter(run_segments(seq.symbols[first:last + 1], tol), max(p.min_run, select_min_run), tol)
         if len(segs) < p.min_segments:
             out.append(KeyScore(key, 0.0, len(segs)))
             continue
@@ -258,10 +276,11 @@ def select_keys(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet
     performance: then ``build_query`` reports it).
     """
     p = params or QueryParams()
-    scores = score_keys(sequences, alphabets, stats=stats, params=p, method=method, select_min_run=select_min_run)
-    if select_min_run > 1 and not any(s.bits > 0 for s in scores):
-        scores = score_keys(sequences, alphabets, stats=stats, params=p, method=method, select_min_run=1)
     span = active_span(sequences, p.stillness)
+    scores = score_keys(sequences, alphabets, stats=stats, params=p, method=method, select_min_run=select_min_run,
+                        span=span)
+    if select_min_run > 1 and not any(s.bits > 0 for s in scores):
+        scores = score_keys(sequences, alphabets, stats=stats, params=p, method=method, select_min_run=1, span=span)
     useful = [s for s in scores if s.bits > 0] or scores[:n_keys]
     chosen: list[KeyScore] = []
     for cand in useful:

@@ -149,3 +149,15 @@ def test_short_performance_falls_back_to_every_segment():
     al = {"k": NUMERIC, "flat": NUMERIC}
     assert score_keys(perf.sequences, al, params=P)[0].bits == 0
     assert select_keys(perf.sequences, al, params=P, n_keys=1) == ["k"]
+
+
+from hypothesis import given, strategies as hst  # noqa: E402
+
+
+@given(hst.lists(hst.integers(0, 9), max_size=60), hst.integers(0, 3))
+def test_run_segments_equal_the_keyframe_segmentation(symbols, tolerance):
+    from capture.keyselect import run_segments
+    from capture.querybuild import segment_symbols
+
+    s = np.repeat(np.asarray(symbols, dtype=np.int64), 1 + np.arange(len(symbols)) % 3)  # runs of 1-3
+    assert run_segments(s, tolerance) == segment_symbols(s, tolerance)
