@@ -404,6 +404,88 @@ def run_fused(name, searcher, sequences_per_query, alphabets, queries, *, n_keys
     return Run(name, ranked, seconds, scores)
 
 
+# ----------------------------------------------------------------------------- speed at scale
+
+def replicate_keys(mks, alphabets, reps: int, seed: int = 0, relabel: bool = True):
+    """The database ``reps`` times: replica 0 is the real clips, each other replica of a clip
+    drops or doubles every keyframe with p = 0.05 (time stretch) and, with ``relabel``, maps
+    each key's symbols through its own random permutation, so replicas are different motions
+    with real statistics rather than near-copies whose matches grow with the copies (as
+    ``benchmarks/query.py`` does)."""
+    from keys.sequence import KeySequence, MotionKeys
+
+    out = list(mks)
+    for rep in range(1, reps):
+        rng = np.random.default_rng([seed, rep])
+        perms = {}
+        for mk in mks:
+            n = len(next(iter(mk.sequences.values())))
+            r = rng.random(n)
+            count = np.where(r < 0.05, 0, np.where(r < 0.10, 2, 1))
+            count[0] = max(count[0], 1)
+            idx = np.repeat(np.arange(n), count)
+            f0 = next(iter(mk.sequences.values())).frames[idx]
+            frames = f0[0] + np.cumsum(np.maximum(np.diff(f0, prepend=f0[0] - 1), 1)) - 1  # doubled: +1 frame
+            seqs = {}
+            for k, seq in mk.sequences.items():
+                sym = seq.symbols[idx]
+                if relabel and k in alphabets:
+                    size = alphabets[k].size
+                    perm = perms.setdefault(k, rng.permutation(size))
+                    sym = perm[np.clip(sym, 0, size - 1)]
+                seqs[k] = KeySequence(k, frames, frames / 30.0, sym.astype(seq.symbols.dtype))
+            out.append(MotionKeys(f"{mk.name}#{rep}", (frames[-1] + 1) / 30.0, 30.0, seqs, "replica"))
+    return out
+
+
+def speed_at_scale(reps: int, mks, alphabets, clips, queries, *, n_queries: int, limit: int, dtw_step: int,
+                   stillness: float) -> None:
+    """Median ms per query of the fused search (key selection included) and of subsequence
+    DTW over a database ``reps`` times bandai1 (:func:`replicate_keys`; DTW's series are the
+    replicated clips' features, time-stretched alike), on ``n_queries`` evenly spread queries."""
+    from capture.querybuild import search_performance
+    from dtaidistance.subsequence.dtw import subsequence_alignment
+
+    db = replicate_keys(mks, alphabets, reps)
+    workdir = Path(tempfile.mkdtemp(prefix="motionkeys-quality-scale-"))
+    searcher, _ = open_searcher(db, alphabets, workdir)
+    stats = KeyStats.from_info(searcher.info())
+    params = QueryParams(tolerance=1, max_segments=3)
+    sample = [queries[i] for i in np.linspace(0, len(queries) - 1, n_queries).round().astype(int)]
+    fused = []
+    for q in sample:
+        t0 = time.perf_counter()
+        try:
+            search_performance(lambda t, lim: searcher.search(t, limit=lim), mks[q].sequences, None, alphabets,
+                               params=params, stats=stats, limit=limit)
+        except MotionkeysError:
+            continue
+        fused.append(time.perf_counter() - t0)
+    feats = [normalised_features(c.motion.positions, c.motion.fps, dtw_step, False) for c in clips]
+    series = list(feats)
+    for rep in range(1, reps):  # the same time stretch as the key replicas, on DTW's frames
+        rng = np.random.default_rng([1, rep])
+        for f in feats:
+            r = rng.random(len(f))
+            count = np.where(r < 0.05, 0, np.where(r < 0.10, 2, 1))
+            count[0] = max(count[0], 1)
+            series.append(np.ascontiguousarray(np.repeat(f, count, axis=0)))
+    dtw = []
+    for q in sample[: max(3, n_queries // 3)]:  # DTW grows with the database: fewer queries
+        a, b = active_span(mks[q].sequences, stillness)
+        frames = next(iter(mks[q].sequences.values())).frames
+        query = feats[q][int(frames[a]) // dtw_step:int(frames[b]) // dtw_step + 1]
+        t0 = time.perf_counter()
+        for m, x in enumerate(series):
+            if m != q:
+                subsequence_alignment(query, x, use_c=True).matching_function()
+        dtw.append(time.perf_counter() - t0)
+    hours = sum(mk.duration for mk in db) / 3600
+    f_ms, d_ms = 1000 * float(np.median(fused)), 1000 * float(np.median(dtw))
+    print(f"x{reps:<4} {len(db):>6} motions {hours:6.1f} h  fused search {f_ms:8.1f} ms/query ({len(fused)} queries)  "
+          f"subsequence DTW {d_ms:9.1f} ms/query ({len(dtw)})  DTW / fused {d_ms / f_ms:6.1f}x")
+
+
 # ----------------------------------------------------------------------------- report
 
 def fmt_row(name: str, s: dict) -> str:
@@ -458,6 +540,9 @@ def main(argv: list[str] | None = None) -> int:
                          "estimate on synthetic motions (an index without it), or none offline (live "
                          "perform then estimates it on synthetic motions)")
     ap.add_argument("--queries", type=int, default=0, help="only N queries spread over the clips (0 = all)")
+    ap.add_argument("--scale", default="", metavar="R1,R2", help="also time the fused search and DTW on the "
+                    "database replicated R times (e.g. 10,30; replicas relabelled and time-stretched)")
+    ap.add_argument("--scale-queries", type=int, default=30, help="queries per --scale size")
     ap.add_argument("--tie-orders", type=int, default=5, help="random tie orders to average over (0 = skip)")
     ap.add_argument("--show", type=int, default=0, help="print the first N query texts")
     ap.add_argument("-v", "--verbose", action="store_true")
@@ -581,6 +666,12 @@ def main(argv: list[str] | None = None) -> int:
         run = run_fused("live keys, fused + statistics", searcher, live, alphabets, queries, n_keys=args.n_keys,
                         params=fused_params, stats=stats, limit=args.limit)
         runs.append((run.name, summarise(run, labels, queries), run))
+
+    if args.scale:
+        print("\nspeed at scale (database replicated; medians; key selection included):")
+        for reps in [int(x) for x in args.scale.split(",") if x]:
+            speed_at_scale(reps, mks, alphabets, clips, queries, n_queries=args.scale_queries, limit=args.limit,
+                           dtw_step=args.dtw_step, stillness=perform_params.stillness)
 
     if not args.no_fixed and fixed is None:
         # fixed key sets searched the fused way (the best method), chosen ON THESE LABELS:

@@ -80,6 +80,19 @@ class KeyStats:
         hit = band.sum() + len(band)  # one pseudo-count per symbol
         return float(-np.log2(max(hit, 1) / (c.sum() + len(c))))
 
+    def band_surprisals(self, key: str, lows: np.ndarray, highs: np.ndarray) -> np.ndarray:
+        """:meth:`band_surprisal` of many bands of one key at once (float64 ``[len(lows)]``; highs >= 0)."""
+        lows = np.asarray(lows, dtype=np.int64)
+        c = self.counts.get(key)
+        if c is None or c.sum() == 0:
+            return np.ones(len(lows))
+        size = len(c)
+        cum = np.concatenate(([0], np.cumsum(c)))
+        lo = np.clip(lows, 0, size)
+        hi = np.maximum(np.clip(np.asarray(highs, dtype=np.int64) + 1, 0, size), lo)  # slice ends
+        hit = cum[hi] - cum[lo] + (hi - lo)  # one pseudo-count per symbol, as band_surprisal
+        return -np.log2(np.maximum(hit, 1) / (cum[-1] + size))
+
     def to_json(self) -> dict:
         return {"motions": self.motions, "counts": {k: v.tolist() for k, v in self.counts.items()},
                 "noise": dict(self.noise),
@@ -187,12 +200,14 @@ def run_segments(symbols: np.ndarray, tolerance: int = 0) -> list[Segment]:
     keys hold each value for many keyframes, and key selection segments every key of every
     performance (this was a fifth of a fused search's time)."""
     s = np.asarray(symbols, dtype=np.int64)
-    if len(s) == 0:
+    n = len(s)
+    if n == 0:
         return []
-    starts = np.flatnonzero(np.r_[True, s[1:] != s[:-1]])
-    ends = np.r_[starts[1:] - 1, len(s) - 1]
-    if len(starts) == 1:
-        return [Segment(int(s[0]), int(s[0]), 0, len(s) - 1)]
+    change = np.flatnonzero(s[1:] != s[:-1]) + 1
+    if len(change) == 0:
+        return [Segment(int(s[0]), int(s[0]), 0, n - 1)]
+    starts = np.concatenate(([0], change))
+    ends = np.concatenate((change - 1, [n - 1]))
     return [Segment(g.low, g.high, int(starts[g.start]), int(ends[g.end])) for g in segment_symbols(s[starts], tolerance)]
 
 
@@ -225,10 +240,15 @@ def score_keys(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet]
         alphabet = alphabets.get(key)
         if alphabet is None:
             continue
+        symbols = seq.symbols[first:last + 1]
+        runs = 1 + int(np.count_nonzero(symbols[1:] != symbols[:-1])) if len(symbols) else 0
+        if runs < p.min_segments:  # never more segments than runs: no need to segment
+            out.append(KeyScore(key, 0.0, runs))
+            continue
         tol = 0 if alphabet.names is not None else int(p.tolerance)
         # a key is judged on the segments that last (sensor jitter makes one-keyframe
         # segments, and a key that varies only by jitter characterises nothing)
-        segs = drop_jitter(run_segments(seq.symbols[first:last + 1], tol), max(p.min_run, select_min_run), tol)
+        segs = drop_jitter(run_segments(symbols, tol), max(p.min_run, select_min_run), tol)
         if len(segs) < p.min_segments:
             out.append(KeyScore(key, 0.0, len(segs)))
             continue
@@ -240,7 +260,8 @@ def score_keys(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet]
         if stats is None:
             bits = [1.0] * len(segs)
         else:
-            bits = [stats.band_surprisal(key, max(g.centre - tol, 0), g.centre + tol) for g in segs]
+            centres = np.array([g.centre for g in segs], dtype=np.int64)
+            bits = stats.band_surprisals(key, np.maximum(centres - tol, 0), centres + tol).tolist()
         a, b = choose_window(bits, p.max_segments)
         if stats is not None and method == "rarest":
             info = max(bits[a:b])

@@ -161,3 +161,14 @@ def test_run_segments_equal_the_keyframe_segmentation(symbols, tolerance):
 
     s = np.repeat(np.asarray(symbols, dtype=np.int64), 1 + np.arange(len(symbols)) % 3)  # runs of 1-3
     assert run_segments(s, tolerance) == segment_symbols(s, tolerance)
+
+
+@given(hst.lists(hst.integers(0, 20), min_size=1, max_size=12), hst.lists(hst.tuples(hst.integers(-3, 25), hst.integers(0, 25)), max_size=10))
+def test_band_surprisals_equal_band_surprisal(counts, bands):
+    st = KeyStats({"k": np.asarray(counts, dtype=np.int64)}, 1)
+    lows = np.array([a for a, _ in bands], dtype=np.int64)
+    highs = np.array([b for _, b in bands], dtype=np.int64)
+    got = st.band_surprisals("k", lows, highs)
+    want = [st.band_surprisal("k", int(a), int(b)) for a, b in bands]
+    assert np.allclose(got, want, rtol=0, atol=1e-12)
+    assert np.array_equal(st.band_surprisals("other", lows, highs), np.ones(len(bands)))
