@@ -39,14 +39,19 @@ log = logging.getLogger(__name__)
 class NoisePlan:
     """How much of the database the measurement replays.
 
-    every: at most one clip in ``every`` (4 measured as well as all clips on Bandai).
+    every: at most one clip in ``every``.
     max_seconds: at most this much motion in all (seconds of the clips, after cropping).
     clip_seconds: each sampled clip is cropped to its first ``clip_seconds``.
     seed: the sample and every clip's simulated noise follow from it.
+
+    On Bandai (174 clips, 18 min) a quarter of the clips capped at 4 min gave live ``perform``
+    mAP 0.313, 0.331 or 0.336 by seed, all clips 0.336, and this default (half, capped at
+    10 min: 87 clips) 0.337 for both seeds tried; it costs about 1 s there (2 jobs), and the
+    cap bounds it on any database (10 min of motion: a few seconds on one core).
     """
 
-    every: int = 4
-    max_seconds: float = 240.0
+    every: int = 2
+    max_seconds: float = 600.0
     clip_seconds: float = 30.0
     seed: int = 0
 

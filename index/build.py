@@ -190,7 +190,7 @@ def build_from_files(
     Unreadable files are skipped with a warning; returns (index path, skipped [(file, why)]).
     ``mapping``: a rig mapping file (docs/rigs.md) applied to every file, for rigs the name
     heuristics do not know. ``noise``: also measure each key's sensor-noise sensitivity on a
-    bounded, seeded sample of the files (``capture.noisestats``; at most 4 minutes of motion)
+    bounded, seeded sample of the files (``capture.noisestats``; at most 10 minutes of motion)
     and store it in the manifest (``key_noise``), so ``perform`` need not estimate it.
     """
     from keys.extract import motion_keys
