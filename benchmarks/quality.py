@@ -12,7 +12,14 @@ are printed. Then every query is repeated as a simulated live performance (captu
 fixed key sets (the best single keys and a greedy best set chosen on these very labels).
 
     python benchmarks/quality.py                   # everything (a few minutes on 2 cores)
-    python benchmarks/quality.py --no-dtw --no-live --no-fixed   # motion keys only
+    python benchmarks/quality.py --no-dtw --no-live --no-fixed --no-soft   # motion keys only (~20 s)
+    python benchmarks/quality.py --scale 10,30,100  # + fused search vs DTW on a replicated database
+
+The index is built as ``motionkeys index build`` builds it, with the sensor-noise sensitivity
+measured on the database's own clips in its manifest (``--noise``), and every method uses the
+statistics the index reports. Motion-key scores tie often and ties are broken by motion id
+(file name), so every figure is also printed averaged over random orders of tied motions
+(``--tie-orders``).
 
 Loaded motions are cached as .npz in a temp dir (--cache), never in the repo.
 """
@@ -697,10 +704,10 @@ def main(argv: list[str] | None = None) -> int:
     print("\n" + HEADER)
     for name, s, _ in runs:
         print(fmt_row(name, s))
-    mk_ms = runs[0][1]["ms/query"]
-    for name, s, _ in runs[1:]:
-        if name.startswith("subsequence DTW") and mk_ms > 0:
-            print(f"time ratio {name} / motion keys: {s['ms/query'] / mk_ms:.0f}x (median per query)")
+    fused_ms = next(s["ms/query"] for name, s, _ in runs if name == "fused search + statistics")
+    for name, s, _ in runs:
+        if name.startswith("subsequence DTW") and fused_ms > 0:
+            print(f"time ratio {name} / fused search: {s['ms/query'] / fused_ms:.1f}x (median per query)")
     print(f"failed or empty-built queries (motion keys): {getattr(main_run, 'failures', 0)}")
 
     print_per_content([(n, s) for n, s, _ in runs], names, labels, queries)
