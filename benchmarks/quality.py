@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import shutil
 import sys
 import tempfile
 import time
@@ -487,6 +488,9 @@ def speed_at_scale(reps: int, mks, alphabets, clips, queries, *, n_queries: int,
             if m != q:
                 subsequence_alignment(query, x, use_c=True).matching_function()
         dtw.append(time.perf_counter() - t0)
+    if hasattr(searcher, "close"):
+        searcher.close()
+    shutil.rmtree(workdir, ignore_errors=True)  # up to 150 MB at x100
     hours = sum(mk.duration for mk in db) / 3600
     f_ms, d_ms = 1000 * float(np.median(fused)), 1000 * float(np.median(dtw))
     print(f"x{reps:<4} {len(db):>6} motions {hours:6.1f} h  fused search {f_ms:8.1f} ms/query ({len(fused)} queries)  "
