@@ -198,8 +198,9 @@ class IndexSource:
 
     def run_arrays(self, key: str):
         """``index.query.chain.RunArrays`` of one key (built on first use from the
-        memory-mapped symbols, about 40 ms per 350 h key, and kept), with the key's suffix
-        index as its anchors: the runs where a factor of run sets starts."""
+        memory-mapped symbols, about 0.1 s per 350 h key, and kept), with the key's suffix
+        index as its anchors: the run positions where a factor of run sets starts (the run
+        text is the suffix index's, position for position)."""
         ra = self._runs.get(key)
         if ra is not None:
             return ra
@@ -207,7 +208,6 @@ class IndexSource:
 
         suffix = self.files.keys[key].suffix
         sa = np.asarray(suffix.sa).view(np.ndarray)
-        sa_motion = np.asarray(suffix.sa_motion).view(np.ndarray)
         found: OrderedDict[tuple, list] = OrderedDict()
 
         def ranges(factor) -> list:
@@ -224,13 +224,16 @@ class IndexSource:
             rs = ranges(factor)
             if not rs:
                 return np.zeros(0, dtype=np.int64)
-            idx = np.concatenate([np.arange(a, b) for a, b in rs]) if len(rs) > 1 else np.arange(*rs[0])
-            # text position t of motion m's runs is the run's index plus m separators
-            return sa[idx].astype(np.int64) - sa_motion[idx]
+            if len(rs) == 1:
+                return sa[rs[0][0]:rs[0][1]].astype(np.int64)
+            return np.concatenate([sa[a:b] for a, b in rs]).astype(np.int64)
 
-        ra = self._runs[key] = RunArrays.from_symbols(
+        ra = RunArrays.from_symbols(
             self._symbols[key], np.asarray(self.files.offsets), self._times, self.files.keys[key].alphabet.size,
             anchors=anchors, anchor_count=lambda factor: sum(b - a for a, b in ranges(factor)))
+        if len(ra.sym) != len(suffix.text):  # the same run text, so suffix positions are its positions
+            raise MotionkeysError(f"key {key!r}: the index's run text does not match its symbols; rebuild it")
+        self._runs[key] = ra
         return ra
 
     def sequence(self, key: str, motion_id: int) -> tuple[np.ndarray, np.ndarray]:

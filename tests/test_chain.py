@@ -26,14 +26,10 @@ def _db(motions: list[list[int]], fps: float = 10.0):
 def _anchors(symbols, offsets):
     """A brute-force ``anchors``: every run where a factor of run sets starts."""
     ra = RunArrays.from_symbols(symbols, offsets, np.zeros(len(symbols)), SIZE)
-    R = len(ra.motion)
+    T = len(ra.sym)
 
-    def runs(factor):
-        out = []
-        for r in range(R):
-            if all(r + i < R and ra.motion[r + i] == ra.motion[r] and int(ra.sym[r + i]) in s
-                   for i, s in enumerate(factor)):
-                out.append(r)
+    def runs(factor):  # (a separator holds no symbol of any set)
+        out = [r for r in range(T) if all(r + i < T and int(ra.sym[r + i]) in s for i, s in enumerate(factor))]
         return np.array(out, dtype=np.int64)
 
     return runs, (lambda factor: len(runs(factor)))  # never more than the runs: anchors used

@@ -138,22 +138,26 @@ def chain_spec(items: list, sets: dict, size: int, before: int, after: int) -> C
 
 @dataclass
 class RunArrays:
-    """One key of a database as runs (all motions back to back, ``R`` runs, ``M`` motions).
+    """One key of a database as its run text: every motion's runs, then a separator, motion
+    after motion (``T = R + M`` positions for ``R`` runs and ``M`` motions) — the layout of
+    the key's suffix index (index/suffix.py), so its positions are the same.
 
-    sym: int16 ``[R + 1]`` run values (the last entry, ``size``, is a sentinel);
-    start: int64 ``[R + 2]`` first keyframe of each run (``start[R] = start[R + 1] = N``);
-    motion: int64 ``[R]`` the motion of each run; motion_runs: int64 ``[M + 1]``;
-    offsets: int64 ``[M + 1]`` keyframe offsets; symbols: the keyframe symbols ``[N]``;
-    times: float64 ``[N]`` seconds into each motion.
-    anchors: optional ``factor -> run indices`` (a superset of the runs where a factor of
-    run sets starts, from a suffix index) and ``anchor_count`` (its size, cheap) to choose
-    between it and the candidate motions' runs.
+    sym: int16 ``[T]`` run values, ``size`` at separators (no element's set holds it, so a
+    walk stops at the end of its motion by itself); start: int64 ``[T + 1]`` first keyframe
+    of each run (a separator: its motion's end; ``start[T] = N``); motion: int32 ``[T]``;
+    run_offsets: int64 ``[M + 1]`` (motion ``m``'s runs are ``[run_offsets[m],
+    run_offsets[m + 1] - 1)``, then its separator); offsets: int64 ``[M + 1]`` keyframe
+    offsets; symbols: the keyframe symbols ``[N]``; times: float64 ``[N]`` seconds into
+    each motion.
+    anchors: optional ``factor -> positions`` (a superset of the run positions where a
+    factor of run sets starts, from a suffix index) and ``anchor_count`` (its size, cheap) to
+    choose between it and the candidate motions' runs.
     """
 
     sym: np.ndarray
     start: np.ndarray
     motion: np.ndarray
-    motion_runs: np.ndarray
+    run_offsets: np.ndarray
     offsets: np.ndarray
     symbols: np.ndarray
     times: np.ndarray
@@ -167,6 +171,7 @@ class RunArrays:
         symbols = np.asarray(symbols)
         offsets = np.asarray(offsets, dtype=np.int64)
         n = len(symbols)
+        m = len(offsets) - 1
         is_start = np.zeros(n, dtype=bool)
         if n:
             is_start[0] = True
@@ -176,16 +181,23 @@ class RunArrays:
         starts = np.flatnonzero(is_start)
         R = len(starts)
         motion_runs = np.searchsorted(starts, offsets, side="left").astype(np.int64)
-        sym = np.empty(R + 1, dtype=np.int16)
-        sym[:-1] = symbols[starts]
-        sym[-1] = size
+        run_offsets = motion_runs + np.arange(m + 1, dtype=np.int64)
         # the motion of each run: +1 at every motion's first run, summed
-        motion = np.cumsum(np.bincount(motion_runs[1:-1], minlength=R)[:R]) if R else np.zeros(0, dtype=np.int64)
-        start = np.empty(R + 2, dtype=np.int64)
-        start[:R] = starts
-        start[R:] = n
-        return cls(sym, start, motion, motion_runs, offsets, symbols,
-                   np.asarray(times, dtype=np.float64), size, **kw)
+        run_motion = (np.cumsum(np.bincount(motion_runs[1:-1], minlength=R)[:R]) if R
+                      else np.zeros(0, dtype=np.int64))
+        T = R + m
+        pos = np.arange(R, dtype=np.int64) + run_motion
+        seps = run_offsets[1:] - 1
+        sym = np.full(T, size, dtype=np.int16)
+        sym[pos] = symbols[starts]
+        start = np.empty(T + 1, dtype=np.int64)
+        start[pos] = starts
+        start[seps] = offsets[1:]
+        start[T] = n
+        motion = np.empty(T, dtype=np.int32)
+        motion[pos] = run_motion
+        motion[seps] = np.arange(m, dtype=np.int32)
+        return cls(sym, start, motion, run_offsets, offsets, symbols, np.asarray(times, dtype=np.float64), size, **kw)
 
 
 @dataclass
@@ -204,42 +216,66 @@ class ChainMatches:
     refs: list
 
 
-def _walk_element(el: Element, ra: RunArrays, p, r, mend):
-    """Take ``el`` at keyframes ``p`` (run ``r``) for every row at once.
+def _walk_element(el: Element, ra: RunArrays, p, r):
+    """Take ``el`` at keyframes ``p`` (run position ``r``) for every row at once.
     Returns (ok, p, r, taken, tolerance deviation sum)."""
+    n = len(p)
+    sym, start, lut = ra.sym, ra.start, el.lut
+    if el.max == 1:  # one keyframe
+        ok = lut[sym[r]]
+        p2 = p + ok
+        r2 = r + (ok & (p2 == start[r + 1]))
+        dev = np.abs(sym[r] - np.int16(el.tol[0])).astype(np.int64) * ok if el.tol is not None else np.zeros(n, np.int64)
+        return ok & (el.min <= 1), p2, r2, ok.astype(np.int64), dev
+    if el.max is None:  # the rest of the stretch: whole runs while they are in the set
+        cur = r.copy()
+        active = np.flatnonzero(lut[sym[r]])
+        dev = np.zeros(n, dtype=np.int64)
+        if el.tol is not None and len(active):
+            first_end = start[r[active] + 1]
+            dev[active] = (first_end - p[active]) * np.abs(sym[r[active]] - np.int16(el.tol[0]))
+        while len(active):
+            nxt = cur[active] + 1
+            step = lut[sym[nxt]]
+            active, nxt = active[step], nxt[step]
+            cur[active] = nxt
+            if el.tol is not None and len(active):
+                dev[active] += (start[nxt + 1] - start[nxt]) * np.abs(sym[nxt] - np.int16(el.tol[0]))
+        inset = lut[sym[r]]
+        end_r = np.where(inset, cur + 1, r)
+        p2 = np.where(inset, start[end_r], p)
+        taken = p2 - p
+        return taken >= el.min, p2, end_r, taken, dev
+    # a bounded run: run by run, at most ``max`` keyframes
     p, r = p.copy(), r.copy()
-    taken = np.zeros(len(p), dtype=np.int64)
-    dev = np.zeros(len(p), dtype=np.int64)
-    cap = np.int64(el.max) if el.max is not None else np.int64(1) << 62
-    active = np.flatnonzero((p < mend) & el.lut[ra.sym[r]])
+    taken = np.zeros(n, dtype=np.int64)
+    dev = np.zeros(n, dtype=np.int64)
+    cap = np.int64(el.max)
+    active = np.flatnonzero(lut[sym[r]])
     while len(active):
         pa, ra_ = p[active], r[active]
-        rend = ra.start[ra_ + 1]
-        take = np.minimum(np.minimum(rend, mend[active]) - pa, cap - taken[active])
+        rend = start[ra_ + 1]
+        take = np.minimum(rend - pa, cap - taken[active])
         if el.tol is not None:
-            dev[active] += take * np.abs(ra.sym[ra_] - np.int16(el.tol[0]))
+            dev[active] += take * np.abs(sym[ra_] - np.int16(el.tol[0]))
         taken[active] += take
         pa = pa + take
         p[active] = pa
         stepped = pa == rend
         r[active] = ra_ + stepped
-        if el.max is not None and el.max == 1:
-            break
-        keep = stepped & (pa < mend[active]) & (taken[active] < cap)
-        active = active[keep]
-        active = active[el.lut[ra.sym[r[active]]]]
-    ok = taken >= el.min
-    return ok, p, r, taken, dev
+        active = active[stepped & (taken[active] < cap)]
+        active = active[lut[sym[r[active]]]]
+    return taken >= el.min, p, r, taken, dev
 
 
-def _walk_piece(piece: Piece, ra: RunArrays, p, r, mend):
+def _walk_piece(piece: Piece, ra: RunArrays, p, r):
     """Walk a whole piece from starts ``p``: (ok, end, end run, per-element (start, taken,
     dev)). Rows that fail an element are dropped from the walk (their later values are 0)."""
     n = len(p)
     alive = np.arange(n)
     parts = []
     for el in piece.elements:
-        ok_e, p2, r2, taken, dev = _walk_element(el, ra, p, r, mend[alive])
+        ok_e, p2, r2, taken, dev = _walk_element(el, ra, p, r)
         s_full, t_full, d_full = (np.zeros(n, dtype=np.int64) for _ in range(3))
         s_full[alive], t_full[alive], d_full[alive] = p, taken, dev
         parts.append((s_full, t_full, d_full))
@@ -254,13 +290,9 @@ def _walk_piece(piece: Piece, ra: RunArrays, p, r, mend):
     return ok, end, end_r, parts
 
 
-def _run_of(ra: RunArrays, p: np.ndarray) -> np.ndarray:
-    return np.searchsorted(ra.start[:-1], p, side="right") - 1
-
-
 def _motion_runs(ra: RunArrays, motions: np.ndarray) -> np.ndarray:
-    """Every run index of ``motions`` (sorted int64)."""
-    a, b = ra.motion_runs[motions], ra.motion_runs[motions + 1]
+    """Every run position of ``motions`` (sorted int64; separators left out)."""
+    a, b = ra.run_offsets[motions], ra.run_offsets[motions + 1] - 1
     n = b - a
     tot = int(n.sum())
     if not tot:
@@ -276,7 +308,7 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray, mask: np.ndar
     else every keyframe of the set."""
     e0 = piece.elements[0]
     last = ra.sym.shape[0] - 1
-    nruns = int((ra.motion_runs[motions + 1] - ra.motion_runs[motions]).sum())
+    nruns = int((ra.run_offsets[motions + 1] - ra.run_offsets[motions]).sum()) - len(motions)
     runs = None
     if ra.anchors is not None and e0.unbounded:
         # the stretch's last run, followed by a run the next element can start with
@@ -287,18 +319,16 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray, mask: np.ndar
         if ra.anchor_count(factor) <= nruns:
             cand = ra.anchors(factor)
             cand = cand[mask[ra.motion[cand]]]
-            same_next = (cand + 1 < last)
-            same_next[same_next] = ra.motion[cand[same_next] + 1] == ra.motion[cand[same_next]]
-            ends_stretch = ~(same_next & e0.lut[ra.sym[np.minimum(cand + 1, last)]])
-            cand = _sorted_unique(cand[ends_stretch & e0.lut[ra.sym[cand]]], last)
-            # walk back to the stretch's first run
-            first_run = ra.motion_runs[ra.motion[cand]]
+            # (a separator is in no set: the end of a motion ends a stretch)
+            ends_stretch = ~e0.lut[ra.sym[np.minimum(cand + 1, last)]]
+            cand = _sorted_unique(cand[ends_stretch & e0.lut[ra.sym[cand]]], last + 1)
+            # walk back to the stretch's first run (the previous motion's separator stops it)
             cur = cand.copy()
-            act = np.flatnonzero(cur > first_run)
+            act = np.flatnonzero(cur > 0)
             act = act[e0.lut[ra.sym[cur[act] - 1]]]
             while len(act):
                 cur[act] -= 1
-                act = act[cur[act] > first_run[act]]
+                act = act[cur[act] > 0]
                 act = act[e0.lut[ra.sym[cur[act] - 1]]]
             runs = cur
     if runs is None:
@@ -307,7 +337,7 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray, mask: np.ndar
         if e0.unbounded:
             prev_in = np.zeros(len(rr), dtype=bool)
             if len(rr):
-                prev_in[1:] = inset[:-1] & (ra.motion[rr[1:]] == ra.motion[rr[:-1]])
+                prev_in[1:] = inset[:-1] & (rr[1:] == rr[:-1] + 1)
             runs = rr[inset & ~prev_in]
         else:
             runs = rr[inset]
@@ -333,7 +363,7 @@ class _PieceMatches:
         self.piece = piece
         motion = ra.motion[r]
         mend = ra.offsets[motion + 1]
-        ok, end, _, parts = _walk_piece(piece, ra, lo, r, mend)
+        ok, end, _, parts = _walk_piece(piece, ra, lo, r)
         e0 = piece.elements[0]
         hi = lo.copy()
         eff = lo
