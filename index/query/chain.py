@@ -300,6 +300,70 @@ def _motion_runs(ra: RunArrays, motions: np.ndarray) -> np.ndarray:
     return np.repeat(a - np.cumsum(n) + n, n) + np.arange(tot, dtype=np.int64)
 
 
+def _walk_back(ra: RunArrays, el: Element, cur: np.ndarray) -> np.ndarray:
+    """From runs ``cur`` (in ``el``'s set), back to the first run of each one's stretch
+    (the previous motion's separator, in no set, stops it)."""
+    cur = cur.copy()
+    act = np.flatnonzero(cur > 0)
+    act = act[el.lut[ra.sym[cur[act] - 1]]]
+    while len(act):
+        cur[act] -= 1
+        act = act[cur[act] > 0]
+        act = act[el.lut[ra.sym[cur[act] - 1]]]
+    return cur
+
+
+def _anchored_starts(piece: Piece, ra: RunArrays, mask: np.ndarray, nruns: int) -> np.ndarray | None:
+    """The stretch starts of ``piece``'s unbounded first element from which the piece can
+    match, found from the suffix index: None when the candidate motions have fewer runs than
+    the anchor (use those), an empty array when the piece cannot match.
+
+    After an unbounded run of S, the next element starts with a value outside S (rule 2), so
+    the run pair (S, next set - S) marks the end of every stretch a match takes. Any such
+    boundary ``j`` of the piece is an anchor as long as the elements before it are unbounded
+    runs whose consecutive sets are disjoint: walking back from the anchor, each stretch then
+    ends exactly where the previous element's set begins. The rarest boundary is used; the
+    rest of the piece is walked forward from it first (most anchors fail there), and only the
+    survivors are walked back to their start.
+    """
+    els = piece.elements
+    e0 = els[0]
+    last = ra.sym.shape[0] - 1
+    if len(els) == 1:
+        boundaries = [(0, (e0.symbols,))]
+    else:
+        boundaries = []
+        for j in range(len(els) - 1):
+            if j and not (els[j].unbounded and not (els[j - 1].symbols & els[j].symbols)):
+                break
+            nxt = els[j + 1].symbols - els[j].symbols
+            if not els[j].unbounded:
+                break
+            if not nxt:
+                return np.zeros(0, dtype=np.int64)  # the next element can never start
+            boundaries.append((j, (els[j].symbols, frozenset(nxt))))
+    counts = [ra.anchor_count(f) for _, f in boundaries]
+    k = int(np.argmin(counts))
+    if counts[k] > nruns:
+        return None
+    j, factor = boundaries[k]
+    ej = els[j]
+    cand = ra.anchors(factor)
+    cand = cand[mask[ra.motion[cand]]]
+    # the last run of ej's stretch (a separator is in no set: a motion's end ends a stretch)
+    cand = cand[~ej.lut[ra.sym[np.minimum(cand + 1, last)]] & ej.lut[ra.sym[cand]]]
+    if len(els) > j + 1 and len(cand):
+        ok, _, _, _ = _walk_piece(Piece(els[j + 1:], 0, None), ra, ra.start[cand + 1], cand + 1)
+        cand = cand[ok]
+    cur = cand
+    for i in range(j, -1, -1):
+        cur = _walk_back(ra, els[i], cur)
+        if i:  # the previous element's stretch ends just before
+            prev = cur - 1
+            cur = prev[(cur > 0) & els[i - 1].lut[ra.sym[np.maximum(prev, 0)]]]
+    return _sorted_unique(cur, last + 1)
+
+
 def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray, mask: np.ndarray, first: bool,
                  before: int) -> tuple[np.ndarray, np.ndarray]:
     """Candidate starts of ``piece`` in ``motions`` (``mask``: bool ``[M]`` of the same),
@@ -311,26 +375,9 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray, mask: np.ndar
     nruns = int((ra.run_offsets[motions + 1] - ra.run_offsets[motions]).sum()) - len(motions)
     runs = None
     if ra.anchors is not None and e0.unbounded:
-        # the stretch's last run, followed by a run the next element can start with
-        nxt = piece.elements[1].symbols - e0.symbols if len(piece.elements) > 1 else None
-        if nxt is not None and not nxt:
-            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-        factor = (e0.symbols,) if nxt is None else (e0.symbols, frozenset(nxt))
-        if ra.anchor_count(factor) <= nruns:
-            cand = ra.anchors(factor)
-            cand = cand[mask[ra.motion[cand]]]
-            # (a separator is in no set: the end of a motion ends a stretch)
-            ends_stretch = ~e0.lut[ra.sym[np.minimum(cand + 1, last)]]
-            cand = _sorted_unique(cand[ends_stretch & e0.lut[ra.sym[cand]]], last + 1)
-            # walk back to the stretch's first run (the previous motion's separator stops it)
-            cur = cand.copy()
-            act = np.flatnonzero(cur > 0)
-            act = act[e0.lut[ra.sym[cur[act] - 1]]]
-            while len(act):
-                cur[act] -= 1
-                act = act[cur[act] > 0]
-                act = act[e0.lut[ra.sym[cur[act] - 1]]]
-            runs = cur
+        runs = _anchored_starts(piece, ra, mask, nruns)
+        if runs is not None and not len(runs):
+            return runs, runs
     if runs is None:
         rr = _motion_runs(ra, motions)
         inset = e0.lut[ra.sym[rr]]
