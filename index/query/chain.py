@@ -509,7 +509,8 @@ def _match_block(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.ndarra
     placed = [(first.lo, rows)]  # per piece: its start per row, index into its matches
     for i in range(1, len(pieces)):
         alive = np.flatnonzero(ok)
-        ms = np.unique(first.motion[alive])
+        ms = first.motion[alive]  # sorted
+        ms = ms[np.r_[True, ms[1:] != ms[:-1]]] if len(ms) else ms
         mk = np.zeros(n_m, dtype=bool)
         mk[ms] = True
         lo_i, runs_i = piece_starts(pieces[i], ra, ms, mk, False, 0)

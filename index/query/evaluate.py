@@ -145,7 +145,8 @@ class CompiledQuery:
                 cm = match_chain(a.chain, ra, ids, a.key, a._local_labels, deadline=deadline,
                                  max_matches=max_results)
                 chains[id(a)] = _ChainHits(a, cm, ra)
-                cand[id(a)] = set(np.unique(cm.motion).tolist())
+                m = cm.motion  # sorted
+                cand[id(a)] = set(m[np.r_[True, m[1:] != m[:-1]]].tolist()) if len(m) else set()
                 continue
             ids = ids.tolist()
             if key_text is not None and ids:
