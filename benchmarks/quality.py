@@ -17,8 +17,10 @@ fixed key sets (the best single keys and a greedy best set chosen on these very 
 
 The index is built as ``motionkeys index build`` builds it, with the sensor-noise sensitivity
 measured on the database's own clips in its manifest (``--noise``), and every method uses the
-statistics the index reports. Motion-key scores tie often and ties are broken by motion id
-(file name), so every figure is also printed averaged over random orders of tied motions
+statistics the index reports. Motion-key scores tie often; the fused search breaks ties by
+label-free criteria (``index.fuse.fuse_results``: atoms matched, shorter motion, matched
+keyframes) and what is still tied by motion id (file name), as the engine breaks its own ties,
+so every figure is also printed averaged over random orders of the motions left tied
 (``--tie-orders``).
 
 Loaded motions are cached as .npz in a temp dir (--cache), never in the repo.
@@ -139,7 +141,9 @@ def precision_at(ranked_labels: list[int], label: int, k: int) -> float:
 @dataclass
 class Run:
     """One method's ranked motion ids per query (self excluded) and time per query (s);
-    ``scores``: per query, the score of each ranked motion (empty = no ties to consider)."""
+    ``scores``: per query, what ranked each motion: its score, or for the fused search the
+    fusion's whole rank key (``index.fuse``: score, atoms matched, length, matched keyframes),
+    so that equal entries are exactly the ties left to motion id (empty = no ties to consider)."""
 
     name: str
     ranked: list[list[int]]
@@ -152,32 +156,44 @@ def ranked_motions(results, self_id: int) -> list[int]:
     return ranked_scored(results, self_id)[0]
 
 
-def ranked_scored(results, self_id: int) -> tuple[list[int], list[float]]:
-    """:func:`ranked_motions` and each motion's score (of its best-ranked match)."""
+def ranked_scored(results, self_id: int, rank_keys=None) -> tuple[list[int], list]:
+    """:func:`ranked_motions` and what ranked each motion (of its best-ranked match): its
+    score, or its entry of ``rank_keys`` (one per result, e.g. a fused page's
+    ``stats["rank_keys"]``) when given."""
     seen, out, scores = {self_id}, [], []
-    for r in results:
+    for i, r in enumerate(results):
         if r.motion_id not in seen:
             seen.add(r.motion_id)
             out.append(r.motion_id)
-            scores.append(round(float(r.score), 6))
+            scores.append(tuple(rank_keys[i]) if rank_keys is not None else round(float(r.score), 6))
     return out, scores
 
 
+def page_rank_keys(page):
+    """The fused page's ``stats["rank_keys"]`` (index.fuse), or None (a page without them)."""
+    keys = getattr(page, "stats", {}).get("rank_keys")
+    return keys if keys is not None and len(keys) == len(page.results) else None
+
+
 def shuffle_ties(run: Run, seed: int) -> Run:
-    """``run`` with the motions of equal score in each ranked list put in a random order.
+    """``run`` with each stretch of consecutive motions that have equal ``scores`` entries
+    (ties left to motion id) put in a random order.
 
     Motion keys' scores tie often (every motion holding an atom's pattern exactly scores 1
-    on it), and the engine breaks ties by motion id, i.e. by file name: on Bandai the
-    walk-left clips come before the walk-right ones and every walk after the runs, which
-    flatters or hurts a content by where its files sort. Averaging the figures over a few
-    random tie orders measures the ranking itself. DTW's distances do not tie."""
+    on it); the engine breaks the ties by motion id, the fusion by label-free criteria
+    (atoms matched, length, matched keyframes) and then by motion id, i.e. by file name: on
+    Bandai the walk-left clips come before the walk-right ones and every walk after the runs,
+    which flatters or hurts a content by where its files sort. Averaging the figures over a
+    few random orders of what is still tied measures the ranking itself. DTW's distances do
+    not tie."""
     if not run.scores:
         return run
     rng = np.random.default_rng(seed)
     ranked = []
     for ids, scores in zip(run.ranked, run.scores):
         keys = rng.random(len(ids))
-        order = sorted(range(len(ids)), key=lambda i: (-scores[i], keys[i]))
+        group = np.cumsum([i == 0 or scores[i] != scores[i - 1] for i in range(len(ids))])
+        order = sorted(range(len(ids)), key=lambda i: (group[i], keys[i]))
         ranked.append([ids[i] for i in order])
     return Run(run.name, ranked, run.seconds, run.scores)
 
@@ -362,7 +378,7 @@ def run_perform_live(name, searcher, alphabets, clips, queries, *, limit, tolera
             seconds.append(0.0)
             continue
         best = max(range(len(done)), key=lambda i: done[i].frames)
-        ids, sc = ranked_scored(done[best].page.results, q)
+        ids, sc = ranked_scored(done[best].page.results, q, page_rank_keys(done[best].page))
         ranked.append(ids)
         scores.append(sc)
         seconds.append(done[best].timings.get("query_ms", 0.0) / 1000)
@@ -398,15 +414,16 @@ def run_fused(name, searcher, sequences_per_query, alphabets, queries, *, n_keys
     ranked, seconds, scores = [], [], []
     for q, seqs in zip(queries, sequences_per_query):
         t0 = time.perf_counter()
+        rank_keys = None
         try:
             chosen = keys if keys is not None else select_keys(seqs, alphabets, stats=stats, params=params, n_keys=n_keys)
             _, page = search_performance(search, seqs, chosen, alphabets, params=params, stats=stats, limit=limit)
-            results = page.results
+            results, rank_keys = page.results, page_rank_keys(page)
         except MotionkeysError as exc:
             log.debug("fused query %d failed: %s", q, exc)
             results = ()
         seconds.append(time.perf_counter() - t0)
-        ids, sc = ranked_scored(results, q)
+        ids, sc = ranked_scored(results, q, rank_keys)
         ranked.append(ids)
         scores.append(sc)
     return Run(name, ranked, seconds, scores)
@@ -723,8 +740,8 @@ def main(argv: list[str] | None = None) -> int:
         if a in idx and b in idx:
             print(f"{a + ' / ' + b:<24}" + "".join(f"{pair_confusion(r, labels, queries, idx[a], idx[b]):>24.3f}" for _, _, r in runs))
     if args.tie_orders > 0:
-        print(f"\nties in random order (mean of {args.tie_orders} orders; the tables above break ties by motion id, "
-              "i.e. file name); tied@5: share of queries whose 5th and 6th results tie")
+        print(f"\nties in random order (mean of {args.tie_orders} orders of the motions left tied, which the tables "
+              "above order by motion id, i.e. file name); tied@5: share of queries whose 5th and 6th results tie")
         print(f"{'method':<34} {'tied@5':>6} {'mAP':>6} {'P@1':>6} {'P@5':>6} " + " ".join(f"{a[:6] + '/' + b[:6]:>13}" for a, b in pairs))
         for name, _, r in runs:
             rows = []

@@ -4,7 +4,8 @@
 Query by performance sends one atom per selected key (``capture.querybuild.plan_performance``)
 and ranks motions by a per-motion soft AND of the atoms' results: a motion scores the mean
 over atoms of its best match (0 where an atom did not match), motions longer than the
-database's median are discounted. This module is that fusion, over any ``index.api.Searcher``
+database's median are discounted, and equal scores go to the motion that matched more
+atoms, then to the shorter one (:func:`fuse_results`). This module is that fusion, over any ``index.api.Searcher``
 (``index.engine.Index``, ``index.oracle.Oracle``, a fake) or any ``search(text, limit)``
 callable (a server client's ``query``), so that the server can fuse where the data is and
 the client-side path, the benchmarks and the tests run the very same code.
@@ -60,8 +61,13 @@ def _atom_matches(atom: int, r: Result) -> tuple[ElementMatch, ...]:
     return tuple(out)
 
 
+#: rank key of a motion whose length is unknown (no ``keyframes``, or its id beyond them)
+_UNKNOWN_LENGTH = 2 ** 62
+
+
 def fuse_results(result_lists: Sequence[Sequence[Result]], limit: int = 100,
-                 keyframes: np.ndarray | None = None, alpha: float = LENGTH_ALPHA) -> list[Result]:
+                 keyframes: np.ndarray | None = None, alpha: float = LENGTH_ALPHA,
+                 rank_keys: list | None = None) -> list[Result]:
     """Per-motion soft AND of several atoms' ranked results (one ``Result`` list per atom).
 
     A motion scores the mean over atoms of its best match score (0 where an atom did not
@@ -70,19 +76,31 @@ def fuse_results(result_lists: Sequence[Sequence[Result]], limit: int = 100,
     the median are discounted by ``(length / median) ** alpha``. Each fused result keeps the
     span of the motion's best single match, and its ``matches`` hold, for every atom that
     matched the motion, that atom's best match there (paths ``"<atom>"``, ``"<atom>.<k>"``, by
-    atom index). Ties: more atoms matched, then motion id. Scores are rounded to 6 places.
+    atom index). Scores are rounded to 6 places, and the rounded score is what ranks.
+
+    Ties (equal scores are common: every motion that holds an atom's pattern exactly scores 1
+    on it), label-free and in this order: more atoms matched; with ``keyframes``, the shorter
+    motion (the same reason as the length discount: the longer a motion, the likelier it
+    holds a pattern by chance, so a match in a shorter one is more evidence), then the motion
+    whose atoms' matches span more keyframes (summed over atoms and matches: more of the
+    motion does what the performance did); last, the lower motion id. ``rank_keys``, when a
+    list, receives per returned result ``(score, atoms matched, keyframes or None, matched
+    keyframes)``: results with equal keys were ordered by motion id alone.
     """
     n = max(len(result_lists), 1)
     total: dict[int, float] = {}
     hits: dict[int, int] = {}
+    covered: dict[int, int] = {}
     best: dict[int, Result] = {}
     per_atom: list[dict[int, Result]] = []
     for results in result_lists:
         seen: dict[int, Result] = {}  # motion -> the atom's first result with its best score there
         for r in results:
-            prev = seen.get(r.motion_id)
+            m = r.motion_id
+            prev = seen.get(m)
             if prev is None or r.score > prev.score:
-                seen[r.motion_id] = r
+                seen[m] = r
+            covered[m] = covered.get(m, 0) + (r.end_keyframe - r.start_keyframe + 1)
         per_atom.append(seen)
         for m, r in seen.items():
             # atoms in order, so the sums add up in one order wherever this runs
@@ -91,6 +109,7 @@ def fuse_results(result_lists: Sequence[Sequence[Result]], limit: int = 100,
             b = best.get(m)
             if b is None or r.score > b.score:  # ties: the earliest atom's match
                 best[m] = r
+    length: dict[int, int] = {}
     if keyframes is not None and len(keyframes) and total:
         median = max(float(np.median(keyframes)), 1.0)
         kf = np.asarray(keyframes)
@@ -99,8 +118,18 @@ def fuse_results(result_lists: Sequence[Sequence[Result]], limit: int = 100,
         # give, without a numpy scalar operation per motion (most of the fusion's time before)
         for m, k in zip(motions, kf[motions].tolist()):
             total[m] /= max(1.0, k / median) ** alpha
-    order = heapq.nsmallest(limit, total, key=lambda m: (-total[m], -hits[m], m)) if limit > 0 else []
-    return [replace(best[m], score=round(total[m] / n, 6),
+            length[m] = int(k)
+    score = {m: round(t / n, 6) for m, t in total.items()}
+    if length:
+        def key(m: int) -> tuple:
+            return -score[m], -hits[m], length.get(m, _UNKNOWN_LENGTH), -covered[m], m
+    else:  # lengths unknown: matched keyframes alone would favour long motions
+        def key(m: int) -> tuple:
+            return -score[m], -hits[m], m
+    order = heapq.nsmallest(limit, total, key=key) if limit > 0 else []
+    if rank_keys is not None:
+        rank_keys.extend((score[m], hits[m], length.get(m), covered[m]) for m in order)
+    return [replace(best[m], score=score[m],
                     matches=tuple(e for atom, seen in enumerate(per_atom) if m in seen
                                   for e in _atom_matches(atom, seen[m])))
             for m in order]
@@ -113,16 +142,18 @@ def fuse_pages(pages: Sequence["SearchPage | None"], *, limit: int = 100, keyfra
 
     The fused ``SearchPage`` holds the best ``limit`` motions; its ``total`` counts every
     motion any atom matched, its ``elapsed_ms`` is the searcher's own time summed over atoms,
-    and ``stats`` has ``atoms`` (how many) and per atom ``atom_totals`` (its results' total,
-    0 for a None page) and ``atom_ms`` (its searcher's own time).
+    and ``stats`` has ``atoms`` (how many), per atom ``atom_totals`` (its results' total, 0
+    for a None page) and ``atom_ms`` (its searcher's own time), and per fused result
+    ``rank_keys`` (what ranked it, :func:`fuse_results`; equal keys = a tie left to motion id).
     """
     lists = [() if p is None else p.results for p in pages]
     totals = [0 if p is None else int(p.total) for p in pages]
     times = [0.0 if p is None else float(getattr(p, "elapsed_ms", 0.0)) for p in pages]
-    fused = fuse_results(lists, limit, keyframes, alpha)
+    keys: list = []
+    fused = fuse_results(lists, limit, keyframes, alpha, rank_keys=keys)
     motions = len({r.motion_id for results in lists for r in results})
     return SearchPage(tuple(fused), motions, 0, sum(times),
-                      {"atoms": len(pages), "atom_totals": totals, "atom_ms": times})
+                      {"atoms": len(pages), "atom_totals": totals, "atom_ms": times, "rank_keys": keys})
 
 
 def search_atoms(search: SearchFn, atoms: Sequence[Any], *, limit: int = 100, atom_limit: int = MAX_ATOM_LIMIT,

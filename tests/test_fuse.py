@@ -46,7 +46,29 @@ def test_long_motions_are_discounted():
     assert [r.motion_id for r in fuse_results([a])] == [0, 1]
     fused = fuse_results([a], keyframes=lengths)
     assert [r.motion_id for r in fused] == [1, 0] and fused[1].score == pytest.approx(10 ** -LENGTH_ALPHA)
-    assert fuse_results([a], keyframes=lengths, alpha=0.0)[0].motion_id == 0
+    # no discount: both score 1, and the tie goes to the shorter motion
+    assert [(r.motion_id, r.score) for r in fuse_results([a], keyframes=lengths, alpha=0.0)] == [(1, 1.0), (0, 1.0)]
+
+
+def test_ties_go_to_the_shorter_motion_then_to_more_matched_keyframes():
+    lengths = np.array([50, 30, 30, 40, 20, 30])  # median 30
+    a = [_result(0, 1.0), _result(3, 1.0), _result(5, 1.0), _result(1, 1.0), _result(2, 1.0), _result(2, 1.0, 10),
+         _result(4, 1.0)]
+    b = [_result(m, 1.0, 0, "travel") for m in (4, 1, 2, 3, 5, 0)]
+    keys = []
+    fused = fuse_results([a, b], keyframes=lengths, rank_keys=keys)
+    # motions 1, 2, 4, 5 (at most the median) score 1; 3 (40) and 0 (50) are discounted. Among
+    # the four: the shortest (4), then the one whose matches span more keyframes (2: three
+    # matches of 4 keyframes), then motion id (1 and 5: two matches each)
+    assert [r.motion_id for r in fused] == [4, 2, 1, 5, 3, 0] and {r.score for r in fused[:4]} == {1.0}
+    assert keys[:4] == [(1.0, 2, 20, 8), (1.0, 2, 30, 12), (1.0, 2, 30, 8), (1.0, 2, 30, 8)]
+    assert keys[4][2:] == (40, 8) and keys[4][0] == pytest.approx((40 / 30) ** -LENGTH_ALPHA, abs=1e-6)
+    # without lengths only the score and the atoms matched rank (matched keyframes alone would
+    # favour long motions), then motion id
+    assert [r.motion_id for r in fuse_results([a, b])] == [0, 1, 2, 3, 4, 5]
+    keys.clear()
+    fuse_results([a, b], limit=2, rank_keys=keys)
+    assert keys == [(1.0, 2, None, 8), (1.0, 2, None, 8)]
 
 
 def test_pages_none_pages_and_stats():
@@ -54,7 +76,8 @@ def test_pages_none_pages_and_stats():
     page = fuse_pages(pages, limit=5)
     assert [(r.motion_id, r.score) for r in page.results] == [(7, round(0.8 / 3, 6)), (8, 0.2)]
     assert page.total == 2 and page.elapsed_ms == 3.5
-    assert page.stats == {"atoms": 3, "atom_totals": [12, 0, 3], "atom_ms": [2.5, 0.0, 1.0]}
+    assert page.stats == {"atoms": 3, "atom_totals": [12, 0, 3], "atom_ms": [2.5, 0.0, 1.0],
+                          "rank_keys": [(round(0.8 / 3, 6), 1, None, 4), (0.2, 1, None, 4)]}
     asked = []
     got = search_atoms(lambda q, n: asked.append((q, n)) or pages[len(asked) - 1], ["a", "b", "c"], limit=5,
                        atom_limit=77)
@@ -72,7 +95,8 @@ def result_lists(draw):
 @given(result_lists(), st.integers(0, 12), st.booleans())
 def test_fusion_is_the_mean_of_best_scores(lists, limit, discount):
     """Against the definition, motion by motion: mean over atoms of the best score (0 where
-    an atom missed), discounted by length, ranked by (score, atoms matched, id)."""
+    an atom missed), discounted by length, rounded, ranked by (score, atoms matched, id) or,
+    with lengths, by (score, atoms matched, length, matched keyframes, id)."""
     keyframes = np.array([10, 20, 30, 40, 50, 60, 200, 80, 90, 10]) if discount else None
     median = float(np.median(keyframes)) if discount else 1.0
     want = {}
@@ -82,12 +106,15 @@ def test_fusion_is_the_mean_of_best_scores(lists, limit, discount):
         s = sum(b for b in best if b is not None)
         if discount:
             s /= max(1.0, keyframes[m] / median) ** LENGTH_ALPHA
-        want[m] = (s, hits)
-    order = sorted(want, key=lambda m: (-want[m][0], -want[m][1], m))[:limit]
-    fused = fuse_results(lists, limit, keyframes)
-    assert [r.motion_id for r in fused] == order
+        covered = sum(r.end_keyframe - r.start_keyframe + 1 for rs in lists for r in rs if r.motion_id == m)
+        tie = (int(keyframes[m]), -covered) if discount else ()
+        want[m] = (round(s / len(lists), 6), hits, tie)
+    order = sorted(want, key=lambda m: (-want[m][0], -want[m][1]) + want[m][2] + (m,))[:limit]
+    keys = []
+    fused = fuse_results(lists, limit, keyframes, rank_keys=keys)
+    assert [r.motion_id for r in fused] == order and len(keys) == len(fused)
     for r in fused:
-        assert r.score == pytest.approx(want[r.motion_id][0] / len(lists), abs=1e-6)
+        assert r.score == want[r.motion_id][0]
         atoms = {int(m.path.split(".")[0]) for m in r.matches}
         assert atoms == {i for i, rs in enumerate(lists) if any(x.motion_id == r.motion_id for x in rs)}
 
