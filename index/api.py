@@ -5,7 +5,7 @@ fakes (after zoekt's Searcher).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, Protocol
 
 
@@ -68,6 +68,26 @@ class SearchPage:
             "elapsed_ms": self.elapsed_ms,
             "results": [r.to_json() for r in self.results],
         }
+
+
+def _maker(cls):
+    """A positional constructor of the frozen dataclass ``cls`` (every field given) that
+    fills the instance's ``__dict__`` at once instead of one frozen ``__setattr__`` per
+    field: an engine builds thousands of these per page. Equal to ``cls(*values)``."""
+    names = tuple(f.name for f in fields(cls))
+    new = object.__new__
+
+    def make(*values):
+        obj = new(cls)
+        obj.__dict__.update(zip(names, values))
+        return obj
+
+    return make
+
+
+#: ``ElementMatch(*values)`` and ``Result(*values)`` with every field given, made fast
+make_element_match = _maker(ElementMatch)
+make_result = _maker(Result)
 
 
 class Searcher(Protocol):

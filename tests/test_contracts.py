@@ -33,3 +33,17 @@ def test_alphabet_round_trip_and_clamp():
 def test_key_sequence_lengths_must_agree():
     with pytest.raises(ValueError):
         KeySequence("support", [0, 1], [0.0], [1, 2])
+
+
+def test_fast_makers_equal_the_dataclass_constructors():
+    import dataclasses
+
+    from index.api import ElementMatch, Result, make_element_match, make_result
+
+    a, b = make_element_match("k", "0.1", 1, 2, 0.1, 0.2), ElementMatch("k", "0.1", 1, 2, 0.1, 0.2)
+    assert a == b and hash(a) == hash(b) and repr(a) == repr(b)
+    r = make_result(3, "m", 1, 2, 0.1, 0.2, 0.5, (a,))
+    assert r == Result(3, "m", 1, 2, 0.1, 0.2, 0.5, (b,)) and r.to_json() == Result(3, "m", 1, 2, 0.1, 0.2, 0.5, (b,)).to_json()
+    assert dataclasses.replace(r, score=1.0).score == 1.0
+    with __import__("pytest").raises(dataclasses.FrozenInstanceError):
+        r.score = 2.0

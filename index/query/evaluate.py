@@ -21,7 +21,7 @@ from typing import Protocol
 
 import numpy as np
 
-from index.api import ElementMatch, Result
+from index.api import ElementMatch, Result, make_element_match, make_result
 from index.query import ast
 from index.query.chain import match_chain
 from index.query.compile import CompiledAtomic
@@ -175,8 +175,8 @@ class CompiledQuery:
         for i in order[offset:stop]:
             mid, h = found[i]
             els = (e for x in h.elements for e in (x.expand() if isinstance(x, _Elements) else (x,)))
-            page.append(Result(mid, source.motion_name(mid), h.start, h.end, h.t0, h.t1, -keys[i][0],
-                               tuple(ElementMatch(*e) for e in els)))
+            page.append(make_result(mid, source.motion_name(mid), h.start, h.end, h.t0, h.t1, -keys[i][0],
+                                    tuple(make_element_match(*e) for e in els)))
         return page, len(found)
 
     @staticmethod
@@ -447,24 +447,26 @@ class _ChainHits:
         return out
 
     def results(self, rows: np.ndarray, motion_name) -> list[Result]:
-        """The ``Result``s of rows ``rows`` (a page), gathered as arrays first."""
+        """The ``Result``s of rows ``rows`` (a page), gathered as arrays first. A chain's
+        elements are in chain order, which is their order by start (each takes at least one
+        keyframe after the previous), so no sort is needed."""
         cm, key, top = self.cm, self.ca.key, str(self.ca.index)
         if not len(rows):
             return []
         mids = cm.motion[rows]
         base = self.ra.offsets[mids]
         t = self.ra.times
-        cols = [(top, cm.start[rows], cm.end[rows])] + [(f"{top}.{p}", a[rows], b[rows]) for p, a, b in cm.elements]
-        lists = [(path, a.tolist(), b.tolist(), t[base + np.maximum(a, 0)].tolist(), t[base + np.maximum(b, 0)].tolist())
-                 for path, a, b in cols]
+        s, e = cm.start[rows], cm.end[rows]
+        S, E, T0, T1 = s.tolist(), e.tolist(), t[base + s].tolist(), t[base + e].tolist()
+        els = [(f"{top}.{p}", a[rows].tolist(), b[rows].tolist(), t[base + np.maximum(a[rows], 0)].tolist(),
+                t[base + np.maximum(b[rows], 0)].tolist()) for p, a, b in cm.elements]
         scores = cm.score[rows].tolist()
+        mk, res = make_element_match, make_result
         out = []
         for i, mid in enumerate(mids.tolist()):
-            _, s, e, t0, t1 = (x[i] if not isinstance(x, str) else x for x in lists[0])
-            els = sorted((a[i], b[i], path, ta[i], tb[i]) for path, a, b, ta, tb in lists[1:] if a[i] >= 0)
-            out.append(Result(mid, motion_name(mid), s, e, t0, t1, round(scores[i], 6),
-                              (ElementMatch(key, top, s, e, t0, t1),)
-                              + tuple(ElementMatch(key, path, a, b, ta, tb) for a, b, path, ta, tb in els)))
+            matches = [mk(key, top, S[i], E[i], T0[i], T1[i])]
+            matches += [mk(key, path, a[i], b[i], ta[i], tb[i]) for path, a, b, ta, tb in els if a[i] >= 0]
+            out.append(res(mid, motion_name(mid), S[i], E[i], T0[i], T1[i], round(scores[i], 6), tuple(matches)))
         return out
 
 
