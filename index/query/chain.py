@@ -87,7 +87,7 @@ class ChainSpec:
         return [e for p in self.pieces for e in p.elements]
 
 
-def _element(path: str, node, sets: dict, size: int, single: bool) -> Element | None:
+def _element(path: str, node, sets: dict, size: int) -> Element | None:
     label, at = None, ()
     if isinstance(node, ast.Tagged):
         label, at, node = node.label, node.at, node.item
@@ -129,7 +129,7 @@ def chain_spec(items: list, sets: dict, size: int, before: int, after: int) -> C
     for chunk, (gmin, gpath) in zip(pieces, gaps):
         if not chunk:
             return None
-        els = [_element(path, it, sets, size, len(chunk) == 1) for path, it in chunk]
+        els = [_element(path, it, sets, size) for path, it in chunk]
         if any(e is None for e in els):
             return None
         out.append(Piece(tuple(els), gmin, gpath))
@@ -371,7 +371,6 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray, mask: np.ndar
     its set's stretches (the piece matches alike from every later place of the stretch),
     else every keyframe of the set."""
     e0 = piece.elements[0]
-    last = ra.sym.shape[0] - 1
     nruns = int((ra.run_offsets[motions + 1] - ra.run_offsets[motions]).sum()) - len(motions)
     runs = None
     if ra.anchors is not None and e0.unbounded:
@@ -403,8 +402,9 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray, mask: np.ndar
 
 class _PieceMatches:
     """The regex-level matches of one piece: intervals ``[lo, hi]`` of starts (sorted,
-    disjoint), each walked from ``walk`` (the stretch's start, ``<= lo``; ``lo`` is later
-    when the atom needs keyframes before its first piece)."""
+    disjoint) with one end each. ``parts`` hold each element's walk from the stretch's start,
+    which is ``lo`` unless the atom needs keyframes before its first piece (then ``lo`` is
+    later and the first element's span is cut when the match is placed)."""
 
     def __init__(self, piece: Piece, ra: RunArrays, lo: np.ndarray, r: np.ndarray, before: int = 0):
         self.piece = piece
@@ -455,6 +455,7 @@ def match_chain(spec: ChainSpec, ra: RunArrays, motions: np.ndarray, key: str = 
     n_m = len(ra.offsets) - 1
     mask = np.zeros(n_m, dtype=bool)
     mask[motions] = True
+
     def check_time():
         if deadline is not None and time.monotonic() > deadline:
             raise QueryTimeout(f"query ran past its time budget matching key {key!r}")
@@ -531,6 +532,7 @@ def _match_block(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.ndarra
     spans, devs = [], []
     gaps_kf = np.zeros(len(start), dtype=np.int64)
     gap_spans = []
+    placed_end = start  # (set at the end of each piece, read by the next)
     for i, piece in enumerate(pieces):
         q, jj = placed[i]
         pmi = pm[i]

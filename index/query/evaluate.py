@@ -21,7 +21,7 @@ from typing import Protocol
 
 import numpy as np
 
-from index.api import ElementMatch, Result, make_element_match, make_result
+from index.api import Result, make_element_match, make_result
 from index.query import ast
 from index.query.chain import match_chain
 from index.query.compile import CompiledAtomic
