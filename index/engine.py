@@ -162,7 +162,7 @@ class IndexSource:
             per_choice = [self.materialize(self._hits(key, [f for f in c if len(f)])) for c in choices]
             if any(len(c) == len(self._all) for c in per_choice):
                 return []
-            return [np.unique(np.concatenate(per_choice))]
+            return [unique_ids(np.concatenate(per_choice), len(self._all))]
         runs = run_factors(atom)
         keyframe_factors = [f for f in atom.factors if len(f) and not _implied(f, runs)]
         return self._hits(key, runs, runs=True) + self._hits(key, keyframe_factors)
@@ -291,7 +291,7 @@ def query_candidates(compiled, source: IndexSource) -> dict[int, np.ndarray]:
         sets = [walk(a, False) for a in e.args]
         if any(s is None for s in sets):
             return None
-        return [np.unique(np.concatenate([source.materialize(s) for s in sets]))] if sets else None
+        return [unique_ids(np.concatenate([source.materialize(s) for s in sets]), n)] if sets else None
 
     root_hits = walk(compiled.tree.expr, True)
     if root_hits is None:

@@ -36,6 +36,8 @@ from typing import Sequence
 
 import numpy as np
 
+from index.query.chain import sorted_unique as unique_ids  # noqa: F401 (engine and tests use it from here)
+
 #: LCPs are stored in one byte; deeper trie nodes fall back to binary search
 LCP_CAP = 255
 #: trie nodes alive at one depth before a lookup settles for a prefix of its factor
@@ -289,15 +291,6 @@ class KeySuffixIndex:
         if not rs:
             return np.zeros(0, dtype=self.sa_motion.dtype)
         return np.concatenate([np.asarray(self.sa_motion[lo:hi]) for lo, hi in rs])
-
-
-def unique_ids(ids: np.ndarray, n: int) -> np.ndarray:
-    """Sorted unique int64 of ``ids`` (all in ``[0, n)``): a sort when few, a bitmap when many."""
-    if len(ids) * 16 < n:
-        return np.unique(ids).astype(np.int64)
-    seen = np.zeros(n, dtype=bool)
-    seen[ids] = True
-    return np.flatnonzero(seen)
 
 
 def keep_members(ids: np.ndarray, members: np.ndarray, n: int) -> np.ndarray:

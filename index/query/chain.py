@@ -361,7 +361,7 @@ def _anchored_starts(piece: Piece, ra: RunArrays, mask: np.ndarray, nruns: int) 
         if i:  # the previous element's stretch ends just before
             prev = cur - 1
             cur = prev[(cur > 0) & els[i - 1].lut[ra.sym[np.maximum(prev, 0)]]]
-    return _sorted_unique(cur, last + 1)
+    return sorted_unique(cur, last + 1)
 
 
 def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray, mask: np.ndarray, first: bool,
@@ -571,7 +571,9 @@ def _match_block(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.ndarra
         same = m_of[1:] == m_of[:-1]
         clash = same & (start[keep][1:] < end[keep][:-1])
         if np.any(clash):
-            keep = _greedy(keep, m_of, np.isin(m_of, np.unique(m_of[1:][clash])), start, end, first.hi,
+            bad = np.zeros(n_m, dtype=bool)
+            bad[m_of[1:][clash]] = True
+            keep = _greedy(keep, m_of, bad[m_of], start, end, first.hi,
                            spans, devs, row_motion, mstart, ra, local_labels)
             m_of = row_motion[keep]
     st, en = start[keep], end[keep]
@@ -620,10 +622,13 @@ def _impossible(spec: ChainSpec, ra: RunArrays) -> bool:
     return False
 
 
-def _sorted_unique(x: np.ndarray, n: int) -> np.ndarray:
-    """Sorted unique values of ``x`` (all in ``[0, n)``): a sort when few, a bitmap when many."""
-    if len(x) * 32 < n:
-        return np.unique(x)
+def sorted_unique(x: np.ndarray, n: int) -> np.ndarray:
+    """Sorted distinct int64 values of ``x`` (all in ``[0, n)``): a sort and a comparison of
+    neighbours when few (numpy's ``unique`` hashes, many times slower here), a bitmap when
+    many."""
+    if len(x) * 16 < n:
+        y = np.sort(np.asarray(x, dtype=np.int64))
+        return y[np.r_[True, y[1:] != y[:-1]]] if len(y) else y
     seen = np.zeros(n, dtype=bool)
     seen[x] = True
     return np.flatnonzero(seen)
@@ -705,7 +710,7 @@ def _tol_dev(ra: RunArrays, el: Element, a: np.ndarray, b: np.ndarray) -> np.nda
 def _time_index(ra: RunArrays, motions: np.ndarray, seconds: float) -> np.ndarray:
     """Per row: the keyframe (within its motion) covering ``seconds``: the last at or before."""
     out = np.empty(len(motions), dtype=np.int64)
-    for m in np.unique(motions).tolist():
+    for m in sorted(set(motions.tolist())):
         k = (m, seconds)
         x = ra._time_cache.get(k)
         if x is None:

@@ -392,7 +392,7 @@ class CompiledQuery:
         with_refs = any(h.refs for h in B)
         for ii, jj in self._pair_blocks(A, B):
             if not with_refs:
-                drop.update(np.unique(ii).tolist())
+                drop.update(ii.tolist())
                 continue
             for i, j in zip(ii.tolist(), jj.tolist()):
                 if i not in drop and _resolve(B[j].refs, A[i].labels) is not None and not B[j].refs_unbound(A[i].labels):
