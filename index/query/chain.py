@@ -229,7 +229,7 @@ def _walk_element(el: Element, ra: RunArrays, p, r):
         return ok & (el.min <= 1), p2, r2, ok.astype(np.int64), dev
     if el.max is None:  # the rest of the stretch: whole runs while they are in the set
         cur = r.copy()
-        active = np.flatnonzero(lut[sym[r]])
+        first = active = np.flatnonzero(lut[sym[r]])
         dev = np.zeros(n, dtype=np.int64)
         if el.tol is not None and len(active):
             first_end = start[r[active] + 1]
@@ -241,9 +241,9 @@ def _walk_element(el: Element, ra: RunArrays, p, r):
             cur[active] = nxt
             if el.tol is not None and len(active):
                 dev[active] += (start[nxt + 1] - start[nxt]) * np.abs(sym[nxt] - np.int16(el.tol[0]))
-        inset = lut[sym[r]]
-        end_r = np.where(inset, cur + 1, r)
-        p2 = np.where(inset, start[end_r], p)
+        end_r, p2 = r.copy(), p.copy()
+        end_r[first] = cur[first] + 1
+        p2[first] = start[end_r[first]]
         taken = p2 - p
         return taken >= el.min, p2, end_r, taken, dev
     # a bounded run: run by run, at most ``max`` keyframes
@@ -269,25 +269,21 @@ def _walk_element(el: Element, ra: RunArrays, p, r):
 
 
 def _walk_piece(piece: Piece, ra: RunArrays, p, r):
-    """Walk a whole piece from starts ``p``: (ok, end, end run, per-element (start, taken,
-    dev)). Rows that fail an element are dropped from the walk (their later values are 0)."""
-    n = len(p)
-    alive = np.arange(n)
-    parts = []
+    """Walk a whole piece from starts ``p`` (runs ``r``), dropping rows as they fail an
+    element. Returns (indices of the rows that match, their end keyframe, their end run,
+    per element (start, taken, dev) of those rows)."""
+    alive = np.arange(len(p))
+    recs = []
     for el in piece.elements:
         ok_e, p2, r2, taken, dev = _walk_element(el, ra, p, r)
-        s_full, t_full, d_full = (np.zeros(n, dtype=np.int64) for _ in range(3))
-        s_full[alive], t_full[alive], d_full[alive] = p, taken, dev
-        parts.append((s_full, t_full, d_full))
+        recs.append((alive, p, taken, dev))
         keep = np.flatnonzero(ok_e)
         alive, p, r = alive[keep], p2[keep], r2[keep]
-    ok = np.zeros(n, dtype=bool)
-    ok[alive] = True
-    end = np.zeros(n, dtype=np.int64)
-    end[alive] = p
-    end_r = np.zeros(n, dtype=np.int64)
-    end_r[alive] = r
-    return ok, end, end_r, parts
+    parts = []
+    for a_k, p_k, t_k, d_k in recs:  # each element's rows, cut to the survivors (nested, sorted)
+        idx = np.searchsorted(a_k, alive)
+        parts.append((p_k[idx], t_k[idx], d_k[idx]))
+    return alive, p, r, parts
 
 
 def _motion_runs(ra: RunArrays, motions: np.ndarray) -> np.ndarray:
@@ -353,8 +349,8 @@ def _anchored_starts(piece: Piece, ra: RunArrays, mask: np.ndarray, nruns: int) 
     # the last run of ej's stretch (a separator is in no set: a motion's end ends a stretch)
     cand = cand[~ej.lut[ra.sym[np.minimum(cand + 1, last)]] & ej.lut[ra.sym[cand]]]
     if len(els) > j + 1 and len(cand):
-        ok, _, _, _ = _walk_piece(Piece(els[j + 1:], 0, None), ra, ra.start[cand + 1], cand + 1)
-        cand = cand[ok]
+        alive, _, _, _ = _walk_piece(Piece(els[j + 1:], 0, None), ra, ra.start[cand + 1], cand + 1)
+        cand = cand[alive]
     cur = cand
     for i in range(j, -1, -1):
         cur = _walk_back(ra, els[i], cur)
@@ -410,7 +406,8 @@ class _PieceMatches:
         self.piece = piece
         motion = ra.motion[r]
         mend = ra.offsets[motion + 1]
-        ok, end, _, parts = _walk_piece(piece, ra, lo, r)
+        alive, end, _, parts = _walk_piece(piece, ra, lo, r)
+        lo, motion, mend = lo[alive], motion[alive], mend[alive]
         e0 = piece.elements[0]
         hi = lo.copy()
         eff = lo
@@ -418,7 +415,7 @@ class _PieceMatches:
             hi = lo + parts[0][1] - e0.min
             if before:
                 eff = np.maximum(lo, ra.offsets[motion] + before)
-        keep = np.flatnonzero(ok & (hi >= eff))
+        keep = np.flatnonzero(hi >= eff)
         self.lo, self.hi, self.end, self.mend = eff[keep], hi[keep], end[keep], mend[keep]
         self.motion = motion[keep]
         self.parts = [(s[keep], t[keep], d[keep]) for s, t, d in parts]
