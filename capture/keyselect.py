@@ -1,7 +1,8 @@
 """Automatic key selection: which keys characterise a performance (the paper leaves it open).
 
 A key is worth querying when, over the active part of the performance, its sequence *varies*
-(several segments; a constant key matches nearly everything), the variation is *lasting*
+(several segments; a constant key matches nearly everything, unless the value it holds is
+rare in the database: ``QueryParams.single_bits``), the variation is *lasting*
 (segments of a single keyframe are sensor jitter and are not counted) and what it shows is
 *rare in the database*. We score a key by the information its atom would carry under the
 database's symbol frequencies (:class:`KeyStats`): the surprisal, in bits, of the *rarest*
@@ -31,6 +32,7 @@ from capture.querybuild import (
     choose_window,
     drop_jitter,
     segment_symbols,
+    single_is_rare,
 )
 from keys.alphabet import Alphabet
 from keys.sequence import KeySequence, MotionKeys
@@ -228,13 +230,16 @@ def score_keys(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet]
     "kl": divergence of the key's value distribution from the database's, times the segment
     count (capped at ``max_segments``). Without ``stats`` every method reduces to the
     segment count. Segments shorter than ``select_min_run`` keyframes are not counted; a key
-    left with fewer than ``params.min_segments`` segments scores 0. Each score is discounted
+    left with fewer than ``params.min_segments`` segments scores 0, except one left with a
+    single segment whose value band is rare (at least ``params.single_bits`` bits, with
+    ``stats``): it scores that surprisal, whatever the method. Each score is discounted
     by the key's :func:`robustness` under sensor noise. ``span``: the active span when the
     caller has it (:func:`capture.querybuild.active_span`)."""
     p = params or QueryParams()
     if method not in ("rarest", "bits", "kl"):
         raise ValueError(f"unknown key scoring method {method!r} (rarest, bits, kl)")
     first, last = span if span is not None else active_span(sequences, p.stillness)
+    single = stats is not None and p.min_segments > 1 and np.isfinite(p.single_bits)  # one-segment keys can count
     out = []
     for key, seq in sequences.items():
         alphabet = alphabets.get(key)
@@ -242,17 +247,23 @@ def score_keys(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet]
             continue
         symbols = seq.symbols[first:last + 1]
         runs = 1 + int(np.count_nonzero(symbols[1:] != symbols[:-1])) if len(symbols) else 0
-        if runs < p.min_segments:  # never more segments than runs: no need to segment
+        if runs == 0 or (runs < p.min_segments and not single):  # never more segments than runs
             out.append(KeyScore(key, 0.0, runs))
             continue
         tol = 0 if alphabet.names is not None else int(p.tolerance)
         # a key is judged on the segments that last (sensor jitter makes one-keyframe
         # segments, and a key that varies only by jitter characterises nothing)
         segs = drop_jitter(run_segments(symbols, tol), max(p.min_run, select_min_run), tol)
-        if len(segs) < p.min_segments:
-            out.append(KeyScore(key, 0.0, len(segs)))
-            continue
         robust = robustness(stats, key)
+        if len(segs) < p.min_segments:
+            # one lasting value band: worth its surprisal when rare (QueryParams.single_bits)
+            bits = 0.0
+            g = segs[0] if len(segs) == 1 else None
+            if single and g is not None and g.length >= max(p.min_run, select_min_run):  # not jitter kept as a last resort
+                bits = stats.band_surprisal(key, max(g.centre - tol, 0), g.centre + tol)
+                bits = bits * robust if single_is_rare(bits, p, stats) else 0.0
+            out.append(KeyScore(key, bits, len(segs)))
+            continue
         if method == "kl" and stats is not None and key in stats.counts:
             kl = divergence(stats.counts[key], seq.symbols[first:last + 1])
             out.append(KeyScore(key, kl * min(len(segs), p.max_segments) * robust, len(segs)))

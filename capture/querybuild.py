@@ -76,7 +76,12 @@ class QueryParams:
     edits: edit budget per segment (``~k``, ``k = floor(edits * n_segments)``); 0 = exact.
     min_run: segments shorter than this many keyframes are treated as jitter and dropped.
     max_segments: at most this many consecutive segments per key (the most characteristic).
-    min_segments: a key with fewer segments after trimming says nothing; it is skipped.
+    min_segments: a key with fewer segments after trimming says nothing; it is skipped,
+        except for a single segment whose value is rare (``single_bits``).
+    single_bits: a key that holds one value band over the whole active span still makes an
+        atom (one run, ``key: v+``) when that band's surprisal in the database is at least
+        this many bits (``KeyStats.band_surprisal``; needs statistics; ``inf`` = never): a
+        rare value held throughout says as much as a rare segment in a sequence.
     stillness: a keyframe is still when fewer than this share of keys change symbol.
     combine: "or" (rank by atoms satisfied) or "and" (every atom must match).
     open_ends: wrap each atom in ``_* ... _*`` so that an AND only asks the atoms to match
@@ -88,6 +93,7 @@ class QueryParams:
     min_run: int = 1
     max_segments: int = 6
     min_segments: int = 2
+    single_bits: float = 4.0
     stillness: float = 0.05
     combine: str = "or"
     window: str = "typical"
@@ -191,6 +197,12 @@ def typical_window(segments: list[Segment], scores: list[float], max_segments: i
     return best, best + max_segments
 
 
+def single_is_rare(bits: float, params: QueryParams, stats: "KeyStats | None") -> bool:
+    """Whether a key holding one value band (of surprisal ``bits``) makes an atom on its own
+    (``QueryParams.single_bits``; only with database statistics, which say what is rare)."""
+    return stats is not None and params.min_segments > 1 and bits >= params.single_bits
+
+
 def _format_segment(seg: Segment, alphabet: Alphabet, tolerance: int) -> str:
     if alphabet.names is not None:
         # categorical: a band of several names is an alternation of those names
@@ -211,9 +223,10 @@ def build_atom(key: str, sequence: KeySequence, alphabet: Alphabet, span: tuple[
         return None
     tol = 0 if alphabet.names is not None else int(params.tolerance)
     segments = drop_jitter(segment_symbols(symbols, tol), params.min_run, tol)
-    if len(segments) < params.min_segments:
-        return None
     scores = [_segment_rarity(key, g, alphabet, tol, stats) for g in segments]
+    if len(segments) < params.min_segments and not (
+            len(segments) == 1 and single_is_rare(scores[0], params, stats)):
+        return None
     if params.window == "typical":
         start, stop = typical_window(segments, scores, params.max_segments)
     else:

@@ -172,3 +172,21 @@ def test_band_surprisals_equal_band_surprisal(counts, bands):
     want = [st.band_surprisal("k", int(a), int(b)) for a, b in bands]
     assert np.allclose(got, want, rtol=0, atol=1e-12)
     assert np.array_equal(st.band_surprisals("other", lows, highs), np.ones(len(bands)))
+
+
+def test_a_key_holding_one_rare_value_scores_its_surprisal():
+    """A key with one lasting segment scores 0 unless its value is rare (QueryParams.single_bits),
+    then its surprisal; a lone jitter keyframe never counts as that segment."""
+    db = [motion("db", rare=[1] * 78 + [8, 8], common=[1] * 80, other=[0, 5] * 40)]  # 8: 4.9 bits
+    al = {k: NUMERIC for k in db[0].sequences}
+    st = KeyStats.from_motion_keys(db, al)
+    perf = motion("p", rare=[8] * 10, common=[1] * 10, other=[0, 0, 0, 0, 0, 5, 5, 5, 5, 5])
+    scores = {s.key: s for s in score_keys(perf.sequences, al, stats=st, params=P)}
+    assert scores["rare"].bits == st.band_surprisal("rare", 8, 8) > 4 and scores["rare"].segments == 1
+    assert scores["common"].bits == 0 and scores["other"].bits > 0
+    assert select_keys(perf.sequences, al, stats=st, params=P, n_keys=2) == ["rare", "other"]
+    off = QueryParams(tolerance=0, stillness=0.0, single_bits=float("inf"))
+    assert {s.key: s.bits for s in score_keys(perf.sequences, al, stats=st, params=off)}["rare"] == 0
+    assert {s.key: s.bits for s in score_keys(perf.sequences, al, params=P)}["rare"] == 0  # no statistics
+    jitter = motion("j", rare=[1, 1, 1, 1, 8, 1, 1, 1, 1, 1], common=[1] * 10, other=[0] * 5 + [5] * 5)
+    assert {s.key: s.bits for s in score_keys(jitter.sequences, al, stats=st, params=P)}["rare"] == 0

@@ -263,3 +263,23 @@ def test_bandai_clips_find_themselves_and_their_kind(shared_data):
     _, page = search_performance(lambda t, n: oracle.search(t, limit=n), mks[0].sequences, None, alphabets, stats=stats)
     ranked = [r.motion_id for r in page.results if r.motion_id != 0]
     assert ranked and ranked[0] == 1, [names[m] for m in ranked]
+
+
+def test_a_rare_value_held_throughout_makes_a_one_run_atom():
+    """QueryParams.single_bits: one value band over the whole span is an atom when the
+    database's statistics say it is rare, and says nothing when it is common or unknown."""
+    from capture.keyselect import KeyStats
+    from keys.sequence import MotionKeys
+
+    f = np.arange(80)
+    db = [MotionKeys("db", 80 / 30, 30.0, {"k": KeySequence("k", f, f / 30, np.array([1] * 78 + [8, 8]))})]
+    stats = KeyStats.from_motion_keys(db, {"k": NUMERIC})  # 8 holds 2 of 80 keyframes: 4.9 bits (smoothed)
+    al = {"k": NUMERIC}
+    p = QueryParams(tolerance=0, stillness=0.0)
+    assert build_query(seqs(k=[8] * 10), ["k"], al, params=p, stats=stats) == "k: 8+"
+    for common, st_ in (([1] * 10, stats), ([8] * 10, None)):  # common value; no statistics
+        with pytest.raises(MotionkeysError, match="does not vary"):
+            build_query(seqs(k=common), ["k"], al, params=p, stats=st_)
+    with pytest.raises(MotionkeysError):  # a higher bar
+        build_query(seqs(k=[8] * 10), ["k"], al, params=QueryParams(tolerance=0, stillness=0.0, single_bits=6.0),
+                    stats=stats)
