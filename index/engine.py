@@ -361,9 +361,12 @@ class Index:
 
     def warm(self, keys=None) -> float:
         """Build the per-key structures queries use on first touch (runs of every key for the
-        chain matcher), so that the first query of a key does not pay for them; returns the
-        seconds it took. A server calls this once after loading."""
+        chain matcher, and its compiled loop), so that the first query of a key does not pay
+        for them; returns the seconds it took. A server calls this once after loading."""
+        from .query.walk import warm_up
+
         t0 = time.perf_counter()
+        warm_up()  # the chain matcher's compiled loop (loaded from numba's cache after the first time)
         for k in (self.files.keys if keys is None else keys):
             self.source.run_arrays(k)
         return time.perf_counter() - t0

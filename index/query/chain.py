@@ -35,6 +35,7 @@ import numpy as np
 
 from index.query import ast
 from index.query.regexgen import is_gap, min_len, unbounded_gap
+from index.query.walk import walk_rows
 
 #: score weights: the same as compile.py's (imported there from here would be circular)
 GAP_WEIGHT = 0.5
@@ -66,11 +67,21 @@ class Element:
 
 @dataclass(frozen=True)
 class Piece:
-    """A gap-free stretch of elements; ``gap_min``/``gap_path``: the unbounded gap before it."""
+    """A gap-free stretch of elements; ``gap_min``/``gap_path``: the unbounded gap before it.
+    ``kernel``: the elements as ``walk.walk_rows`` takes them (luts, mins, maxs, centers)."""
 
     elements: tuple
     gap_min: int
     gap_path: str | None
+    kernel: tuple = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        els = self.elements
+        object.__setattr__(self, "kernel", (
+            np.stack([e.lut for e in els]),
+            np.array([e.min for e in els], dtype=np.int64),
+            np.array([-1 if e.max is None else e.max for e in els], dtype=np.int64),
+            np.array([e.tol[0] if e.tol is not None else -1 for e in els], dtype=np.int64)))
 
 
 @dataclass(frozen=True)
@@ -216,74 +227,16 @@ class ChainMatches:
     refs: list
 
 
-def _walk_element(el: Element, ra: RunArrays, p, r):
-    """Take ``el`` at keyframes ``p`` (run position ``r``) for every row at once.
-    Returns (ok, p, r, taken, tolerance deviation sum)."""
-    n = len(p)
-    sym, start, lut = ra.sym, ra.start, el.lut
-    if el.max == 1:  # one keyframe
-        ok = lut[sym[r]]
-        p2 = p + ok
-        r2 = r + (ok & (p2 == start[r + 1]))
-        dev = np.abs(sym[r] - np.int16(el.tol[0])).astype(np.int64) * ok if el.tol is not None else np.zeros(n, np.int64)
-        return ok & (el.min <= 1), p2, r2, ok.astype(np.int64), dev
-    if el.max is None:  # the rest of the stretch: whole runs while they are in the set
-        cur = r.copy()
-        first = active = np.flatnonzero(lut[sym[r]])
-        dev = np.zeros(n, dtype=np.int64)
-        if el.tol is not None and len(active):
-            first_end = start[r[active] + 1]
-            dev[active] = (first_end - p[active]) * np.abs(sym[r[active]] - np.int16(el.tol[0]))
-        while len(active):
-            nxt = cur[active] + 1
-            step = lut[sym[nxt]]
-            active, nxt = active[step], nxt[step]
-            cur[active] = nxt
-            if el.tol is not None and len(active):
-                dev[active] += (start[nxt + 1] - start[nxt]) * np.abs(sym[nxt] - np.int16(el.tol[0]))
-        end_r, p2 = r.copy(), p.copy()
-        end_r[first] = cur[first] + 1
-        p2[first] = start[end_r[first]]
-        taken = p2 - p
-        return taken >= el.min, p2, end_r, taken, dev
-    # a bounded run: run by run, at most ``max`` keyframes
-    p, r = p.copy(), r.copy()
-    taken = np.zeros(n, dtype=np.int64)
-    dev = np.zeros(n, dtype=np.int64)
-    cap = np.int64(el.max)
-    active = np.flatnonzero(lut[sym[r]])
-    while len(active):
-        pa, ra_ = p[active], r[active]
-        rend = start[ra_ + 1]
-        take = np.minimum(rend - pa, cap - taken[active])
-        if el.tol is not None:
-            dev[active] += take * np.abs(sym[ra_] - np.int16(el.tol[0]))
-        taken[active] += take
-        pa = pa + take
-        p[active] = pa
-        stepped = pa == rend
-        r[active] = ra_ + stepped
-        active = active[stepped & (taken[active] < cap)]
-        active = active[lut[sym[r[active]]]]
-    return taken >= el.min, p, r, taken, dev
-
-
 def _walk_piece(piece: Piece, ra: RunArrays, p, r):
-    """Walk a whole piece from starts ``p`` (runs ``r``), dropping rows as they fail an
-    element. Returns (indices of the rows that match, their end keyframe, their end run,
-    per element (start, taken, dev) of those rows)."""
-    alive = np.arange(len(p))
-    recs = []
-    for el in piece.elements:
-        ok_e, p2, r2, taken, dev = _walk_element(el, ra, p, r)
-        recs.append((alive, p, taken, dev))
-        keep = np.flatnonzero(ok_e)
-        alive, p, r = alive[keep], p2[keep], r2[keep]
-    parts = []
-    for a_k, p_k, t_k, d_k in recs:  # each element's rows, cut to the survivors (nested, sorted)
-        idx = np.searchsorted(a_k, alive)
-        parts.append((p_k[idx], t_k[idx], d_k[idx]))
-    return alive, p, r, parts
+    """Walk a whole piece from starts ``p`` (runs ``r``; compiled, ``walk.walk_rows``).
+    Returns (indices of the rows that match, their end keyframe, their end run, per element
+    (start, taken, dev) of those rows)."""
+    luts, mins, maxs, centers = piece.kernel
+    ok, end, end_r, starts, taken, dev = walk_rows(ra.sym, ra.start, luts, mins, maxs, centers,
+                                                   np.asarray(p, dtype=np.int64), np.asarray(r, dtype=np.int64))
+    alive = np.flatnonzero(ok)
+    parts = [(starts[k, alive], taken[k, alive], dev[k, alive]) for k in range(len(mins))]
+    return alive, end[alive], end_r[alive], parts
 
 
 def _motion_runs(ra: RunArrays, motions: np.ndarray) -> np.ndarray:

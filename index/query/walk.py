@@ -1,0 +1,79 @@
+"""The chain matcher's inner loop, compiled (numba): walk the elements of one piece from many
+starts over a key's run text.
+
+One row per start; for each element in turn the row takes keyframes run by run while the
+run's value is in the element's set, at most ``max`` of them (possessive, docs/query-language.md
+rule 2), and fails when it took fewer than ``min``. A separator (the value ``size``, in no
+set) ends every walk at its motion's end. This is the per-row loop that numpy can only
+express as one pass per step over all rows; compiled, a row costs a few nanoseconds per run.
+The first call compiles it (about a second; cached on disk next to this file afterwards).
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def walk_rows(sym, start, luts, mins, maxs, tol_center, p0, r0):  # pragma: no cover - compiled
+    """Walk ``len(mins)`` elements from keyframes ``p0`` in runs ``r0``.
+
+    sym: int16 ``[T]`` run values (``size`` at separators); start: int64 ``[T + 1]`` each
+    run's first keyframe; luts: bool ``[E, size + 1]`` element sets; mins/maxs: int64 ``[E]``
+    (max -1: unbounded); tol_center: int64 ``[E]`` (-1: no tolerance measured).
+    Returns (ok bool ``[n]``, end keyframe ``[n]``, end run ``[n]``, and per element and row
+    where it started, how many keyframes it took and the sum of |value - center| over them:
+    int64 ``[E, n]`` each; rows that fail hold partial values from the failing element on).
+    """
+    n = p0.shape[0]
+    E = mins.shape[0]
+    ok = np.zeros(n, dtype=np.bool_)
+    end = np.empty(n, dtype=np.int64)
+    end_r = np.empty(n, dtype=np.int64)
+    starts = np.zeros((E, n), dtype=np.int64)
+    taken = np.zeros((E, n), dtype=np.int64)
+    dev = np.zeros((E, n), dtype=np.int64)
+    for i in range(n):
+        p = p0[i]
+        r = r0[i]
+        good = True
+        for k in range(E):
+            starts[k, i] = p
+            t = 0
+            d = 0
+            mx = maxs[k]
+            c = tol_center[k]
+            while luts[k, sym[r]]:
+                rend = start[r + 1]
+                take = rend - p
+                if mx >= 0 and take > mx - t:
+                    take = mx - t
+                if c >= 0:
+                    v = sym[r] - c
+                    d += take * (v if v >= 0 else -v)
+                t += take
+                p += take
+                if p == rend:
+                    r += 1
+                else:
+                    break
+                if mx >= 0 and t >= mx:
+                    break
+            taken[k, i] = t
+            dev[k, i] = d
+            if t < mins[k]:
+                good = False
+                break
+        ok[i] = good
+        end[i] = p
+        end_r[i] = r
+    return ok, end, end_r, starts, taken, dev
+
+
+def warm_up() -> None:
+    """Compile (or load the cached compilation of) ``walk_rows`` now."""
+    luts = np.zeros((1, 2), dtype=np.bool_)
+    luts[0, 0] = True
+    one = np.zeros(1, dtype=np.int64)
+    walk_rows(np.zeros(2, dtype=np.int16), np.array([0, 1, 1], dtype=np.int64), luts, one + 1, one - 1, one - 1,
+              one, one)
