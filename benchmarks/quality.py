@@ -554,6 +554,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--edits", type=float, default=QueryParams.edits)
     ap.add_argument("--max-segments", type=int, default=QueryParams.max_segments)
     ap.add_argument("--min-run", type=int, default=QueryParams.min_run)
+    ap.add_argument("--single-bits", type=float, default=QueryParams.single_bits,
+                    help="surprisal (bits) a value held throughout needs to be a one-run atom (inf = never); "
+                         "offline rows only (the live perform row runs perform's defaults)")
     ap.add_argument("--combine", choices=("or", "and"), default=QueryParams.combine)
     ap.add_argument("--n-keys", type=int, default=3)
     ap.add_argument("--keys", help="a fixed key set K1,K2 instead of automatic selection")
@@ -622,7 +625,7 @@ def main(argv: list[str] | None = None) -> int:
 
     perform_params = QueryParams(tolerance=args.tolerance, edits=args.edits)
     stats_params = QueryParams(tolerance=args.tolerance, edits=args.edits, max_segments=args.max_segments,
-                               min_run=args.min_run, combine=args.combine)
+                               min_run=args.min_run, combine=args.combine, single_bits=args.single_bits)
     fixed = args.keys.split(",") if args.keys else None
     seqs = [mks[q].sequences for q in queries]
 
@@ -659,10 +662,10 @@ def main(argv: list[str] | None = None) -> int:
     run = perform_like("+ index statistics", seqs, True, stats_params)
     runs.append((run.name, summarise(run, labels, queries), run))
     if not args.no_soft:
-        soft = QueryParams(tolerance=args.tolerance, max_segments=4, combine="soft")
+        soft = QueryParams(tolerance=args.tolerance, max_segments=4, combine="soft", single_bits=args.single_bits)
         run = perform_like("soft AND + statistics", seqs, True, soft)
         runs.append((run.name, summarise(run, labels, queries), run))
-    fused_params = QueryParams(tolerance=args.tolerance, max_segments=3)
+    fused_params = QueryParams(tolerance=args.tolerance, max_segments=3, single_bits=args.single_bits)
     run = run_fused("fused search + statistics", searcher, seqs, alphabets, queries, n_keys=args.n_keys,
                     params=fused_params, stats=stats, limit=args.limit)
     runs.append((run.name, summarise(run, labels, queries), run))
