@@ -72,17 +72,15 @@ class SearchPage:
 
 def _maker(cls):
     """A positional constructor of the frozen dataclass ``cls`` (every field given) that
-    fills the instance's ``__dict__`` at once instead of one frozen ``__setattr__`` per
-    field: an engine builds thousands of these per page. Equal to ``cls(*values)``."""
-    names = tuple(f.name for f in fields(cls))
-    new = object.__new__
-
-    def make(*values):
-        obj = new(cls)
-        obj.__dict__.update(zip(names, values))
-        return obj
-
-    return make
+    fills the instance's ``__dict__`` directly instead of one frozen ``__setattr__`` per
+    field (a third of the time): an engine builds thousands of these per page. Equal to
+    ``cls(*values)``. Generated from the fields, as ``dataclasses`` makes ``__init__``."""
+    names = [f.name for f in fields(cls)]
+    body = "".join(f"    d[{n!r}] = {n}\n" for n in names)
+    src = f"def make({', '.join(names)}):\n    o = new(cls)\n    d = o.__dict__\n{body}    return o\n"
+    scope = {"new": object.__new__, "cls": cls}
+    exec(src, scope)  # noqa: S102 - generated from the dataclass's own field names
+    return scope["make"]
 
 
 #: ``ElementMatch(*values)`` and ``Result(*values)`` with every field given, made fast
