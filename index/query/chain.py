@@ -35,7 +35,7 @@ import numpy as np
 
 from index.query import ast
 from index.query.regexgen import is_gap, min_len, unbounded_gap
-from index.query.walk import walk_rows
+from index.query.walk import greedy_rows, walk_rows
 
 #: score weights: the same as compile.py's (imported there from here would be circular)
 GAP_WEIGHT = 0.5
@@ -227,14 +227,17 @@ class ChainMatches:
     refs: list
 
 
-def _walk_piece(piece: Piece, ra: RunArrays, p, r):
+def _walk_piece(piece: Piece, ra: RunArrays, p, r, parts: bool = True):
     """Walk a whole piece from starts ``p`` (runs ``r``; compiled, ``walk.walk_rows``).
     Returns (indices of the rows that match, their end keyframe, their end run, per element
-    (start, taken, dev) of those rows)."""
+    (start, taken, dev) of those rows, or [] when ``parts`` is False)."""
     luts, mins, maxs, centers = piece.kernel
     ok, end, end_r, starts, taken, dev = walk_rows(ra.sym, ra.start, luts, mins, maxs, centers,
-                                                   np.asarray(p, dtype=np.int64), np.asarray(r, dtype=np.int64))
+                                                   np.asarray(p, dtype=np.int64), np.asarray(r, dtype=np.int64),
+                                                   parts)
     alive = np.flatnonzero(ok)
+    if not parts:
+        return alive, end[alive], end_r[alive], []
     parts = [(starts[k, alive], taken[k, alive], dev[k, alive]) for k in range(len(mins))]
     return alive, end[alive], end_r[alive], parts
 
@@ -302,7 +305,7 @@ def _anchored_starts(piece: Piece, ra: RunArrays, mask: np.ndarray, nruns: int) 
     # the last run of ej's stretch (a separator is in no set: a motion's end ends a stretch)
     cand = cand[~ej.lut[ra.sym[np.minimum(cand + 1, last)]] & ej.lut[ra.sym[cand]]]
     if len(els) > j + 1 and len(cand):
-        alive, _, _, _ = _walk_piece(Piece(els[j + 1:], 0, None), ra, ra.start[cand + 1], cand + 1)
+        alive, _, _, _ = _walk_piece(Piece(els[j + 1:], 0, None), ra, ra.start[cand + 1], cand + 1, parts=False)
         cand = cand[alive]
     cur = cand
     for i in range(j, -1, -1):
@@ -520,7 +523,20 @@ def _match_block(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.ndarra
     if len(keep) > 1:
         same = m_of[1:] == m_of[:-1]
         clash = same & (start[keep][1:] < end[keep][:-1])
-        if np.any(clash):
+        if np.any(clash) and not _first_constrained(spans, local_labels):
+            # compiled: the first element's span may shrink without changing acceptance
+            take, q = greedy_rows(m_of, start[keep], end[keep], first.hi[keep])
+            moved = take & (q != start[keep])
+            mv, qm = keep[moved], q[moved]
+            if len(mv):
+                el0, s0, e0 = spans[0]
+                start[mv] = qm
+                s0[mv] = qm
+                if el0.tol is not None:
+                    devs[0][mv] = _tol_dev(ra, el0, qm, e0[mv]) / el0.tol[1]
+            keep = keep[take]
+            m_of = row_motion[keep]
+        elif np.any(clash):
             bad = np.zeros(n_m, dtype=bool)
             bad[m_of[1:][clash]] = True
             keep = _greedy(keep, m_of, bad[m_of], start, end, first.hi,
@@ -606,6 +622,17 @@ def _constraints(spans: list, rows: np.ndarray, row_motion, mstart, ra: RunArray
                     s2, e2 = other[0]
                     ok &= (s < e2) & (s2 < e)
     return ok
+
+
+def _first_constrained(spans: list, local_labels) -> bool:
+    """True when the first element's span takes part in a constraint (its own ``@``, or a
+    label of it that an ``@$label`` of this atom checks): then moving a match's start changes
+    whether it is accepted, and ``_greedy`` checks again row by row."""
+    el0 = spans[0][0]
+    if el0.at:
+        return True
+    return el0.label is not None and el0.label in local_labels and any(
+        isinstance(c, ast.AtLabel) and c.label == el0.label for el, _, _ in spans for c in el.at)
 
 
 def _greedy(keep, m_of, clashing, start, end, hi, spans, devs, row_motion, mstart, ra, local_labels):

@@ -15,7 +15,7 @@ from numba import njit
 
 
 @njit(cache=True, nogil=True)
-def walk_rows(sym, start, luts, mins, maxs, tol_center, p0, r0):  # pragma: no cover - compiled
+def walk_rows(sym, start, luts, mins, maxs, tol_center, p0, r0, parts=True):  # pragma: no cover - compiled
     """Walk ``len(mins)`` elements from keyframes ``p0`` in runs ``r0``.
 
     sym: int16 ``[T]`` run values (``size`` at separators); start: int64 ``[T + 1]`` each
@@ -23,22 +23,25 @@ def walk_rows(sym, start, luts, mins, maxs, tol_center, p0, r0):  # pragma: no c
     (max -1: unbounded); tol_center: int64 ``[E]`` (-1: no tolerance measured).
     Returns (ok bool ``[n]``, end keyframe ``[n]``, end run ``[n]``, and per element and row
     where it started, how many keyframes it took and the sum of |value - center| over them:
-    int64 ``[E, n]`` each; rows that fail hold partial values from the failing element on).
+    int64 ``[E, n]`` each; rows that fail hold partial values from the failing element on;
+    ``parts=False``: ``[E, 0]``, when only which rows match is wanted).
     """
     n = p0.shape[0]
     E = mins.shape[0]
     ok = np.zeros(n, dtype=np.bool_)
     end = np.empty(n, dtype=np.int64)
     end_r = np.empty(n, dtype=np.int64)
-    starts = np.zeros((E, n), dtype=np.int64)
-    taken = np.zeros((E, n), dtype=np.int64)
-    dev = np.zeros((E, n), dtype=np.int64)
+    m = n if parts else 0
+    starts = np.zeros((E, m), dtype=np.int64)
+    taken = np.zeros((E, m), dtype=np.int64)
+    dev = np.zeros((E, m), dtype=np.int64)
     for i in range(n):
         p = p0[i]
         r = r0[i]
         good = True
         for k in range(E):
-            starts[k, i] = p
+            if parts:
+                starts[k, i] = p
             t = 0
             d = 0
             mx = maxs[k]
@@ -59,8 +62,9 @@ def walk_rows(sym, start, luts, mins, maxs, tol_center, p0, r0):  # pragma: no c
                     break
                 if mx >= 0 and t >= mx:
                     break
-            taken[k, i] = t
-            dev[k, i] = d
+            if parts:
+                taken[k, i] = t
+                dev[k, i] = d
             if t < mins[k]:
                 good = False
                 break
@@ -70,6 +74,32 @@ def walk_rows(sym, start, luts, mins, maxs, tol_center, p0, r0):  # pragma: no c
     return ok, end, end_r, starts, taken, dev
 
 
+@njit(cache=True, nogil=True)
+def greedy_rows(motion, start, end, hi):  # pragma: no cover - compiled
+    """Rule 1 (leftmost, non-overlapping) over accepted matches sorted by motion and start:
+    a match whose interval of starts ``[start, hi]`` lies before the previous taken match's
+    ``end`` is skipped; one that reaches past it is taken, starting at that end. Returns
+    (taken bool ``[n]``, the start each taken match gets ``[n]``). For chains whose first
+    element carries no constraint (its span may shrink without changing acceptance)."""
+    n = start.shape[0]
+    take = np.zeros(n, dtype=np.bool_)
+    q = start.copy()
+    prev_m = -1
+    prev_end = -1
+    for i in range(n):
+        if motion[i] != prev_m:
+            prev_m = motion[i]
+            prev_end = -1
+        if start[i] >= prev_end:
+            take[i] = True
+            prev_end = end[i]
+        elif hi[i] >= prev_end:
+            take[i] = True
+            q[i] = prev_end
+            prev_end = end[i]
+    return take, q
+
+
 def warm_up() -> None:
     """Compile (or load the cached compilation of) ``walk_rows`` now."""
     luts = np.zeros((1, 2), dtype=np.bool_)
@@ -77,3 +107,4 @@ def warm_up() -> None:
     one = np.zeros(1, dtype=np.int64)
     walk_rows(np.zeros(2, dtype=np.int16), np.array([0, 1, 1], dtype=np.int64), luts, one + 1, one - 1, one - 1,
               one, one)
+    greedy_rows(one, one, one, one)
