@@ -145,6 +145,8 @@ class CompiledQuery:
                 cm = match_chain(a.chain, ra, ids, a.key, a._local_labels, deadline=deadline,
                                  max_matches=max_results)
                 chains[id(a)] = _ChainHits(a, cm, ra)
+                if isinstance(self.tree.expr, ast.Atom):  # the query is this atom: ranked as arrays
+                    return self._chain_page(chains[id(a)], source, offset, limit, max_results)
                 m = cm.motion  # sorted
                 cand[id(a)] = set(m[np.r_[True, m[1:] != m[:-1]]].tolist()) if len(m) else set()
                 continue
@@ -152,9 +154,6 @@ class CompiledQuery:
             if key_text is not None and ids:
                 ids = a.motions_with_start(*key_text(a.key), ids, deadline=deadline)
             cand[id(a)] = set(ids)
-        expr = self.tree.expr
-        if isinstance(expr, ast.Atom) and id(self._by_node[id(expr)]) in chains:
-            return self._chain_page(chains[id(self._by_node[id(expr)])], source, offset, limit, max_results)
         root = self._candidates(self.tree.expr, cand)
         ids = sorted(root) if root is not None else np.asarray(source.motion_ids()).tolist()
         found: list[tuple[int, _Hit]] = []
