@@ -14,14 +14,16 @@ per motion, so the cost follows the places where the atom can start, not the mot
   takes the rest of the stretch. So a piece's matches are *intervals* of starts
   ``[lo, hi]`` with one end each; elsewhere single places.
 - The stretch starts are found from the suffix index (the last run of a stretch followed by
-  a run of the next element's set: a two-run factor) or, when fewer, from the runs of the
-  candidate motions; the pieces are then walked forward run by run for all starts at once.
+  a run of the next element's set outside it: a two-run factor, at the piece's rarest such
+  boundary) or, when fewer, from the runs of the candidate motions; the pieces are then
+  walked forward run by run from every start (``index.query.walk``, compiled).
 - A time constraint or a label that rejects a match at the start of an interval rejects it
   at every later start of the interval (the first element's span only shrinks), so the
   scan's "try one keyframe later" never finds another match there. The leftmost,
   non-overlapping selection is then a comparison of each match with the previous one, and
-  where a match's interval begins inside the previous match (overlapping sets), a pass row
-  by row over those motions (all at once) starts it where the previous one ended.
+  where a match's interval begins inside the previous match (overlapping sets), it starts
+  where the previous one ended (one compiled pass; row by row with the constraints checked
+  again when the first element carries one).
 
 The results are the plain matcher's (``CompiledAtomic.find``), score and elements included;
 tests/test_chain.py holds the two equal on random data.
