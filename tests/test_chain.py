@@ -160,3 +160,18 @@ def test_past_the_deadline_is_a_timeout():
     symbols, offsets, times = _db([[1, 2, 1, 2]])
     with pytest.raises(QueryTimeout):
         match_chain(ca.chain, RunArrays.from_symbols(symbols, offsets, times, SIZE), np.array([0]), "k", deadline=0.0)
+
+
+def test_too_many_matches_is_refused_between_blocks(monkeypatch):
+    from index.query import QueryLimitError, chain
+
+    rng = np.random.default_rng(5)
+    motions = [rng.integers(0, 2, size=40).tolist() for _ in range(30)]
+    ca = compile_query("k: 1", SMALL).atoms[0]
+    symbols, offsets, times = _db(motions)
+    ra = RunArrays.from_symbols(symbols, offsets, times, SIZE)
+    monkeypatch.setattr(chain, "BLOCK_STARTS", 16)
+    ids = np.arange(len(motions))
+    assert len(match_chain(ca.chain, ra, ids, "k").motion) == int((symbols == 1).sum())
+    with pytest.raises(QueryLimitError, match="more than 100"):
+        match_chain(ca.chain, ra, ids, "k", max_matches=100)
