@@ -155,7 +155,7 @@ class RunArrays:
     after motion (``T = R + M`` positions for ``R`` runs and ``M`` motions) — the layout of
     the key's suffix index (index/suffix.py), so its positions are the same.
 
-    sym: int16 ``[T]`` run values, ``size`` at separators (no element's set holds it, so a
+    sym: int16 ``[T]`` (int32 for alphabets of 32767 symbols or more) run values, ``size`` at separators (no element's set holds it, so a
     walk stops at the end of its motion by itself); start: int64 ``[T + 1]`` first keyframe
     of each run (a separator: its motion's end; ``start[T] = N``); motion: int32 ``[T]``;
     run_offsets: int64 ``[M + 1]`` (motion ``m``'s runs are ``[run_offsets[m],
@@ -201,7 +201,7 @@ class RunArrays:
         T = R + m
         pos = np.arange(R, dtype=np.int64) + run_motion
         seps = run_offsets[1:] - 1
-        sym = np.full(T, size, dtype=np.int16)
+        sym = np.full(T, size, dtype=np.int16 if size < np.iinfo(np.int16).max else np.int32)
         sym[pos] = symbols[starts]
         start = np.empty(T + 1, dtype=np.int64)
         start[pos] = starts
