@@ -101,10 +101,12 @@ def greedy_rows(motion, start, end, hi):  # pragma: no cover - compiled
 
 
 def warm_up() -> None:
-    """Compile (or load the cached compilation of) ``walk_rows`` now."""
+    """Compile (or load the cached compilation of) the kernels now, for the argument types
+    the chain matcher passes (numba compiles one version per signature on its first call)."""
     luts = np.zeros((1, 2), dtype=np.bool_)
     luts[0, 0] = True
     one = np.zeros(1, dtype=np.int64)
-    walk_rows(np.zeros(2, dtype=np.int16), np.array([0, 1, 1], dtype=np.int64), luts, one + 1, one - 1, one - 1,
-              one, one)
-    greedy_rows(one, one, one, one)
+    sym, start = np.zeros(2, dtype=np.int16), np.array([0, 1, 1], dtype=np.int64)
+    for parts in (True, False):
+        walk_rows(sym, start, luts, one + 1, one - 1, one - 1, one, one, parts)
+    greedy_rows(np.zeros(1, dtype=np.int32), one, one, one)
