@@ -36,7 +36,7 @@ from typing import Callable
 import numpy as np
 
 from index.query import ast
-from index.query.regexgen import is_gap, min_len, unbounded_gap
+from index.query.regexgen import split_at_gaps
 from index.query.walk import greedy_rows, walk_rows
 
 #: score weights: the same as compile.py's (imported there from here would be circular)
@@ -123,21 +123,9 @@ def _element(path: str, node, sets: dict, size: int) -> Element | None:
 def chain_spec(items: list, sets: dict, size: int, before: int, after: int) -> ChainSpec | None:
     """The chain form of an atom's core (``items``: (path, node) of its top level, as
     ``CompiledAtomic._top_items``), or None when the core is not a chain. Unbounded gaps
-    and bounded gaps next to them merge into one gap, as ``CompiledAtomic._split`` does."""
-    pieces: list[list] = [[]]
-    gaps: list[tuple[int, str | None]] = [(0, None)]
-    prev_gap = False
-    for path, it in items:
-        if unbounded_gap(it) or (prev_gap and is_gap(it)):
-            if prev_gap:
-                gaps[-1] = (gaps[-1][0] + min_len(it), gaps[-1][1])
-            else:
-                pieces.append([])
-                gaps.append((min_len(it), path))
-            prev_gap = True
-            continue
-        prev_gap = False
-        pieces[-1].append((path, it))
+    and bounded gaps next to them merge into one gap (``regexgen.split_at_gaps``, as the
+    plain matcher's pieces)."""
+    pieces, gaps = split_at_gaps(items)
     out = []
     for chunk, (gmin, gpath) in zip(pieces, gaps):
         if not chunk:

@@ -33,7 +33,7 @@ from index.query import ast
 from index.query.chain import chain_spec
 from index.query.errors import QueryLimitError, QueryTimeout, QueryValueError
 from index.query.factors import necessary_factors
-from index.query.regexgen import Emitter, encode, is_gap, min_len, safe_for_re, unbounded_gap
+from index.query.regexgen import Emitter, encode, is_gap, min_len, safe_for_re, split_at_gaps, unbounded_gap
 from index.query.validate import check_key, symbol_set
 
 __all__ = ["AtomMatch", "CompiledAtomic", "compile_atoms", "compile_query", "encode"]
@@ -287,21 +287,8 @@ class CompiledAtomic:
 
     def _split(self, items: list, look_b: str, look_a: str) -> list[_Piece]:
         """The core cut at its top-level unbounded gaps into pieces matched one after the
-        other (``find``); consecutive gaps merge into one."""
-        chunks: list[list] = [[]]
-        gaps: list[tuple[int, str | None]] = [(0, None)]
-        prev_gap = False
-        for path, it in items:
-            if unbounded_gap(it) or (prev_gap and is_gap(it)):
-                if prev_gap:
-                    gaps[-1] = (gaps[-1][0] + min_len(it), gaps[-1][1])
-                else:
-                    chunks.append([])
-                    gaps.append((min_len(it), path))
-                prev_gap = True
-                continue
-            prev_gap = False
-            chunks[-1].append((path, it))
+        other (``find``); consecutive gaps merge into one (``regexgen.split_at_gaps``)."""
+        chunks, gaps = split_at_gaps(items)
         pieces = []
         for i, (chunk, (gmin, gpath)) in enumerate(zip(chunks, gaps)):
             lb = look_b if i == 0 else ""

@@ -68,6 +68,28 @@ def unbounded_gap(p: object) -> bool:
     return isinstance(p, ast.Repeat) and isinstance(p.item, ast.Any) and p.max is None
 
 
+def split_at_gaps(items: list) -> tuple[list[list], list[tuple[int, str | None]]]:
+    """A core's top-level ``(path, node)`` items cut at its unbounded gaps into *pieces*
+    (rule 3): (the pieces' items, per piece the gap before it as (minimum keyframes, the
+    gap's path); the first piece's is (0, None)). Consecutive gaps merge into one, so a
+    bounded gap next to an unbounded one joins it."""
+    chunks: list[list] = [[]]
+    gaps: list[tuple[int, str | None]] = [(0, None)]
+    prev_gap = False
+    for path, it in items:
+        if unbounded_gap(it) or (prev_gap and is_gap(it)):
+            if prev_gap:
+                gaps[-1] = (gaps[-1][0] + min_len(it), gaps[-1][1])
+            else:
+                chunks.append([])
+                gaps.append((min_len(it), path))
+            prev_gap = True
+            continue
+        prev_gap = False
+        chunks[-1].append((path, it))
+    return chunks, gaps
+
+
 def min_len(p: object) -> int:
     """The fewest keyframes ``p`` can match."""
     if isinstance(p, (ast.Value, ast.Range, ast.Tolerance, ast.Set, ast.Any)):
