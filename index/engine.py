@@ -359,16 +359,32 @@ class Index:
             self._compiled.popitem(last=False)
         return compiled
 
-    def warm(self, keys=None) -> float:
+    def warm(self, keys=None, *, freeze: bool = True) -> float:
         """Build the per-key structures queries use on first touch (runs of every key for the
-        chain matcher, and its compiled loop), so that the first query of a key does not pay
-        for them; returns the seconds it took. A server calls this once after loading."""
+        chain matcher and its compiled loop, the encoded keys of the regular-expression path,
+        the key statistics), so that the first query of a key does not pay for them; returns
+        the seconds it took. A server calls this once after loading.
+
+        freeze: then move every object alive (the manifest's motion list, the motion names and
+        offsets, numba's and the modules' objects) into the collector's permanent generation
+        (``gc.freeze``): the cyclic collector's full passes, which a query's allocations
+        trigger every few dozen queries, then no longer traverse them (at 350 h a full pass
+        over a loaded index took 40 ms, a query's p99). The index is immutable, so nothing
+        frozen here was going to become garbage while it is open.
+        """
+        import gc
+
         from .query.walk import warm_up
 
         t0 = time.perf_counter()
         warm_up()  # the chain matcher's compiled loop (loaded from numba's cache after the first time)
         for k in (self.files.keys if keys is None else keys):
             self.source.run_arrays(k)
+            self.source.key_text(k)
+        self.key_stats()
+        if freeze:
+            gc.collect()
+            gc.freeze()
         return time.perf_counter() - t0
 
     def info(self) -> dict[str, Any]:

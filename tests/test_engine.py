@@ -104,7 +104,9 @@ def chain_mode(request, monkeypatch):
     number of candidates, and never (one regular expression per motion)."""
     from index.query import evaluate
 
-    monkeypatch.setattr(evaluate, "CHAIN_MIN_MOTIONS", 0 if request.param == "arrays" else 10 ** 9)
+    least = 0 if request.param == "arrays" else 10 ** 9
+    monkeypatch.setattr(evaluate, "CHAIN_MIN_MOTIONS", least)
+    monkeypatch.setattr(evaluate, "CHAIN_MIN_MOTIONS_ALONE", least)
     return request.param
 
 
@@ -185,6 +187,25 @@ def test_info_and_golden_search():
     got = ix.search("support: BF+ RF+", limit=MAX_LIMIT)
     assert got.results == want.results and got.total == want.total > 0
     ix.close()
+
+
+def test_warm_builds_per_key_structures_and_freezes_the_heap():
+    """``warm`` builds every key's runs and text and moves the live heap out of the
+    collector's reach (``gc.freeze``); ``freeze=False`` leaves the collector alone."""
+    import gc
+
+    ix = open_index(Path(__file__).parent / "golden" / "v1")
+    try:
+        gc.unfreeze()
+        assert ix.warm(freeze=False) >= 0 and gc.get_freeze_count() == 0
+        assert set(ix.source._runs) == set(ix.source._texts) == set(KEYS)
+        ix.warm()
+        assert gc.get_freeze_count() > 0
+        want = Oracle(golden.synthetic_database(7), ALPH).search("support: BF+ RF+", limit=MAX_LIMIT)
+        assert ix.search("support: BF+ RF+", limit=MAX_LIMIT).results == want.results
+    finally:
+        gc.unfreeze()
+        ix.close()
 
 
 def test_index_on_real_keys_equals_oracle(shared_data, tmp_path):

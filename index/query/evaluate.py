@@ -36,6 +36,10 @@ _SMALL_PAIRS = 256  # up to this many pairs of hits, a join tests them in plain 
 #: candidate motions from which a chain atom is matched as arrays (index/query/chain.py);
 #: below, a regular expression per motion costs less than the array passes' fixed cost
 CHAIN_MIN_MOTIONS = 48
+#: the same for a query that is one chain atom: its regular expression would be compiled
+#: for this query alone (0.2-0.5 ms, more than the array passes), and its page is ranked
+#: as arrays either way
+CHAIN_MIN_MOTIONS_ALONE = 0
 
 
 class MatchSource(Protocol):
@@ -137,9 +141,10 @@ class CompiledQuery:
         run_arrays = getattr(source, "run_arrays", None)  # optional: keys as runs (chain atoms)
         cand = {}
         chains: dict[int, _ChainHits] = {}
+        least = CHAIN_MIN_MOTIONS_ALONE if isinstance(self.tree.expr, ast.Atom) else CHAIN_MIN_MOTIONS
         for a in self.atoms:
             ids = np.asarray(source.candidates(a))
-            if run_arrays is not None and a.chain is not None and len(ids) >= CHAIN_MIN_MOTIONS:
+            if run_arrays is not None and a.chain is not None and len(ids) >= least:
                 # every match at once, as arrays (index/query/chain.py): an exact filter too
                 ra = run_arrays(a.key)
                 cm = match_chain(a.chain, ra, ids, a.key, a._local_labels, deadline=deadline,
