@@ -23,6 +23,7 @@ import argparse
 import importlib.util
 import json
 import os
+import re
 import selectors
 import subprocess
 import sys
@@ -133,6 +134,56 @@ def _strip(page: dict) -> dict:
     return page
 
 
+class ReplyChecker:
+    """Checks reply frames against the expected pages (query -> page without ``elapsed_ms``).
+
+    Honest and cheap, since the generator shares the server's cores: a frame that is byte for
+    byte the expected page's reply as this code base encodes it (with any request id and any
+    ``elapsed_ms`` number) is right without parsing 20 kB of JSON; any other frame (an error
+    reply, another encoder's bytes, another page) is parsed and compared as a document."""
+
+    HEAD = b'{"v":1,"id":"'  # how a JSON reply frame starts here, then the id (a string)
+    NUMBER = re.compile(rb"-?[0-9]+(\.[0-9]+)?([eE][-+]?[0-9]+)?")
+
+    def __init__(self, expected: dict[str, dict]):
+        self.expected = expected
+        self.parts: dict[str, tuple[bytes, bytes]] = {}
+        for q, page in expected.items():
+            frame = protocol.ok_reply("", {"total": page["total"], "offset": page["offset"], "elapsed_ms": 0,
+                                           "results": page["results"]})
+            cut = frame.index(b'"elapsed_ms":') + len(b'"elapsed_ms":')
+            # after the id up to elapsed_ms's value, and after that value ("0")
+            self.parts[q] = (frame[len(self.HEAD):cut], frame[cut + 1:])
+        self.parsed = 0  # frames that needed parsing
+
+    def check(self, frame: bytes, outstanding: dict) -> tuple[str | None, float | None, bool | str]:
+        """(query, send time, verdict) of one reply frame, popping its id from ``outstanding``
+        (None, None when the id is not outstanding); verdict True (the expected page), False
+        (anything else) or the code of an error reply."""
+        head_len = len(self.HEAD)
+        if frame.startswith(self.HEAD):
+            end = frame.find(b'"', head_len)
+            rid = frame[head_len:end].decode("utf-8", "replace")
+            q, _ = outstanding.get(rid, (None, None))
+            if q is not None:
+                head, tail = self.parts[q]
+                if frame.startswith(head, end) and frame.endswith(tail) \
+                        and self.NUMBER.fullmatch(frame, end + len(head), len(frame) - len(tail)):
+                    return (*outstanding.pop(rid), True)
+        self.parsed += 1
+        doc = protocol.loads(frame, "json")
+        q, t_sent = outstanding.pop(doc.get("id"), (None, None)) if isinstance(doc, dict) else (None, None)
+        if not isinstance(doc, dict):
+            return q, t_sent, False
+        if doc.get("ok") is False:  # refused (busy, timeout): counted, not "wrong"
+            error = doc.get("error")
+            return q, t_sent, str(error.get("code", "?") if isinstance(error, dict) else "?")
+        result = doc.get("result")
+        if isinstance(result, dict):
+            result.pop("elapsed_ms", None)
+        return q, t_sent, q is not None and result == self.expected[q]
+
+
 def start_server(index: Path, searcher: str, workers: int, budget_s: float) -> tuple[subprocess.Popen, str]:
     cmd = [sys.executable, "-m", "server.cli", "serve", "--index", str(index), "--searcher", searcher,
            "--bind", "tcp://127.0.0.1:*", "--workers", str(workers), "--time-budget", str(budget_s),
@@ -162,6 +213,7 @@ def load(endpoint: str, clients: int, seconds: float, expected: dict[str, dict],
     missing then is lost.
     """
     mix = list(expected)
+    checker = ReplyChecker(expected)
     ctx = zmq.Context.instance()
     socks = []
     for _ in range(clients):
@@ -217,16 +269,15 @@ def load(endpoint: str, clients: int, seconds: float, expected: dict[str, dict],
                 except zmq.Again:
                     break
                 t = time.perf_counter()
-                doc = json.loads(frames[-1])
-                q, t_sent = outstanding.pop(doc.get("id"), (None, t))
-                result = doc.get("result")
-                if isinstance(result, dict):
-                    result.pop("elapsed_ms", None)
-                if doc.get("ok") is False:  # refused (busy, timeout): counted, not "wrong"
-                    code = doc.get("error", {}).get("code", "?")
-                    errors[code] = errors.get(code, 0) + 1
-                elif q is None or result != expected[q]:
+                try:
+                    q, t_sent, verdict = checker.check(frames[-1], outstanding)
+                except ValueError:  # not a reply at all
+                    q, t_sent, verdict = None, None, False
+                if isinstance(verdict, str):
+                    errors[verdict] = errors.get(verdict, 0) + 1
+                elif not verdict:
                     wrong += 1
+                t_sent = t if t_sent is None else t_sent
                 latencies.append(t - t_sent)
                 if rate is None and t < end:
                     send(index_of[sock], t)
@@ -240,7 +291,7 @@ def load(endpoint: str, clients: int, seconds: float, expected: dict[str, dict],
     return {"clients": clients, "mode": "closed" if rate is None else f"{rate:g}/s", "replies": len(latencies),
             "qps": answered / max(elapsed, 1e-9), "p50": pct(50), "p99": pct(99), "max": pct(100),
             "lost": len(outstanding), "wrong": wrong, "errors": errors, "generator_cpu": generator_cpu,
-            "generator_stall_ms": stall * 1e3}
+            "generator_stall_ms": stall * 1e3, "parsed": checker.parsed}
 
 
 def cpu_seconds(pid: int) -> float:
@@ -312,7 +363,7 @@ def main() -> int:
                         rows.append(row)
                         print(f"  {backend:5s} {row['mode']:>7s} {clients:3d} clients: {row['qps']:7.0f} q/s  "
                               f"p50 {row['p50']:8.2f} ms  p99 {row['p99']:8.2f} ms  lost {row['lost']}  "
-                              f"wrong {row['wrong']}  errors {row['errors'] or 0}", flush=True)
+                              f"wrong {row['wrong']}  errors {row['errors'] or 0}  parsed {row['parsed']}", flush=True)
             finally:
                 proc.terminate()
                 proc.wait(30)

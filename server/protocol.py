@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+import re
+from dataclasses import dataclass, field, fields, is_dataclass
 from typing import Any
 
 from index import fuse
@@ -27,6 +28,11 @@ try:  # optional: msgpack is faster to parse but not a declared dependency
     import msgpack
 except ImportError:  # pragma: no cover - depends on the environment
     msgpack = None
+
+try:  # orjson encodes a page of results ~10x faster than json; the standard library stays the
+    import orjson  # reference (and the fallback) for every document orjson cannot take as is
+except ImportError:  # pragma: no cover - depends on the environment
+    orjson = None
 
 #: the protocol version this module speaks; bump it (and docs/protocol.md) on any change
 #: that an old peer would misread.
@@ -157,15 +163,34 @@ def detect_encoding(frame: bytes) -> str:
     return "json"
 
 
+#: 19 digits in a row: a number orjson might read differently from json (an integer beyond 64
+#: bits becomes a float there); such a frame is read by the standard library
+_LONG_NUMBER = re.compile(rb"[0-9]{19}")
+
+
 def loads(frame: bytes, encoding: str) -> Any:
-    """Decode one frame; raises ``ValueError`` on anything that is not a clean document."""
+    """Decode one frame; raises ``ValueError`` on anything that is not a clean document.
+
+    JSON is read by orjson when it can take the frame (the same document as ``json.loads``:
+    strict JSON, last duplicate key wins); anything it refuses, and any frame holding a long
+    run of digits, goes to ``json.loads``, which decides (it reads what JSON allows and orjson
+    does not, such as a lone surrogate escape) and words the error."""
     if encoding == "msgpack":
         try:
             return msgpack.unpackb(frame, raw=False, strict_map_key=True)
         except Exception as exc:  # msgpack raises several unrelated types
             raise ValueError(f"not msgpack: {exc}") from None
+    if orjson is not None and not _LONG_NUMBER.search(frame):
+        try:
+            return orjson.loads(frame)
+        except orjson.JSONDecodeError:
+            pass
+    return _loads_std(frame)
+
+
+def _loads_std(frame: bytes) -> Any:
     try:
-        return json.loads(frame.decode("utf-8"), parse_constant=_reject_constant)
+        return json.loads(bytes(frame).decode("utf-8"), parse_constant=_reject_constant)
     except UnicodeDecodeError as exc:
         raise ValueError(f"not UTF-8 at byte {exc.start}") from None
     except RecursionError:
@@ -175,11 +200,38 @@ def loads(frame: bytes, encoding: str) -> Any:
 
 
 def dumps(obj: Any, encoding: str = "json") -> bytes:
-    """Encode one document. NaN and infinities are not JSON, so they are refused here rather
-    than sent to a peer that cannot read them."""
+    """Encode one document: JSON data, where dataclass instances stand for the map of their
+    fields (a page's ``ElementMatch``es go out as they are, without a dict each). NaN and
+    infinities are not JSON, so they are refused here (``ValueError``) rather than sent to a
+    peer that cannot read them.
+
+    orjson encodes; it writes NaN as ``null``, so a document whose encoding holds ``null``
+    anywhere (rare in a reply: a null id, or the word in a name) is encoded again by
+    ``json.dumps``, which refuses NaN; so is one orjson cannot encode (an integer beyond 64
+    bits, a lone surrogate). Both give the same document (tests/test_protocol.py)."""
     if encoding == "msgpack":
-        return msgpack.packb(obj, use_bin_type=True)
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode("utf-8")
+        return msgpack.packb(obj, use_bin_type=True, default=_fields_of)
+    if orjson is not None:
+        try:
+            out = orjson.dumps(obj, option=orjson.OPT_PASSTHROUGH_DATETIME, default=_fields_of)
+        except TypeError:  # orjson.JSONEncodeError is one
+            pass
+        else:
+            if b"null" not in out:
+                return out
+    return _dumps_std(obj)
+
+
+def _dumps_std(obj: Any) -> bytes:
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False, default=_fields_of).encode("utf-8")
+
+
+def _fields_of(obj: Any) -> dict:
+    """A dataclass instance as the map of its fields (what orjson does natively); anything
+    else is not data."""
+    if is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: getattr(obj, f.name) for f in fields(obj)}
+    raise TypeError(f"Object of type {type(obj).__name__} is not JSON serializable")
 
 
 # --- requests -----------------------------------------------------------------------------
@@ -424,13 +476,40 @@ def page_from_json(doc: dict) -> SearchPage:
                       stats)
 
 
-def fused_to_json(page: SearchPage) -> dict:
+def page_result(page: SearchPage, *, native: bool = False) -> dict:
+    """The ``result`` of a query reply: ``page.to_json()`` (index/api.py), built here from the
+    page's public fields. ``native``: each result's ``matches`` stay the page's ``ElementMatch``
+    dataclasses (their fields are the wire's names), which :func:`dumps` encodes as they are;
+    without it they are dicts (JSON data for anybody)."""
+    return {
+        "total": page.total,
+        "offset": page.offset,
+        "elapsed_ms": page.elapsed_ms,
+        "results": [
+            {"motion_id": r.motion_id, "motion": r.motion_name,
+             "start": {"keyframe": r.start_keyframe, "time": r.start_time},
+             "end": {"keyframe": r.end_keyframe, "time": r.end_time},
+             "score": r.score, "matches": r.matches if native else [_fields_of(m) for m in r.matches]}
+            for r in page.results
+        ],
+    }
+
+
+def fused_to_json(page: SearchPage, *, native: bool = False) -> dict:
     """The ``result`` of a fuse reply: the fused page's ``to_json()`` plus ``atoms``, per atom
-    its ``total`` and the engine's ``elapsed_ms`` (from ``index.fuse.fuse_pages``' stats)."""
-    doc = page.to_json()
+    its ``total`` and the engine's ``elapsed_ms`` (from ``index.fuse.fuse_pages``' stats);
+    ``native`` as for :func:`page_result`."""
+    doc = page_result(page, native=native)
     doc["atoms"] = [{"total": t, "elapsed_ms": round(ms, 3)}
                     for t, ms in zip(page.stats.get("atom_totals", ()), page.stats.get("atom_ms", ()))]
     return doc
+
+
+def page_reply(request_id: Any, page: SearchPage, encoding: str = "json", *, fused: bool = False) -> bytes:
+    """The frame of a successful ``query`` (or, ``fused``, ``fuse``) reply holding ``page``:
+    ``ok_reply(request_id, page.to_json())`` without a dict per element match."""
+    result = fused_to_json(page, native=True) if fused else page_result(page, native=True)
+    return ok_reply(request_id, result, encoding)
 
 
 # --- frames -------------------------------------------------------------------------------

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import logging
 import os
 import signal
@@ -60,10 +59,10 @@ def answer(searcher: Any, job: dict, keyframes: Any = None) -> bytes:
             page = fuse_search(searcher, params["atoms"], limit=params["limit"], atom_limit=params["atom_limit"],
                                keyframes=keyframes if alpha is not None else None,
                                alpha=alpha if alpha is not None else 0.0, time_budget_s=params["time_budget_s"])
-            return protocol.ok_reply(request_id, protocol.fused_to_json(page), encoding)
+            return protocol.page_reply(request_id, page, encoding, fused=True)
         page = searcher.search(params["q"], limit=params["limit"], offset=params["offset"],
                                time_budget_s=params["time_budget_s"])
-        return protocol.ok_reply(request_id, page.to_json(), encoding)
+        return protocol.page_reply(request_id, page, encoding)
     except Exception as exc:  # every failure becomes an error reply, the worker keeps serving
         code = protocol.error_code_for(exc)
         if code == "internal":
@@ -110,7 +109,7 @@ def serve(connect: str, identity: bytes, searcher_spec: str, index_path: str, ge
             if message[:1] == b"S":
                 return 0
             if message[:1] == b"J":
-                reply = answer(searcher, json.loads(message[9:]), keyframes)
+                reply = answer(searcher, protocol.loads(message[9:], "json"), keyframes)
                 sock.send(b"D" + message[1:9] + reply)
     finally:
         close = getattr(locals().get("searcher"), "close", None)

@@ -282,3 +282,99 @@ def test_docs_list_every_error_code_and_op():
     assert documented == set(p.ERROR_CODES), documented ^ set(p.ERROR_CODES)
     for op in p.OPS:
         assert f"### `{op}`" in text
+
+
+# --- orjson and the standard library give the same documents ------------------------------
+
+names = st.text(max_size=12) | st.sampled_from(["null", "walk_null", "é_ü", "\u2028", 'a"b\\c'])
+times = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False)
+element_matches = st.builds(ElementMatch, names, st.text("0123456789.", max_size=6), st.integers(0, 10**6),
+                            st.integers(0, 10**6), times, times)
+results = st.builds(Result, st.integers(0, 2**40), names, st.integers(0, 10**6), st.integers(0, 10**6), times,
+                    times, st.floats(0, 1), st.lists(element_matches, max_size=4).map(tuple))
+pages = st.builds(SearchPage, st.lists(results, max_size=6).map(tuple), st.integers(0, 10**7),
+                  st.integers(0, 10**6), times)
+ids = st.none() | st.integers(-(2**53) + 1, 2**53 - 1) | st.text(max_size=10)
+
+
+def std_only(monkeypatch):
+    monkeypatch.setattr(p, "orjson", None)
+
+
+@settings(max_examples=200, deadline=None)
+@given(ids, pages)
+def test_page_reply_is_the_to_json_reply(request_id, page):
+    fast = p.page_reply(request_id, page)
+    reference = json.dumps({"v": 1, "id": request_id, "ok": True, "result": page.to_json()}, allow_nan=False)
+    assert json.loads(fast) == json.loads(reference)
+    assert p.page_from_json(p.decode_reply(fast).result) == page
+    assert p.page_result(page) == page.to_json() == json.loads(json.dumps(p.page_result(page)))
+
+
+@settings(max_examples=100, deadline=None)
+@given(ids, pages)
+def test_page_reply_without_orjson_and_in_msgpack(request_id, page):
+    fast = p.page_reply(request_id, page)
+    saved, p.orjson = p.orjson, None  # (monkeypatch is function-scoped: hypothesis reuses it)
+    try:
+        std = p.page_reply(request_id, page)
+    finally:
+        p.orjson = saved
+    assert json.loads(std) == json.loads(fast)
+    msgpack = pytest.importorskip("msgpack")
+    assert msgpack.unpackb(p.page_reply(request_id, page, "msgpack")) == json.loads(fast)
+
+
+def test_fused_page_reply_matches_fused_to_json():
+    page = SearchPage((Result(3, "walk_01", 2, 9, 0.5, 2.25, 0.75, (ElementMatch("support", "1", 2, 4, 0.5, 1.0),)),),
+                      total=12, elapsed_ms=1.5, stats={"atoms": 2, "atom_totals": [4, 9], "atom_ms": [0.5, 1.0]})
+    doc = p.decode_reply(p.page_reply("f", page, fused=True)).result
+    assert doc == json.loads(json.dumps(p.fused_to_json(page))) and doc["atoms"][1] == {"total": 9, "elapsed_ms": 1.0}
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+@pytest.mark.parametrize("where", ["score", "start_time", "match"])
+def test_non_finite_numbers_are_refused_on_every_path(bad, where, monkeypatch):
+    match = ElementMatch("support", "0", 2, 4, bad if where == "match" else 0.5, 1.0)
+    page = SearchPage((Result(3, "walk_01", 2, 9, bad if where == "start_time" else 0.5, 2.25,
+                              bad if where == "score" else 0.75, (match,)),), total=1)
+    with pytest.raises(ValueError):
+        p.page_reply(1, page)
+    with pytest.raises(ValueError):
+        p.dumps({"x": [bad]})
+    std_only(monkeypatch)
+    with pytest.raises(ValueError):
+        p.page_reply(1, page)
+
+
+def test_dumps_falls_back_to_the_standard_library_for_what_orjson_refuses():
+    for doc in ({"n": 2**64 + 1}, {"s": "\ud800"}, {"id": None, "n": -(2**70)}):
+        assert p.dumps(doc) == json.dumps(doc, separators=(",", ":")).encode()
+    with pytest.raises(TypeError):
+        p.dumps({"x": object()})
+    with pytest.raises(TypeError):
+        p.dumps({"b": b"bytes"})
+
+
+json_frames = st.one_of(
+    json_values.map(lambda v: json.dumps(v).encode()),
+    json_values.map(lambda v: json.dumps(v, ensure_ascii=False).encode("utf-8", "surrogatepass")),
+    st.sampled_from([b'{"n": 123456789012345678901234567890}', b'{"n": -9223372036854775809}', b"[1e400]",
+                     b'"\\ud800"', b'{"a": 1, "a": 2}', b"\xef\xbb\xbf{}", b" {} ", b"-0", b"[1.5e308, 5e-324]",
+                     b'{"n": 18446744073709551615}', b"NaN", b"[Infinity]", b'"\\u0000"', b'"a\nb"']),
+    st.binary(max_size=30),
+)
+
+
+@settings(max_examples=400, deadline=None)
+@given(json_frames)
+def test_loads_reads_what_the_standard_library_reads(frame):
+    try:
+        expected = p._loads_std(frame)
+    except ValueError as exc:
+        with pytest.raises(ValueError) as info:
+            p.loads(frame, "json")
+        assert str(info.value) == str(exc)  # the standard library's words
+        return
+    got = p.loads(frame, "json")
+    assert got == expected and json.dumps(got) == json.dumps(expected)  # same types: 1 is not 1.0
