@@ -153,19 +153,29 @@ class CompiledAtomic:
             self._re2_args = None
             self.chain = None
         else:
-            # each top-level element's text without groups, shared by the pieces and regex_text
-            self._bare = {path: Emitter(self._sets).emit(it, path, False, "regex", record=False) for path, it in items}
-            # the pieces' regexes are compiled on first use (``_pieces``): an index matches
-            # chain atoms without them
+            # the regexes' text (``_bare``, ``regex_text``) is made and the pieces' regexes
+            # are compiled on first use (``_pieces``): an index matches chain atoms without them
             self._split_args = (items, look_b, look_a)
             self._re2_args = (items, look_b, look_a)
             self.chain = chain_spec(items, self._sets, self._size, before, after)
-            self.regex_text = self._texts(items, look_b, look_a)
         self._after = after  # keyframes the trailing open gap needs after the match
 
     @cached_property
     def _pieces(self) -> list[_Piece]:
         return self._split(*self._split_args)
+
+    @cached_property
+    def _bare(self) -> dict[str, str]:
+        """Each top-level element's regex text without groups (shared by the pieces and
+        ``regex_text``)."""
+        return {path: Emitter(self._sets).emit(it, path, False, "regex", record=False)
+                for path, it in self._split_args[0]}
+
+    @cached_property
+    def regex_text(self) -> str:
+        """One regex equivalent to the piecewise matcher (for baselines and tests); set
+        when compiled for ``~k`` atoms."""
+        return self._texts(*self._split_args)
 
     @cached_property
     def _fast_tol(self) -> list:
@@ -667,7 +677,9 @@ def compile_query(query, alphabets: dict[str, Alphabet], *, within: float | None
     if within is not None:
         tree = ast.Query(tree.expr, within)
     atoms = compile_atoms(tree, alphabets)
-    total = sum(len(a.regex_text) for a in atoms)
+    # a chain atom's regex (made only if the regex path matches it) is one character class
+    # per element, linear in the query's length (itself limited); the others are checked
+    total = sum(len(a.regex_text) for a in atoms if a.chain is None)
     if total > 200_000:
         raise QueryLimitError(f"query compiles to {total} characters of regular expression; the limit is 200000")
     return CompiledQuery(tree, atoms)

@@ -7,7 +7,7 @@ query are enforced here (before any work is done) and again in ``validate``.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from typing import NamedTuple
 
 from index.query import ast
 from index.query.errors import QueryLimitError, QuerySyntaxError
@@ -20,10 +20,13 @@ _IDENT = re.compile(r"[A-Za-z][A-Za-z0-9_.\-]*|_[A-Za-z0-9][A-Za-z0-9_.\-]*")
 _NUMBER = re.compile(r"(\d+(?:\.\d+)?)(ms|s)?(?![A-Za-z0-9_])")
 _SPACE = re.compile(r"(?:\s+|#[^\n]*)+")
 _PUNCT = ("..", "(", ")", "[", "]", "{", "}", ",", "|", "+", "*", "?", "~", ":", "^", "_", "$")
+_PUNCT1 = frozenset(p for p in _PUNCT if len(p) == 1)  # ".." is the one longer token
 
 
-@dataclass(frozen=True)
-class Token:
+class Token(NamedTuple):
+    """One token (immutable; a tuple because a query makes dozens and a frozen dataclass
+    takes several times as long to make)."""
+
     kind: str  # KEY NAME NUM KW PUNCT AT AT_KF AT_LABEL EOF
     text: str
     pos: int
@@ -73,11 +76,10 @@ def tokenize(text: str) -> list[Token]:
                 out.append(Token("NAME", word, i))
             i = m.end()
             continue
-        for p in _PUNCT:
-            if text.startswith(p, i):
-                out.append(Token("PUNCT", p, i))
-                i += len(p)
-                break
+        p = ".." if text.startswith("..", i) else c if c in _PUNCT1 else None
+        if p is not None:
+            out.append(Token("PUNCT", p, i))
+            i += len(p)
         else:
             if c.isdigit():  # e.g. 1e9 or 2x: the number pattern refused what follows the digits
                 word = re.match(r"[0-9A-Za-z_.]+", text[i:]).group(0)
