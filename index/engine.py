@@ -20,6 +20,7 @@ from keys.errors import MotionkeysError
 
 from .api import SearchPage
 from .format import IndexFiles, read_index
+from .query.sets import intersect_hits
 from .suffix import MAX_STATES, keep_members, unique_ids
 
 #: limits every query runs under (the server may pass a smaller time budget)
@@ -164,7 +165,11 @@ class IndexSource:
                 return []
             return [unique_ids(np.concatenate(per_choice), len(self._all))]
         runs = run_factors(atom)
-        keyframe_factors = [f for f in atom.factors if len(f) and not _implied(f, runs)]
+        keyframe_factors = [tuple(f) for f in atom.factors if len(f) and not _implied(f, runs)]
+        # a keyframe factor's hits are a subset of the same factor's run-level hits (the same
+        # walk, then a check of run lengths): the run factor adds nothing
+        kf = set(keyframe_factors)
+        runs = [r for r in runs if tuple(r) not in kf]
         return self._hits(key, runs, runs=True) + self._hits(key, keyframe_factors)
 
     def _hits(self, key: str, factors: list, runs: bool = False) -> list[np.ndarray]:
@@ -172,17 +177,10 @@ class IndexSource:
 
     def materialize(self, hits: list[np.ndarray]) -> np.ndarray:
         """Sorted unique motion ids in every array of ``hits`` (``[]``: every motion):
-        the smallest array deduplicated, then kept only where each other array has it."""
+        one counter per motion raised by each array in turn (``index.query.sets``)."""
         if not hits:
             return self._all
-        hits = sorted(hits, key=len)
-        n = len(self._all)
-        out = unique_ids(hits[0], n)
-        for h in hits[1:]:
-            if len(out) == 0:
-                break
-            out = keep_members(out, h, n)
-        return out
+        return intersect_hits(hits, len(self._all))
 
     def key_text(self, key: str) -> tuple[str, list[int]]:
         """(every motion's keyframes of ``key`` encoded back to back as ``index.query``
@@ -374,10 +372,11 @@ class Index:
         """
         import gc
 
-        from .query.walk import warm_up
+        from .query import sets, walk
 
         t0 = time.perf_counter()
-        warm_up()  # the chain matcher's compiled loop (loaded from numba's cache after the first time)
+        walk.warm_up()  # the compiled loops (loaded from numba's cache after the first time)
+        sets.warm_up()
         for k in (self.files.keys if keys is None else keys):
             self.source.run_arrays(k)
             self.source.key_text(k)

@@ -36,7 +36,7 @@ from typing import Sequence
 
 import numpy as np
 
-from index.query.chain import sorted_unique as unique_ids  # noqa: F401 (engine and tests use it from here)
+from index.query.sets import keep_members, sorted_unique as unique_ids  # noqa: F401 (engine and tests use them from here)
 
 #: LCPs are stored in one byte; deeper trie nodes fall back to binary search
 LCP_CAP = 255
@@ -291,16 +291,6 @@ class KeySuffixIndex:
         if not rs:
             return np.zeros(0, dtype=self.sa_motion.dtype)
         return np.concatenate([np.asarray(self.sa_motion[lo:hi]) for lo, hi in rs])
-
-
-def keep_members(ids: np.ndarray, members: np.ndarray, n: int) -> np.ndarray:
-    """The elements of ``ids`` that occur in ``members`` (both ids in ``[0, n)``; order of
-    ``ids`` kept). O(len(ids) + len(members)): a scatter into a bitmap, no sort."""
-    if len(ids) == 0 or len(members) == 0:
-        return ids[:0]
-    mask = np.zeros(n, dtype=bool)
-    mask[members] = True
-    return ids[mask[ids]]
 
 
 def _absorb(factor, pos: int, c: int, lo: int, hi: int, counts: tuple, out: list, done: list) -> None:

@@ -161,3 +161,35 @@ def test_empty_factor_and_unknown_symbols(rng):
 def test_symbols_outside_alphabet_are_refused():
     with pytest.raises(ValueError, match="outside"):
         build_key_index(np.array([0, 5]), np.array([0, 2]), 4)
+
+
+def _reference_intersection(hits, n):
+    """The numpy intersection the engine used before ``index.query.sets``."""
+    hits = sorted(hits, key=len)
+    out = np.unique(np.asarray(hits[0], dtype=np.int64))
+    for h in hits[1:]:
+        mask = np.zeros(n, dtype=bool)
+        mask[h] = True
+        out = out[mask[out]]
+    return out
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31), n=st.integers(1, 5000), k=st.integers(1, 6),
+       big=st.booleans(), dtype=st.sampled_from(["uint16", "uint32", "int64"]))
+def test_compiled_intersection_equals_numpy(seed, n, k, big, dtype):
+    """``intersect_hits`` / ``keep_members`` / ``sorted_unique`` (compiled past a few
+    thousand ids) == numpy's bitmap intersection, on repeated, unsorted ids of every dtype
+    the index holds, small and large (both code paths), with and without common ids."""
+    from index.query.sets import SMALL, intersect_hits, keep_members, sorted_unique
+
+    rng = np.random.default_rng(seed)
+    size = SMALL * 3 if big else 50
+    hits = [rng.integers(0, n, rng.integers(0, size)).astype(dtype) for _ in range(k)]
+    got = intersect_hits(hits, n)
+    assert got.dtype == np.int64
+    assert np.array_equal(got, _reference_intersection(hits, n))
+    assert np.array_equal(sorted_unique(hits[0], n), np.unique(hits[0].astype(np.int64)))
+    ids = np.unique(rng.integers(0, n, size)).astype(np.int64)
+    want = ids[np.isin(ids, hits[-1])]
+    assert np.array_equal(keep_members(ids, hits[-1], n), want)
