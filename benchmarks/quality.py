@@ -42,6 +42,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from capture.denoise import DenoiseParams  # noqa: E402
 from capture.keyselect import KeyStats, select_keys  # noqa: E402
 from capture.querybuild import QueryParams, active_span, build_query  # noqa: E402
 from keys.errors import MotionkeysError  # noqa: E402
@@ -49,6 +50,8 @@ from keys.joints import JOINT_INDEX  # noqa: E402
 from keys.motion import Motion  # noqa: E402
 
 log = logging.getLogger("quality")
+#: perform's capture-side denoising (capture.perform.DEFAULT_DENOISE)
+DEFAULT_DENOISE = DenoiseParams()
 DATA = ROOT.parent / "shared" / "data" / "bandai1"
 
 
@@ -387,16 +390,20 @@ def run_perform_live(name, searcher, alphabets, clips, queries, *, limit, tolera
     return run
 
 
-def live_sequences(motion: Motion, registry, alphabets, seed: int):
-    """Key sequences of the whole simulated clip through the streaming extractor (no start/end
-    detection): isolates what sensor noise costs."""
+def live_sequences(motion: Motion, registry, alphabets, seed: int, denoise=DEFAULT_DENOISE):
+    """Key sequences of the whole simulated clip through perform's denoising (``capture.denoise``;
+    none with ``denoise=None``) and the streaming extractor (no start/end detection):
+    isolates what sensor noise costs."""
+    from capture.denoise import denoise as denoise_pose
     from keys.stream import StreamingExtractor
 
     track = live_track(motion, seed)
-    world = track.world_positions()
+    world, conf = track.world_positions(), track.confidence
+    if denoise is not None:
+        world, conf = denoise_pose(world, conf, denoise)
     ex = StreamingExtractor(registry, alphabets, fps=30.0)
-    for i in range(track.num_frames):
-        ex.push(world[i], i / 30.0, track.confidence[i])
+    for i in range(len(world)):
+        ex.push(world[i], i / 30.0, conf[i])
     ex.finish()
     return ex.sequences()
 

@@ -141,9 +141,10 @@ def noise_sensitivity(clean: list[dict[str, KeySequence]], noisy: list[dict[str,
 def synthetic_noise(alphabets: dict[str, Alphabet], *, seed: int = 0) -> dict[str, float]:
     """:func:`noise_sensitivity` measured on the project's own synthetic motions (one per
     ``keys.synth.KINDS``), extracted clean and through the simulated sensor
-    (``capture.simulate``), symbolised with ``alphabets`` (the index's). Label-free and
-    deterministic; for an index that reports no noise sensitivity of its own (on Bandai it
+    (``capture.simulate``, then ``capture.denoise`` as perform runs it), symbolised with
+    ``alphabets`` (the index's). Label-free and deterministic; for an index that reports no noise sensitivity of its own (on Bandai it
     correlates 0.91 with the figure measured on the database's clips). About 2 s."""
+    from capture.denoise import denoise
     from capture.simulate import simulate
     from keys.extract import extract
     from keys.registry import default_registry
@@ -156,10 +157,11 @@ def synthetic_noise(alphabets: dict[str, Alphabet], *, seed: int = 0) -> dict[st
         motion = generate(kind, seed=seed)
         clean.append(extract(motion, registry, alphabets).sequences)
         track = simulate(motion, seed=seed * 1000 + i)
-        world = track.world_positions()
+        # denoised as perform denoises the live skeleton (capture.denoise)
+        world, conf = denoise(track.world_positions(), track.confidence)
         ex = StreamingExtractor(registry, alphabets, fps=30.0)
-        for j in range(track.num_frames):
-            ex.push(world[j], j / 30.0, track.confidence[j])
+        for j in range(len(world)):
+            ex.push(world[j], j / 30.0, conf[j])
         ex.finish()
         noisy.append(ex.sequences())
     return noise_sensitivity(clean, noisy, alphabets)

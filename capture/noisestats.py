@@ -3,8 +3,9 @@
 ``motionkeys perform`` discounts keys that sensor noise moves (``capture.keyselect.robustness``).
 How much noise moves a key depends on the database's motions and alphabets, so it is best
 measured on them: a seeded sample of the database's clips is replayed through the simulated
-sensor (``capture.simulate``: 30 Hz, camera frame, depth noise, spikes, occlusions) and each
-key's symbol distribution, clean against simulated, is compared
+sensor (``capture.simulate``: 30 Hz, camera frame, depth noise, spikes, occlusions), denoised
+as ``perform`` denoises it (``capture.denoise``, ``NoisePlan.denoise``), and each key's symbol
+distribution, clean against simulated, is compared
 (``capture.keyselect.noise_sensitivity``: mean total-variation distance, in [0, 1]).
 ``index.build.build_from_files`` stores the result in the manifest as ``key_noise``
 (docs/index-format.md); ``Index.key_stats()`` reports it as ``noise`` and ``perform`` then
@@ -27,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from capture.denoise import DenoiseParams, denoise as denoise_pose
 from keys.alphabet import Alphabet
 from keys.errors import MotionkeysError
 from keys.motion import Motion
@@ -43,6 +45,8 @@ class NoisePlan:
     max_seconds: at most this much motion in all (seconds of the clips, after cropping).
     clip_seconds: each sampled clip is cropped to its first ``clip_seconds``.
     seed: the sample and every clip's simulated noise follow from it.
+    denoise: the capture-side denoising ``perform`` applies before the extractor (``capture.denoise``;
+        None = none): the measurement is of what reaches the extractor live.
 
     On Bandai (174 clips, 18 min) a quarter of the clips capped at 4 min gave live ``perform``
     mAP 0.313, 0.331 or 0.336 by seed, all clips 0.336, and this default (half, capped at
@@ -54,6 +58,7 @@ class NoisePlan:
     max_seconds: float = 600.0
     clip_seconds: float = 30.0
     seed: int = 0
+    denoise: DenoiseParams | None = DenoiseParams()
 
 
 def choose_sample(durations: list[float], plan: NoisePlan = NoisePlan()) -> list[int]:
@@ -88,10 +93,11 @@ def crop(motion: Motion, seconds: float) -> Motion:
 
 
 def clean_and_noisy(motion: Motion, alphabets: dict[str, Alphabet], seed: int,
-                    registry=None) -> tuple[dict[str, KeySequence], dict[str, KeySequence]]:
+                    registry=None, denoise: DenoiseParams | None = DenoiseParams()
+                    ) -> tuple[dict[str, KeySequence], dict[str, KeySequence]]:
     """The motion's key sequences (``alphabets``' keys) extracted clean and as the simulated
     sensor sees it (``capture.simulate.simulate`` with ``seed``; world positions and
-    confidences, extracted in batch)."""
+    confidences, denoised with ``denoise`` as perform does, extracted in batch)."""
     from capture.simulate import simulate
     from keys.extract import extract
     from keys.registry import default_registry
@@ -99,7 +105,10 @@ def clean_and_noisy(motion: Motion, alphabets: dict[str, Alphabet], seed: int,
     registry = registry or default_registry()
     clean = extract(motion, registry, alphabets).sequences
     track = simulate(motion, seed=seed)
-    seen = Motion(track.world_positions(), track.fps, motion.name, track.confidence)
+    world, conf = track.world_positions(), track.confidence
+    if denoise is not None:
+        world, conf = denoise_pose(world, conf, denoise)
+    seen = Motion(world, track.fps, motion.name, conf)
     noisy = extract(seen, registry, alphabets).sequences
     return ({k: v for k, v in clean.items() if k in alphabets}, {k: v for k, v in noisy.items() if k in alphabets})
 
@@ -113,7 +122,7 @@ def _pair_of_file(item: tuple[int, str], mapping: str | None, alphabets: dict[st
     i, path = item
     try:
         motion = crop(load_motion(path, mapping), plan.clip_seconds)
-        return path, clean_and_noisy(motion, alphabets, plan.seed * 1_000_003 + i), None
+        return path, clean_and_noisy(motion, alphabets, plan.seed * 1_000_003 + i, denoise=plan.denoise), None
     except (MotionkeysError, ValueError) as exc:
         return path, None, str(exc)
 
@@ -142,8 +151,8 @@ def motions_noise(motions: list[Motion], alphabets: dict[str, Alphabet], *,
     """:func:`database_noise` of motions already in memory (the same sample, crops and seeds
     for the same database in the same order, so the same figures)."""
     sample = choose_sample([m.duration for m in motions], plan)
-    pairs = [clean_and_noisy(crop(motions[i], plan.clip_seconds), alphabets, plan.seed * 1_000_003 + i)
-             for i in sample]
+    pairs = [clean_and_noisy(crop(motions[i], plan.clip_seconds), alphabets, plan.seed * 1_000_003 + i,
+                             denoise=plan.denoise) for i in sample]
     return _measure(pairs, alphabets, plan)
 
 

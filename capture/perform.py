@@ -14,8 +14,10 @@ Three stages, each a small class over plain arrays so they test without sockets:
    started. ``preroll_s`` of frames before the start go with it (the body is measured on them).
    ``KeySegmenter`` is the same interface driven by explicit start/end events instead (a key
    press, ``--trigger key``): the frame after an event starts or ends the performance.
-3. ``Performer``: runs ``keys.stream.StreamingExtractor`` (the offline extractor, run
-   incrementally) on each performance as it happens, then searches one atomic query per
+3. ``Performer``: denoises each performance's skeleton (``capture.denoise``: lost joints
+   interpolated across short gaps, zero-phase smoothing; a capture-side stage with a fixed
+   delay, flushed at the end) and runs ``keys.stream.StreamingExtractor`` (the offline
+   extractor, run incrementally) on it as it happens, then searches one atomic query per
    selected key and fuses the results per motion (``index.fuse``): in the server, with one
    ``fuse`` request, when it has the op, else by one query per atom fused here
    (``capture.querybuild.search_atoms``; the same ranking).
@@ -31,6 +33,7 @@ from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
+from capture.denoise import DenoiseParams, PoseDenoiser
 from capture.wire import EndOfStream, PoseFrame
 from keys.alphabet import Alphabet
 from keys.resample import ANALYSIS_FPS, MIN_CONFIDENCE
@@ -346,6 +349,9 @@ FuseFn = Callable[..., object]
 #: fusion needs each atom's matches beyond the few printed
 ATOM_LIMIT = 1000
 
+#: perform denoises the live skeleton with these (docs/perform.md, "Denoising")
+DEFAULT_DENOISE = DenoiseParams()
+
 
 class Performer:
     """Run the streaming extractor over each performance and query the index with it: one
@@ -355,7 +361,8 @@ class Performer:
     def __init__(self, alphabets: dict[str, Alphabet], query_fn: QueryFn | None, *, keys: list[str] | None = None,
                  params: PerformParams | None = None, tolerance: int = 1, edits: float = 0.0,
                  stats=None, limit: int = 100, atom_limit: int = ATOM_LIMIT,
-                 segmenter: Segmenter | KeySegmenter | None = None, fuse_fn: FuseFn | None = None):
+                 segmenter: Segmenter | KeySegmenter | None = None, fuse_fn: FuseFn | None = None,
+                 denoise: "DenoiseParams | None" = DEFAULT_DENOISE):
         """query_fn: one atomic query (fused here, ``capture.querybuild.search_atoms``);
         fuse_fn: the whole fused search in one call (``server.client.Client.fuse``), used
         instead when given: same ranking, one round trip of ``limit`` results instead of a page
@@ -363,7 +370,9 @@ class Performer:
         (``KeyStats.from_info`` of the server's info) for key selection, window choice and the
         length discount; None = none. limit: fused results kept; atom_limit: results asked per
         atomic query. segmenter: where performances start and end (default:
-        ``Segmenter(params)``, motion after stillness; ``KeySegmenter`` for explicit events)."""
+        ``Segmenter(params)``, motion after stillness; ``KeySegmenter`` for explicit events).
+        denoise: the capture-side denoising before the extractor (``capture.denoise``;
+        None = the cleaned frames go to the extractor as they are)."""
         if query_fn is None and fuse_fn is None:
             raise ValueError("Performer needs a query_fn or a fuse_fn")
         from keys.registry import default_registry
@@ -381,8 +390,11 @@ class Performer:
         self.atom_limit = atom_limit
         self.cleaner = FrameCleaner(self.params)
         self.segmenter = segmenter if segmenter is not None else Segmenter(self.params)
+        self.denoise = denoise
         self._extractor = None
-        self._frames = 0
+        self._denoiser = None
+        self._frames = 0  # frames of the performance
+        self._fed = 0  # frames given to the extractor (the denoiser's delay behind _frames)
         self._count = 0
         self.push_seconds = 0.0  # CPU time spent in the streaming extractor (for the 30 Hz budget)
 
@@ -390,27 +402,40 @@ class Performer:
         from keys.stream import StreamingExtractor
 
         self._extractor = StreamingExtractor(self.registry, self.alphabets)
-        self._frames = 0
+        self._denoiser = None if self.denoise is None else PoseDenoiser(self.denoise)
+        self._frames = self._fed = 0
         for f in frames:
             self._push(f)
 
     def _push(self, f: CleanFrame) -> None:
         t0 = time.process_time()
-        self._extractor.push(f.positions, self._frames / ANALYSIS_FPS, f.confidence)
+        if self._denoiser is None:
+            self._feed(f.positions, f.confidence)
+        else:
+            for pos, conf in self._denoiser.push(f.positions, f.confidence):
+                self._feed(pos, conf)
         self.push_seconds += time.process_time() - t0
         self._frames += 1
+
+    def _feed(self, positions: np.ndarray, confidence: np.ndarray) -> None:
+        self._extractor.push(positions, self._fed / ANALYSIS_FPS, confidence)
+        self._fed += 1
 
     def _end(self) -> PerformanceResult | None:
         from capture.querybuild import FUSED_MAX_SEGMENTS, QueryParams, plan_performance
         from keys.errors import MotionkeysError
 
+        t_end = time.perf_counter()
+        if self._extractor is not None and self._denoiser is not None:
+            for pos, conf in self._denoiser.finish():  # the frames its delay still holds
+                self._feed(pos, conf)
+        self._denoiser = None
         ext, self._extractor = self._extractor, None
         if ext is None:
             return None
         if self._frames < self.params.min_duration_s * ANALYSIS_FPS:
             log.info("ignored a %d-frame performance (shorter than %.1f s)", self._frames, self.params.min_duration_s)
             return None
-        t_end = time.perf_counter()
         self._count += 1
         timings: dict[str, float] = {}
         try:

@@ -150,3 +150,40 @@ def test_perform_cli_trigger_key_window_and_bad_hook(served_index):  # noqa: F81
     assert len(docs) == 1 and docs[0]["frames"] == 30 + 60
     bad = _cli("perform", "--source", "x.npz", "--server", served_index, "--trigger-presses-at", "4")
     assert bad.returncode == 2 and "is for --trigger key" in bad.stderr
+
+
+def test_performer_extracts_the_denoised_frames(alphabets, monkeypatch):
+    """The extractor sees exactly capture.denoise of the performance's frames (the delay
+    flushed at the end); ``denoise=None`` gives it the cleaned frames as they are."""
+    import capture.querybuild as qb
+    from capture.denoise import DenoiseParams, denoise
+    from keys.extract import extract
+    from keys.motion import Motion
+
+    frames = _frames(90, seed=4)
+    frames[30] = CleanFrame(frames[30].positions, np.where(np.arange(15) == 5, 0.0, 1.0).astype(np.float32))
+    seen = []
+    real = qb.plan_performance
+    monkeypatch.setattr(qb, "plan_performance", lambda seqs, *a, **k: seen.append(seqs) or real(seqs, *a, **k))
+    pos = np.stack([f.positions for f in frames])
+    conf = np.stack([f.confidence for f in frames])
+    for params in (DenoiseParams(), None):
+        seg = KeySegmenter(PerformParams(preroll_s=1 / 30))
+        perf = Performer(alphabets, lambda q, n: _Page(), segmenter=seg, denoise=params)
+        seg.mark_start()
+        for f in frames:  # the performer's own stages after the cleaner (which would keep these frames)
+            for kind, payload in seg.push(f):
+                if kind == "start":
+                    perf._start(payload)
+                elif kind == "frame":
+                    perf._push(payload)
+        seg.close()
+        assert perf._end() is not None
+        p, c = (pos, conf) if params is None else denoise(pos, conf, params)
+        want = extract(Motion(p, 30.0, "x", c), perf.registry, alphabets).sequences
+        got = seen[-1]
+        assert set(got) == set(want)
+        for k in want:
+            assert np.array_equal(got[k].symbols, want[k].symbols), (params, k)
+            assert np.array_equal(got[k].frames, want[k].frames), (params, k)
+    assert any(not np.array_equal(seen[0][k].symbols, seen[1][k].symbols) for k in seen[0])
