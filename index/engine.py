@@ -206,6 +206,7 @@ class IndexSource:
 
         suffix = self.files.keys[key].suffix
         sa = np.asarray(suffix.sa).view(np.ndarray)
+        sa_motion = np.asarray(suffix.sa_motion).view(np.ndarray)
         found: OrderedDict[tuple, list] = OrderedDict()
 
         def ranges(factor) -> list:
@@ -218,13 +219,14 @@ class IndexSource:
                     found.popitem(last=False)
             return hit
 
-        def anchors(factor) -> np.ndarray:
-            rs = ranges(factor)
-            if not rs:
-                return np.zeros(0, dtype=np.int64)
-            if len(rs) == 1:
-                return sa[rs[0][0]:rs[0][1]].astype(np.int64)
-            return np.concatenate([sa[a:b] for a, b in rs]).astype(np.int64)
+        def anchors(factor, mask: np.ndarray) -> np.ndarray:
+            # int32 suffix positions as stored, kept where the suffix's motion is in ``mask``
+            # (read in suffix order, next to the positions; the chain matcher's compiled walk
+            # then touches only the kept ones)
+            parts = [sa[a:b][mask[sa_motion[a:b]]] for a, b in ranges(factor)]
+            if not parts:
+                return np.zeros(0, dtype=np.int32)
+            return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
         ra = RunArrays.from_symbols(
             self._symbols[key], np.asarray(self.files.offsets), self._times, self.files.keys[key].alphabet.size,

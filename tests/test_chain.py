@@ -28,8 +28,9 @@ def _anchors(symbols, offsets):
     ra = RunArrays.from_symbols(symbols, offsets, np.zeros(len(symbols)), SIZE)
     T = len(ra.sym)
 
-    def runs(factor):  # (a separator holds no symbol of any set)
-        out = [r for r in range(T) if all(r + i < T and int(ra.sym[r + i]) in s for i, s in enumerate(factor))]
+    def runs(factor, mask=None):  # (a separator holds no symbol of any set)
+        out = [r for r in range(T) if all(r + i < T and int(ra.sym[r + i]) in s for i, s in enumerate(factor))
+               and (mask is None or mask[ra.motion[r]])]
         return np.array(out, dtype=np.int64)
 
     return runs, (lambda factor: len(runs(factor)))  # never more than the runs: anchors used

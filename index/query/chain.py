@@ -37,7 +37,7 @@ import numpy as np
 
 from index.query import ast
 from index.query.regexgen import split_at_gaps
-from index.query.walk import greedy_rows, walk_rows
+from index.query.walk import anchor_walk, greedy_rows, walk_rows
 
 #: score weights: the same as compile.py's (imported there from here would be circular)
 GAP_WEIGHT = 0.5
@@ -150,8 +150,10 @@ class RunArrays:
     run_offsets[m + 1] - 1)``, then its separator); offsets: int64 ``[M + 1]`` keyframe
     offsets; symbols: the keyframe symbols ``[N]``; times: float64 ``[N]`` seconds into
     each motion.
-    anchors: optional ``factor -> positions`` (a superset of the run positions where a
-    factor of run sets starts, from a suffix index) and ``anchor_count`` (its size, cheap) to
+    anchors: optional ``(factor, mask) -> positions`` (int32 or int64; a superset of the run
+    positions where a factor of run sets starts in the motions of ``mask``, bool ``[M]``, from
+    a suffix index, whose motion per suffix filters them in suffix order, without a random
+    access per position) and ``anchor_count`` (the factor's size over all motions, cheap) to
     choose between it and the candidate motions' runs.
     """
 
@@ -242,19 +244,6 @@ def _motion_runs(ra: RunArrays, motions: np.ndarray) -> np.ndarray:
     return np.repeat(a - np.cumsum(n) + n, n) + np.arange(tot, dtype=np.int64)
 
 
-def _walk_back(ra: RunArrays, el: Element, cur: np.ndarray) -> np.ndarray:
-    """From runs ``cur`` (in ``el``'s set), back to the first run of each one's stretch
-    (the previous motion's separator, in no set, stops it)."""
-    cur = cur.copy()
-    act = np.flatnonzero(cur > 0)
-    act = act[el.lut[ra.sym[cur[act] - 1]]]
-    while len(act):
-        cur[act] -= 1
-        act = act[cur[act] > 0]
-        act = act[el.lut[ra.sym[cur[act] - 1]]]
-    return cur
-
-
 def _anchored_starts(piece: Piece, ra: RunArrays, mask: np.ndarray, nruns: int) -> np.ndarray | None:
     """The stretch starts of ``piece``'s unbounded first element from which the piece can
     match, found from the suffix index: None when the candidate motions have fewer runs than
@@ -289,20 +278,13 @@ def _anchored_starts(piece: Piece, ra: RunArrays, mask: np.ndarray, nruns: int) 
     if counts[k] > nruns:
         return None
     j, factor = boundaries[k]
-    ej = els[j]
-    cand = ra.anchors(factor)
-    cand = cand[mask[ra.motion[cand]]]
-    # the last run of ej's stretch (a separator is in no set: a motion's end ends a stretch)
-    cand = cand[~ej.lut[ra.sym[np.minimum(cand + 1, last)]] & ej.lut[ra.sym[cand]]]
-    if len(els) > j + 1 and len(cand):
-        alive, _, _, _ = _walk_piece(Piece(els[j + 1:], 0, None), ra, ra.start[cand + 1], cand + 1, parts=False)
-        cand = cand[alive]
-    cur = cand
-    for i in range(j, -1, -1):
-        cur = _walk_back(ra, els[i], cur)
-        if i:  # the previous element's stretch ends just before
-            prev = cur - 1
-            cur = prev[(cur > 0) & els[i - 1].lut[ra.sym[np.maximum(prev, 0)]]]
+    luts, mins, maxs, _ = piece.kernel
+    cand = ra.anchors(factor, mask)
+    if len(cand) > 4096:
+        # suffix order is random text order: sorted, the walk's reads of the run arrays go
+        # forward through memory (half the time at 350 h, sort included)
+        cand = np.sort(cand)
+    cur = anchor_walk(cand, ra.sym, ra.start, luts, mins, maxs, j)
     return sorted_unique(cur, last + 1)
 
 

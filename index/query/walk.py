@@ -74,6 +74,75 @@ def walk_rows(sym, start, luts, mins, maxs, tol_center, p0, r0, parts=True):  # 
     return ok, end, end_r, starts, taken, dev
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _fits(sym, start, luts, mins, maxs, k0, p, r):  # pragma: no cover - compiled
+    """``walk_rows``'s walk of one row over elements ``k0..`` from keyframe ``p`` in run
+    ``r``, only for whether it matches."""
+    for k in range(k0, mins.shape[0]):
+        t = 0
+        mx = maxs[k]
+        while luts[k, sym[r]]:
+            rend = start[r + 1]
+            take = rend - p
+            if mx >= 0 and take > mx - t:
+                take = mx - t
+            t += take
+            p += take
+            if p == rend:
+                r += 1
+            else:
+                break
+            if mx >= 0 and t >= mx:
+                break
+        if t < mins[k]:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def anchor_walk(cand, sym, start, luts, mins, maxs, j):  # pragma: no cover - compiled
+    """The stretch starts of a piece whose elements ``0..j`` are unbounded runs of pairwise
+    disjoint consecutive sets, from the runs ``cand`` where element ``j``'s stretch may end
+    (suffix-index anchors: a run of its set followed by one of the next element's set outside
+    it; chain.py ``_anchored_starts``).
+
+    A candidate is kept when it is the last run of a stretch of
+    element ``j``'s set, and the elements after ``j`` match from the next run; it is then
+    walked back, element by element, to the first run of element 0's stretch (each earlier
+    stretch must end just before the later one begins). Returns those first runs (int64,
+    unsorted, possibly repeated). luts/mins/maxs: the piece's ``kernel``.
+    """
+    n = cand.shape[0]
+    E = mins.shape[0]
+    last = sym.shape[0] - 1
+    out = np.empty(n, dtype=np.int64)
+    k = 0
+    for i in range(n):
+        c = np.int64(cand[i])
+        if not luts[j, sym[c]]:
+            continue
+        nx = c + 1 if c < last else last  # a separator is in no set: a motion's end ends a stretch
+        if luts[j, sym[nx]]:
+            continue
+        if j + 1 < E and not _fits(sym, start, luts, mins, maxs, j + 1, start[c + 1], c + 1):
+            continue
+        cur = c
+        good = True
+        for e in range(j, -1, -1):
+            while cur > 0 and luts[e, sym[cur - 1]]:
+                cur -= 1
+            if e:
+                if cur > 0 and luts[e - 1, sym[cur - 1]]:
+                    cur -= 1
+                else:
+                    good = False
+                    break
+        if good:
+            out[k] = cur
+            k += 1
+    return out[:k]
+
+
 @njit(cache=True, nogil=True)
 def greedy_rows(motion, start, end, hi):  # pragma: no cover - compiled
     """Rule 1 (leftmost, non-overlapping) over accepted matches sorted by motion and start:
@@ -110,3 +179,5 @@ def warm_up() -> None:
     for parts in (True, False):
         walk_rows(sym, start, luts, one + 1, one - 1, one - 1, one, one, parts)
     greedy_rows(np.zeros(1, dtype=np.int32), one, one, one)
+    for cand in (one, np.zeros(1, dtype=np.int32)):  # anchors: int32 suffix-array slices or int64
+        anchor_walk(cand, sym, start, luts, one + 1, one - 1, 0)
