@@ -168,8 +168,10 @@ def synthetic_noise(alphabets: dict[str, Alphabet], *, seed: int = 0) -> dict[st
 
 
 #: a key whose value distribution sensor noise moves by ``noise`` counts ``1 - NOISE_WEIGHT*noise``
-#: (floored at 0): 2 measured better than 1 on simulated Bandai replays (docs/quality.md)
-NOISE_WEIGHT = 2.0
+#: (floored at 0). With the noise measured after perform's denoising (``capture.denoise``; smaller
+#: figures than raw sensor frames) 3 measured best on Bandai: live fused 0.426 / 0.420 at 2, 0.447 /
+#: 0.438 at 3, 0.440 / 0.433 at 4 (two noise seeds), offline 0.479 / 0.488 / 0.489 (docs/quality.md)
+NOISE_WEIGHT = 3.0
 
 
 def robustness(stats: "KeyStats | None", key: str) -> float:

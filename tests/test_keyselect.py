@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from capture.keyselect import KeyStats, divergence, score_keys, select_keys
 from capture.querybuild import QueryParams
@@ -190,3 +191,11 @@ def test_a_key_holding_one_rare_value_scores_its_surprisal():
     assert {s.key: s.bits for s in score_keys(perf.sequences, al, params=P)}["rare"] == 0  # no statistics
     jitter = motion("j", rare=[1, 1, 1, 1, 8, 1, 1, 1, 1, 1], common=[1] * 10, other=[0] * 5 + [5] * 5)
     assert {s.key: s.bits for s in score_keys(jitter.sequences, al, stats=st, params=P)}["rare"] == 0
+
+
+def test_robustness_discounts_by_the_measured_noise_and_floors_at_zero():
+    from capture.keyselect import NOISE_WEIGHT, KeyStats, robustness
+
+    st = KeyStats({"a": np.ones(3, np.int64)}, 1, {"a": 0.1, "b": 1.0 / NOISE_WEIGHT + 0.01})
+    assert robustness(st, "a") == pytest.approx(1 - NOISE_WEIGHT * 0.1)
+    assert robustness(st, "b") == 0.0 and robustness(st, "unknown") == 1.0 and robustness(None, "a") == 1.0
