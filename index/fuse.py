@@ -19,7 +19,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from index.api import ElementMatch, Result, SearchPage, Searcher
+from index.api import ElementMatch, Result, SearchPage, Searcher, make_element_match, make_result
 from keys.errors import MotionkeysError
 
 #: a motion longer than the median is divided by ``(keyframes / median) ** LENGTH_ALPHA``: a
@@ -50,15 +50,23 @@ class AtomError(MotionkeysError):
         super().__init__(f"atom {atom + 1} of {atoms} ({text[:80]!r}): {cause}")
 
 
-def _atom_matches(atom: int, r: Result) -> tuple[ElementMatch, ...]:
+def _atom_matches(atom: int, r: Result) -> list[ElementMatch]:
     """``r``'s element matches with their paths moved under atom ``atom``: the atom's own
-    top element (path ``"0"``) becomes ``"<atom>"``, ``"0.2"`` becomes ``"<atom>.2"``."""
+    top element (path ``"0"``) becomes ``"<atom>"``, ``"0.2"`` becomes ``"<atom>.2"``.
+    Built with ``index.api.make_element_match`` (``dataclasses.replace`` per match was most
+    of the fusion's time)."""
     out = []
+    mk, prefix = make_element_match, f"{atom}."
     for m in r.matches:
-        head, _, rest = m.path.partition(".")
-        path = (f"{atom}.{rest}" if rest else str(atom)) if head == "0" else f"{atom}.{m.path}"
-        out.append(replace(m, path=path))
-    return tuple(out)
+        p = m.path
+        if p == "0":
+            path = str(atom)
+        elif p.startswith("0."):
+            path = prefix + p[2:]
+        else:
+            path = prefix + p
+        out.append(mk(m.key, path, m.start_keyframe, m.end_keyframe, m.start_time, m.end_time))
+    return out
 
 
 #: rank key of a motion whose length is unknown (no ``keyframes``, or its id beyond them)
@@ -129,10 +137,17 @@ def fuse_results(result_lists: Sequence[Sequence[Result]], limit: int = 100,
     order = heapq.nsmallest(limit, total, key=key) if limit > 0 else []
     if rank_keys is not None:
         rank_keys.extend((score[m], hits[m], length.get(m), covered[m]) for m in order)
-    return [replace(best[m], score=score[m],
-                    matches=tuple(e for atom, seen in enumerate(per_atom) if m in seen
-                                  for e in _atom_matches(atom, seen[m])))
-            for m in order]
+    out = []
+    for m in order:
+        b = best[m]
+        matches: list[ElementMatch] = []
+        for atom, seen in enumerate(per_atom):
+            r = seen.get(m)
+            if r is not None:
+                matches += _atom_matches(atom, r)
+        out.append(make_result(b.motion_id, b.motion_name, b.start_keyframe, b.end_keyframe, b.start_time,
+                               b.end_time, score[m], tuple(matches)))
+    return out
 
 
 def fuse_pages(pages: Sequence["SearchPage | None"], *, limit: int = 100, keyframes: np.ndarray | None = None,
