@@ -214,6 +214,8 @@ def run_segments(symbols: np.ndarray, tolerance: int = 0) -> list[Segment]:
         return [Segment(int(s[0]), int(s[0]), 0, n - 1)]
     starts = np.concatenate(([0], change))
     ends = np.concatenate((change - 1, [n - 1]))
+    if tolerance <= 0:  # the runs are the segments
+        return [Segment(v, v, a, b) for v, a, b in zip(s[starts].tolist(), starts.tolist(), ends.tolist())]
     return [Segment(g.low, g.high, int(starts[g.start]), int(ends[g.end])) for g in segment_symbols(s[starts], tolerance)]
 
 
@@ -254,11 +256,14 @@ def score_keys(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet]
         if runs == 0 or (runs < p.min_segments and not single):  # never more segments than runs
             out.append(KeyScore(key, 0.0, runs))
             continue
+        robust = robustness(stats, key)
+        if robust <= 0.0:  # sensor noise moves it too much: it scores 0 whatever it shows (a third of the keys)
+            out.append(KeyScore(key, 0.0, runs))
+            continue
         tol = 0 if alphabet.names is not None else int(p.tolerance)
         # a key is judged on the segments that last (sensor jitter makes one-keyframe
         # segments, and a key that varies only by jitter characterises nothing)
         segs = drop_jitter(run_segments(symbols, tol), max(p.min_run, select_min_run), tol)
-        robust = robustness(stats, key)
         if len(segs) < p.min_segments:
             # one lasting value band: worth its surprisal when rare (QueryParams.single_bits)
             bits = 0.0
