@@ -22,6 +22,7 @@ from .api import SearchPage
 from .format import IndexFiles, read_index
 from .query.sets import intersect_hits
 from .suffix import MAX_STATES, keep_members, unique_ids
+from .suffix import warm_up as suffix_warm_up
 
 #: limits every query runs under (the server may pass a smaller time budget)
 MAX_QUERY_CHARS = 4096
@@ -379,6 +380,7 @@ class Index:
         t0 = time.perf_counter()
         walk.warm_up()  # the compiled loops (loaded from numba's cache after the first time)
         sets.warm_up()
+        suffix_warm_up()
         for k in (self.files.keys if keys is None else keys):
             self.source.run_arrays(k)
             self.source.key_text(k)

@@ -30,11 +30,12 @@ Arrays (``r`` runs in total, ``M`` motions, ``N = r + M``):
 """
 from __future__ import annotations
 
-from bisect import bisect_left, bisect_right
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Sequence
 
 import numpy as np
+from numba import njit
 
 from index.query.sets import keep_members, sorted_unique as unique_ids  # noqa: F401 (engine and tests use them from here)
 
@@ -200,36 +201,60 @@ class KeySuffixIndex:
         returns those nodes: every match passes through one of them, so the answer stays a
         superset (it just filters on a prefix of the factor).
         """
-        return _merge([(lo, hi) for lo, hi, _ in self._walk(factor, max_states)])
+        lo, hi, _, _, fin = self._walk_nodes(factor, max_states)
+        return _merge(list(zip(lo[fin].tolist(), hi[fin].tolist())))
 
     def _walk(self, factor, max_states: int) -> list[tuple[int, int, tuple]]:
         """The trie walk behind ``ranges``: finished nodes ``(lo, hi, counts)``, where
-        ``counts[i]`` is how many factor elements the node's ``i``-th run absorbed."""
-        m = len(factor)
-        if m == 0:
+        ``counts[i]`` is how many factor elements the node's ``i``-th run absorbed.
+
+        Compiled (``_trie_walk``): at each depth, every live node is narrowed to the
+        children whose symbol is in its next set by two binary searches per symbol over the
+        node's range; a run may absorb several consecutive elements holding its symbol
+        (``_absorb``'s rule). Nodes record their parent, and a finished node's counts are
+        read back along that chain."""
+        if not len(factor):
             return [(0, len(self.sa), ())]
-        text, sa, lcp = memoryview(self.text), memoryview(self.sa), self.lcp
-        sets = [sorted(s) for s in factor]
-        done: list[tuple[int, int, tuple]] = []
-        # level 0: the root's children come from the counts table
-        states: list[tuple[int, int, int, tuple]] = []  # (lo, hi, next factor position, counts)
-        for c in sets[0]:
-            if 0 <= c < len(self.counts) - 1:
-                lo, hi = int(self.counts[c]), int(self.counts[c + 1])
-                if lo < hi:
-                    _absorb(factor, 0, c, lo, hi, (), states, done)
-        depth = 1
-        while states:
-            if len(states) > max_states:
-                done.extend((lo, hi, counts) for lo, hi, _, counts in states)
-                break
-            nxt: list[tuple[int, int, int, tuple]] = []
-            for lo, hi, pos, counts in states:
-                for c, clo, chi in _children(text, sa, lcp, lo, hi, depth, sets[pos], self.sep):
-                    _absorb(factor, pos, c, clo, chi, counts, nxt, done)
-            states = nxt
-            depth += 1
-        return done
+        return self._counts_of(*self._walk_nodes(factor, max_states))
+
+    def _walk_nodes(self, factor, max_states: int):
+        """``_trie_walk``'s arrays for a non-empty factor (lo, hi, parent, took, fin)."""
+        if not len(factor):
+            z = np.zeros(1, dtype=np.int64)
+            return z, z + len(self.sa), z - 1, z, z
+        size = len(self.counts) - 1  # symbols outside the alphabet occur nowhere
+        flat, ptr = [], [0]
+        for st in factor:
+            flat.extend(sorted(x for x in st if 0 <= x < size))
+            ptr.append(len(flat))
+        return _trie_walk(self._text_view, self._sa_view, self._counts_view, np.array(flat, dtype=np.int64),
+                          np.array(ptr, dtype=np.int64), max_states)
+
+    @staticmethod
+    def _counts_of(lo, hi, parent, took, fin) -> list[tuple[int, int, tuple]]:
+        """The finished nodes ``(lo, hi, counts)`` of a walk's arrays, counts read back along
+        each node's chain of parents."""
+        lo, hi, parent, took = lo.tolist(), hi.tolist(), parent.tolist(), took.tolist()
+        out = []
+        for i in fin.tolist():
+            counts, j = [], i
+            while j >= 0:
+                counts.append(took[j])
+                j = parent[j]
+            out.append((lo[i], hi[i], tuple(reversed(counts))))
+        return out
+
+    @cached_property
+    def _text_view(self) -> np.ndarray:
+        return np.asarray(self.text).view(np.ndarray)
+
+    @cached_property
+    def _sa_view(self) -> np.ndarray:
+        return np.asarray(self.sa).view(np.ndarray)
+
+    @cached_property
+    def _counts_view(self) -> np.ndarray:
+        return np.asarray(self.counts, dtype=np.int64).view(np.ndarray)
 
     def keyframe_hits(self, factor: Sequence[frozenset[int]], max_states: int = MAX_STATES,
                       max_fraction: float = 0.25) -> np.ndarray | None:
@@ -239,8 +264,9 @@ class KeySuffixIndex:
         being cut short (``max_states``) and under ``LENGTH_CHECK_MAX`` suffixes this is
         exact keyframe-level containment.
         """
-        done = self._walk(factor, max_states)
-        merged = _merge([(lo, hi) for lo, hi, _ in done])
+        nodes = self._walk_nodes(factor, max_states)
+        lo, hi, fin = nodes[0], nodes[1], nodes[4]
+        merged = _merge(list(zip(lo[fin].tolist(), hi[fin].tolist())))
         total = sum(hi - lo for lo, hi in merged)
         if total > max_fraction * len(self.sa):
             return None
@@ -248,6 +274,7 @@ class KeySuffixIndex:
             # checking lengths costs a gather per suffix; past this many it is not worth it
             # (such a factor filters little), and the run-level answer is a superset
             return self.motion_hits(merged, max_fraction)
+        done = self._counts_of(*nodes) if len(factor) else [(0, len(self.sa), ())]
         run_len = np.asarray(self.run_len).view(np.ndarray)
         parts = []
         for lo, hi, counts in done:
@@ -307,39 +334,128 @@ def _absorb(factor, pos: int, c: int, lo: int, hi: int, counts: tuple, out: list
         p += 1
 
 
-def _children(text, sa, lcp: np.ndarray, lo: int, hi: int, depth: int, symbols: list[int], sep: int):
-    """Yield (c, lo_c, hi_c) for each symbol c of ``symbols`` that extends the node sa[lo:hi]
-    (all its suffixes share ``depth`` runs)."""
-    if hi - lo <= 64 and depth < LCP_CAP:
-        # small node: its child boundaries are where lcp == depth (a contiguous scan)
-        cuts = np.flatnonzero(np.asarray(lcp[lo + 1 : hi]) == depth) + lo + 1
-        bounds = [lo, *cuts.tolist(), hi]
-        wanted = set(symbols)
-        for a, b in zip(bounds[:-1], bounds[1:]):
-            c = text[sa[a] + depth]
-            if c in wanted:
-                yield c, a, b
-        return
-    key = _CharAt(text, sa, depth)
-    for c in symbols:
-        if c >= sep:
-            continue
-        a = bisect_left(key, c, lo, hi)
-        b = bisect_right(key, c, a, hi)
-        if a < b:
-            yield c, a, b
+@njit(cache=True, nogil=True)
+def _trie_walk(text, sa, counts, syms, ptr, max_states):  # pragma: no cover - compiled
+    """``KeySuffixIndex._walk`` compiled. Nodes are rows of growing arrays (lo, hi, parent
+    node, elements its run absorbed, next factor position); returns (lo, hi, parent, took)
+    of every node made and the rows of the finished ones, in the order the Python walk
+    finished them (``fin``). syms/ptr: factor element ``i``'s symbols (sorted, inside the
+    alphabet) are ``syms[ptr[i]:ptr[i + 1]]``."""
+    m = ptr.shape[0] - 1
+    cap = 64
+    lo = np.empty(cap, dtype=np.int64)
+    hi = np.empty(cap, dtype=np.int64)
+    parent = np.empty(cap, dtype=np.int64)
+    took = np.empty(cap, dtype=np.int64)
+    nxt_pos = np.empty(cap, dtype=np.int64)
+    fin = np.empty(cap, dtype=np.int64)
+    n = 0
+    nf = 0
+    live = np.empty(cap, dtype=np.int64)  # nodes alive at this depth
+    nl = 0
+    depth = 0
+    while True:
+        # children of every live node (depth 0: the root, from the counts table)
+        new_live = np.empty(max(16, 4 * nl + 16), dtype=np.int64)
+        nn = 0
+        for li in range(nl if depth > 0 else 1):
+            if depth == 0:
+                pos, plo, phi, pi = 0, 0, 0, -1
+            else:
+                pi = live[li]
+                pos, plo, phi = nxt_pos[pi], lo[pi], hi[pi]
+            for q in range(ptr[pos], ptr[pos + 1]):
+                c = syms[q]
+                if depth == 0:
+                    a, b = counts[c], counts[c + 1]
+                else:
+                    a, b = plo, phi
+                    while a < b:  # first suffix whose symbol at depth is >= c
+                        h = (a + b) >> 1
+                        if text[sa[h] + depth] < c:
+                            a = h + 1
+                        else:
+                            b = h
+                    s0 = a
+                    b = phi
+                    while a < b:  # first suffix whose symbol at depth is > c
+                        h = (a + b) >> 1
+                        if text[sa[h] + depth] <= c:
+                            a = h + 1
+                        else:
+                            b = h
+                    plo = a  # the next (larger) symbol lies after this child
+                    a, b = s0, a
+                if a >= b:
+                    continue
+                # _absorb: the run of c takes factor[pos], and the following elements
+                # holding c, each stopping point a node
+                p = pos + 1
+                while True:
+                    if n == lo.shape[0]:
+                        k = 2 * n
+                        lo2 = np.empty(k, dtype=np.int64)
+                        lo2[:n] = lo
+                        lo = lo2
+                        hi2 = np.empty(k, dtype=np.int64)
+                        hi2[:n] = hi
+                        hi = hi2
+                        pa2 = np.empty(k, dtype=np.int64)
+                        pa2[:n] = parent
+                        parent = pa2
+                        tk2 = np.empty(k, dtype=np.int64)
+                        tk2[:n] = took
+                        took = tk2
+                        np2 = np.empty(k, dtype=np.int64)
+                        np2[:n] = nxt_pos
+                        nxt_pos = np2
+                    lo[n], hi[n], parent[n], took[n], nxt_pos[n] = a, b, pi, p - pos, p
+                    if p == m:
+                        if nf == fin.shape[0]:
+                            f2 = np.empty(2 * nf, dtype=np.int64)
+                            f2[:nf] = fin
+                            fin = f2
+                        fin[nf] = n
+                        nf += 1
+                        n += 1
+                        break
+                    if nn == new_live.shape[0]:
+                        nl2 = np.empty(2 * nn, dtype=np.int64)
+                        nl2[:nn] = new_live
+                        new_live = nl2
+                    new_live[nn] = n
+                    nn += 1
+                    n += 1
+                    held = False  # does the next element hold c too (then the run may take it)
+                    for x in range(ptr[p], ptr[p + 1]):
+                        if syms[x] == c:
+                            held = True
+                    if not held:
+                        break
+                    p += 1
+        live, nl = new_live, nn
+        depth += 1
+        if nl == 0:
+            break
+        if nl > max_states:
+            # too wide: the live nodes answer for the prefix walked so far
+            for li in range(nl):
+                if nf == fin.shape[0]:
+                    f2 = np.empty(2 * nf, dtype=np.int64)
+                    f2[:nf] = fin
+                    fin = f2
+                fin[nf] = live[li]
+                nf += 1
+            break
+    return lo[:n], hi[:n], parent[:n], took[:n], fin[:nf]
 
 
-class _CharAt:
-    """The sequence ``i -> text[sa[i] + depth]`` (sorted within a trie node), for bisect."""
-
-    __slots__ = ("text", "sa", "depth")
-
-    def __init__(self, text, sa, depth: int):
-        self.text, self.sa, self.depth = text, sa, depth
-
-    def __getitem__(self, i: int) -> int:
-        return self.text[self.sa[i] + self.depth]
+def warm_up() -> None:
+    """Compile (or load the cached compilation of) the trie walk for both text types."""
+    for dt in (np.uint8, np.uint16):
+        text = np.array([0, np.iinfo(dt).max], dtype=dt)
+        _trie_walk(text, np.zeros(1, dtype=np.int32), np.array([0, 1], dtype=np.int64),
+                   np.zeros(2, dtype=np.int64), np.array([0, 1, 2], dtype=np.int64), 64)
 
 
 def _merge(ranges: list[tuple[int, int]]) -> list[tuple[int, int]]:

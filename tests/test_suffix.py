@@ -193,3 +193,79 @@ def test_compiled_intersection_equals_numpy(seed, n, k, big, dtype):
     ids = np.unique(rng.integers(0, n, size)).astype(np.int64)
     want = ids[np.isin(ids, hits[-1])]
     assert np.array_equal(keep_members(ids, hits[-1], n), want)
+
+
+def _reference_walk(ix, factor, max_states):
+    """The trie walk as it was in Python (bisect over ``text[sa[i] + depth]``, a scan of
+    LCPs in small nodes), the oracle of the compiled ``KeySuffixIndex._walk``."""
+    from bisect import bisect_left, bisect_right
+
+    class CharAt:
+        def __init__(self, depth):
+            self.depth = depth
+
+        def __getitem__(self, i):
+            return int(ix.text[ix.sa[i] + self.depth])
+
+    def children(lo, hi, depth, symbols):
+        if hi - lo <= 64 and depth < 255:
+            cuts = np.flatnonzero(np.asarray(ix.lcp[lo + 1:hi]) == depth) + lo + 1
+            bounds = [lo, *cuts.tolist(), hi]
+            for a, b in zip(bounds[:-1], bounds[1:]):
+                c = int(ix.text[ix.sa[a] + depth])
+                if c in symbols:
+                    yield c, a, b
+            return
+        for c in symbols:
+            if c >= ix.sep:
+                continue
+            a = bisect_left(CharAt(depth), c, lo, hi)
+            b = bisect_right(CharAt(depth), c, a, hi)
+            if a < b:
+                yield c, a, b
+
+    def absorb(pos, c, lo, hi, counts, out, done):
+        p = pos + 1
+        while True:
+            if p == len(factor):
+                done.append((lo, hi, counts + (p - pos,)))
+                return
+            out.append((lo, hi, p, counts + (p - pos,)))
+            if c not in factor[p]:
+                return
+            p += 1
+
+    if not factor:
+        return [(0, len(ix.sa), ())]
+    sets = [sorted(s) for s in factor]
+    done, states = [], []
+    for c in sets[0]:
+        if 0 <= c < len(ix.counts) - 1 and ix.counts[c] < ix.counts[c + 1]:
+            absorb(0, c, int(ix.counts[c]), int(ix.counts[c + 1]), (), states, done)
+    depth = 1
+    while states:
+        if len(states) > max_states:
+            done.extend((lo, hi, counts) for lo, hi, _, counts in states)
+            break
+        nxt = []
+        for lo, hi, pos, counts in states:
+            for c, a, b in children(lo, hi, depth, sets[pos]):
+                absorb(pos, c, a, b, counts, nxt, done)
+        states = nxt
+        depth += 1
+    return done
+
+
+@settings(max_examples=80, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), m=st.integers(0, 7), sigma=st.integers(2, 12),
+       max_states=st.sampled_from([1, 3, 64, 4096]), width=st.integers(1, 4), runs=st.floats(0.0, 0.9))
+def test_compiled_trie_walk_equals_the_python_walk(seed, m, sigma, max_states, width, runs):
+    """The compiled walk finds the same nodes, with the same absorbed counts, in the same
+    order, as the Python walk it replaced: wide and narrow sets, repeated symbols (a run
+    absorbing several elements), the state cap, symbols outside the alphabet."""
+    rng = np.random.default_rng(seed)
+    sym, off = random_db(rng, sigma, motions=30, max_len=40, run_p=runs)
+    ix = build_key_index(sym, off, sigma)
+    factor = [frozenset(rng.choice(sigma + 1, size=min(width, sigma + 1), replace=False).tolist())
+              for _ in range(m)]
+    assert ix._walk(factor, max_states) == _reference_walk(ix, factor, max_states)
