@@ -167,6 +167,19 @@ def test_paging_and_limits(databases):
         index.search("support: " + " ".join(["BF"] * 3000))
 
 
+def test_small_pages_of_many_ranked_matches(databases):
+    """A page much smaller than the matches ranks only the rows that can reach it (a cut
+    at the page's last score): every page is the same slice of the whole ranking."""
+    for index, oracle in databases:
+        for q in ("disp.right_hand: (4~3)", "com_disp: (4~2)+", "support: _"):
+            everything = oracle.search(q, limit=MAX_LIMIT).results
+            assert len(everything) > 12  # so that pages of up to 3 take the cut
+            for offset, limit in ((0, 1), (0, 3), (1, 2), (2, 1), (len(everything) - 2, 5)):
+                page = index.search(q, limit=limit, offset=offset)
+                assert page.results == everything[offset:offset + limit], (q, offset, limit)
+                assert page.total == len(everything)
+
+
 def test_time_budget_is_enforced(databases):
     index, _ = databases[0]
     with pytest.raises(QueryTimeout):

@@ -193,8 +193,18 @@ class CompiledQuery:
         total = len(cm.motion)
         if total > max_results:
             raise QueryLimitError(f"query matches more than {max_results} sub-clips; make it more specific")
-        order = np.lexsort((cm.start, cm.motion, cm.start - cm.end, -np.round(cm.score, 6)))
         stop = total if limit is None else offset + limit
+        neg = -np.round(cm.score, 6)
+        rows = None
+        if stop * 4 < total:
+            # only the page is wanted: rank the rows that can reach it, those whose score is
+            # at least the stop-th best (ties at that score all kept, so the order is the same)
+            cut = np.partition(neg, stop - 1)[stop - 1] if stop else neg.min()
+            rows = np.flatnonzero(neg <= cut)
+        if rows is None or len(rows) * 2 > total:
+            order = np.lexsort((cm.start, cm.motion, cm.start - cm.end, neg))
+        else:
+            order = rows[np.lexsort((cm.start[rows], cm.motion[rows], cm.start[rows] - cm.end[rows], neg[rows]))]
         page = ch.results(order[offset:stop], source.motion_name)
         return page, total
 
