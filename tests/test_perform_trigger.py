@@ -187,3 +187,28 @@ def test_performer_extracts_the_denoised_frames(alphabets, monkeypatch):
             assert np.array_equal(got[k].symbols, want[k].symbols), (params, k)
             assert np.array_equal(got[k].frames, want[k].frames), (params, k)
     assert any(not np.array_equal(seen[0][k].symbols, seen[1][k].symbols) for k in seen[0])
+
+
+def test_frames_accepted_before_finish_give_the_pushed_sequences(alphabets):
+    """capture.perform.accept_frames (the denoiser's tail, one pass in finish) == push one by one."""
+    from capture.perform import accept_frames
+    from keys.stream import StreamingExtractor
+
+    frames = _frames(100, seed=9)
+    conf = np.ones(15, np.float32)
+    conf[6] = 0.0  # a lost joint in the tail: held alike
+    frames[90] = CleanFrame(frames[90].positions, conf)
+    for cut in (20, 60, 75):  # before the body is measured, mid-way, near the end
+        a, b = StreamingExtractor(alphabets=alphabets), StreamingExtractor(alphabets=alphabets)
+        for i, f in enumerate(frames[:cut]):
+            a.push(f.positions, i / 30, f.confidence)
+            b.push(f.positions, i / 30, f.confidence)
+        for i, f in enumerate(frames[cut:], cut):
+            a.push(f.positions, i / 30, f.confidence)
+        accept_frames(b, [(f.positions, f.confidence) for f in frames[cut:]])
+        a.finish()
+        b.finish()
+        sa, sb = a.sequences(), b.sequences()
+        assert b.frames_received == a.frames_received == len(frames)
+        for k in sa:
+            assert np.array_equal(sa[k].symbols, sb[k].symbols) and np.array_equal(sa[k].frames, sb[k].frames), (cut, k)
