@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 import zmq
+import zmq.backend
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -58,6 +59,9 @@ MIX = [
 KEYS = ["support", "disp.right_hand", "disp.left_foot", "com_disp", "weight.right_hand", "shape.body",
         "action.right_arm", "balance"]
 LIMIT = 20
+
+_send, _recv = zmq.backend.Socket.send, zmq.backend.Socket.recv  # without pyzmq's Python layer
+_SNDMORE = int(zmq.SNDMORE)
 
 
 def real_corpus(hours: float, cache: Path) -> tuple[Path, list[str]] | None:
@@ -155,6 +159,7 @@ class ReplyChecker:
             # after the id up to elapsed_ms's value, and after that value ("0")
             self.parts[q] = (frame[len(self.HEAD):cut], frame[cut + 1:])
         self.parsed = 0  # frames that needed parsing
+        self.engine_ms = 0.0  # the sum of the right replies' elapsed_ms (the engine's own time)
 
     def check(self, frame: bytes, outstanding: dict) -> tuple[str | None, float | None, bool | str]:
         """(query, send time, verdict) of one reply frame, popping its id from ``outstanding``
@@ -167,8 +172,9 @@ class ReplyChecker:
             q, _ = outstanding.get(rid, (None, None))
             if q is not None:
                 head, tail = self.parts[q]
-                if frame.startswith(head, end) and frame.endswith(tail) \
-                        and self.NUMBER.fullmatch(frame, end + len(head), len(frame) - len(tail)):
+                number = self.NUMBER.fullmatch(frame, end + len(head), len(frame) - len(tail))
+                if number and frame.startswith(head, end) and frame.endswith(tail):
+                    self.engine_ms += float(number.group())
                     return (*outstanding.pop(rid), True)
         self.parsed += 1
         doc = protocol.loads(frame, "json")
@@ -179,9 +185,11 @@ class ReplyChecker:
             error = doc.get("error")
             return q, t_sent, str(error.get("code", "?") if isinstance(error, dict) else "?")
         result = doc.get("result")
-        if isinstance(result, dict):
-            result.pop("elapsed_ms", None)
-        return q, t_sent, q is not None and result == self.expected[q]
+        elapsed = result.pop("elapsed_ms", 0.0) if isinstance(result, dict) else 0.0
+        right = q is not None and result == self.expected[q]
+        if right and isinstance(elapsed, (int, float)):
+            self.engine_ms += elapsed
+        return q, t_sent, right
 
 
 def start_server(index: Path, searcher: str, workers: int, budget_s: float) -> tuple[subprocess.Popen, str]:
@@ -237,7 +245,8 @@ def load(endpoint: str, clients: int, seconds: float, expected: dict[str, dict],
         rid = f"{i}.{sent}"
         sent += 1
         outstanding[rid] = (q, t_sched)
-        socks[i].send_multipart([b"", protocol.encode_request(rid, "query", {"q": q, "limit": LIMIT})])
+        _send(socks[i], b"", _SNDMORE)
+        _send(socks[i], protocol.encode_request(rid, "query", {"q": q, "limit": LIMIT}), 0)
 
     t_start = time.perf_counter()
     end = t_start + seconds
@@ -262,25 +271,26 @@ def load(endpoint: str, clients: int, seconds: float, expected: dict[str, dict],
             break
         # at least 1 ms: a zero timeout would spin and steal the server's CPU; sends that
         # fall due meanwhile go out together and their latency counts from their due time
+        # one message per readable socket and poll (the poll is level-triggered: a socket with
+        # more is readable again at once), read through pyzmq's Cython layer as Frames: the
+        # generator shares the server's cores, so its Python per reply is kept small
         for sock, _ in poller.poll(max(1, int(wait * 1000))):
-            while True:
-                try:
-                    frames = sock.recv_multipart(zmq.NOBLOCK)
-                except zmq.Again:
-                    break
-                t = time.perf_counter()
-                try:
-                    q, t_sent, verdict = checker.check(frames[-1], outstanding)
-                except ValueError:  # not a reply at all
-                    q, t_sent, verdict = None, None, False
-                if isinstance(verdict, str):
-                    errors[verdict] = errors.get(verdict, 0) + 1
-                elif not verdict:
-                    wrong += 1
-                t_sent = t if t_sent is None else t_sent
-                latencies.append(t - t_sent)
-                if rate is None and t < end:
-                    send(index_of[sock], t)
+            frame = _recv(sock, 0, False)
+            while frame.more:  # the empty delimiter, then the reply
+                frame = _recv(sock, 0, False)
+            t = time.perf_counter()
+            try:
+                q, t_sent, verdict = checker.check(frame.bytes, outstanding)
+            except ValueError:  # not a reply at all
+                q, t_sent, verdict = None, None, False
+            if isinstance(verdict, str):
+                errors[verdict] = errors.get(verdict, 0) + 1
+            elif not verdict:
+                wrong += 1
+            t_sent = t if t_sent is None else t_sent
+            latencies.append(t - t_sent)
+            if rate is None and t < end:
+                send(index_of[sock], t)
     elapsed = min(time.perf_counter(), end) - t_start
     generator_cpu = time.process_time() - g0
     for s in socks:
@@ -291,7 +301,8 @@ def load(endpoint: str, clients: int, seconds: float, expected: dict[str, dict],
     return {"clients": clients, "mode": "closed" if rate is None else f"{rate:g}/s", "replies": len(latencies),
             "qps": answered / max(elapsed, 1e-9), "p50": pct(50), "p99": pct(99), "max": pct(100),
             "lost": len(outstanding), "wrong": wrong, "errors": errors, "generator_cpu": generator_cpu,
-            "generator_stall_ms": stall * 1e3, "parsed": checker.parsed}
+            "generator_stall_ms": stall * 1e3, "parsed": checker.parsed,
+            "engine_us": checker.engine_ms * 1e3 / max(answered, 1)}
 
 
 def cpu_seconds(pid: int) -> float:

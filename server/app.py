@@ -5,7 +5,8 @@ query holds the GIL for most of its time; threads would give one core of through
 one long query slow every other. Worker processes each memory-map the same index files, so the
 page cache holds the index once however many workers there are, two cores give two queries at
 once, and a runaway query (one that ignores its time budget, or crashes) can be killed and
-its worker replaced without touching anybody else.
+its worker replaced without touching anybody else. Each worker talks to the broker over its
+own Unix socket (``server.channel``), not ZeroMQ: a ZeroMQ hop costs two I/O threads' wakeups.
 
 The broker (this module, one thread) does only cheap things: it reads and validates every
 request (``server.protocol``), answers ``ping`` and ``info`` itself, queues queries (``query``
@@ -23,25 +24,33 @@ from __future__ import annotations
 import itertools
 import logging
 import os
-import shutil
 import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import time
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import zmq
+import zmq.backend
 
 from keys.errors import MotionkeysError
-from server import protocol
+from server import channel, protocol
+from server.channel import ChannelClosed
 from server.protocol import Limits, Request
 from server.worker import DEFAULT_SEARCHER
 
 log = logging.getLogger("motionkeys.server")
+
+# pyzmq's Cython socket methods and plain int flags, for the front end's hot path (see
+# Server._drain_frontend)
+_zmq_base = getattr(zmq.backend, "Socket", zmq.Socket)
+if not issubclass(zmq.Socket, _zmq_base):  # pragma: no cover - another pyzmq layout
+    _zmq_base = zmq.Socket
+_send, _recv = _zmq_base.send, _zmq_base.recv
+_NOBLOCK, _SNDMORE_NOBLOCK = int(zmq.NOBLOCK), int(zmq.SNDMORE | zmq.NOBLOCK)
 
 
 @dataclass(frozen=True)
@@ -68,6 +77,7 @@ class _Worker:
     ident: bytes
     generation: int
     proc: subprocess.Popen
+    link: "channel.Channel | None"  # None once closed
     state: str = "starting"  # starting -> idle <-> busy -> stopping
     job: "_Job | None" = None
     retiring: bool = False
@@ -116,6 +126,7 @@ class Server:
         self._served = 0
         self._next_liveness = 0.0
         self._slots = itertools.count()
+        self._links: dict[int, _Worker] = {}  # worker socket fd -> worker
 
     # --- lifecycle ------------------------------------------------------------------------
 
@@ -124,8 +135,6 @@ class Server:
         from server.curve import check_bind, server_auth
 
         check_bind(self.config.bind, self.config.allow_remote, self.config.curve_dir)
-        self._ipc_dir = tempfile.mkdtemp(prefix="motionkeys-")  # mode 0700: only us
-        self._backend_ep = f"ipc://{self._ipc_dir}/workers"
         self._ctx = zmq.Context(1)
         self._auth = None
         try:
@@ -139,14 +148,10 @@ class Server:
                 self._frontend.bind(self.config.bind)
             except zmq.ZMQError as exc:
                 raise MotionkeysError(f"cannot bind {self.config.bind}: {exc}") from None
-            self._backend = self._ctx.socket(zmq.ROUTER)
-            self._backend.setsockopt(zmq.LINGER, 0)
-            self._backend.bind(self._backend_ep)
             self._poll_all = zmq.Poller()
-            self._poll_backend = zmq.Poller()
+            self._poll_backend = zmq.Poller()  # the same without the front end: while starting
             with _SignalPipe() as signals:
                 for poller in (self._poll_all, self._poll_backend):
-                    poller.register(self._backend, zmq.POLLIN)
                     poller.register(signals.fileno, zmq.POLLIN)
                 self._poll_all.register(self._frontend, zmq.POLLIN)
                 if self._start(signals):
@@ -182,13 +187,13 @@ class Server:
                 break
 
     def _shutdown(self) -> None:
-        """Stop every worker (STOP, then kill after 2 s), close sockets, remove the ipc dir."""
+        """Stop every worker (STOP, then kill after 2 s), close sockets."""
         workers = self._all_workers()
         for w in workers:
             if w.proc.poll() is None:
                 try:
-                    self._backend.send_multipart([w.ident, b"S"], zmq.NOBLOCK)
-                except (zmq.ZMQError, AttributeError):
+                    w.link.send(b"S")
+                except ChannelClosed:
                     pass
         deadline = time.monotonic() + 2.0
         for w in workers:
@@ -197,40 +202,65 @@ class Server:
             except subprocess.TimeoutExpired:
                 w.proc.kill()
                 w.proc.wait()
+            self._close_link(w)
         if self._auth is not None:
             self._auth.stop()
-        for name in ("_frontend", "_backend"):
-            sock = getattr(self, name, None)
-            if sock is not None:
-                sock.close()
+        sock = getattr(self, "_frontend", None)
+        if sock is not None:
+            sock.close()
         if getattr(self, "_ctx", None) is not None:
             self._ctx.term()
-        shutil.rmtree(getattr(self, "_ipc_dir", ""), ignore_errors=True)
 
     # --- the poll loop --------------------------------------------------------------------
 
     def _poll(self, signals: "_SignalPipe", frontend: bool) -> None:
         poller = self._poll_all if frontend else self._poll_backend
-        events = dict(poller.poll(self._poll_timeout_ms()))
-        if signals.fileno in events:
-            for signum in signals.read():
-                self._on_signal(signum)
-        if self._backend in events:
-            self._drain(self._backend, self._on_backend)
-        if frontend and self._frontend in events:
-            self._drain(self._frontend, self._on_frontend)
+        frontend_ready = False
+        for what, _ in poller.poll(self._poll_timeout_ms()):
+            if what is self._frontend:
+                frontend_ready = frontend
+            elif what == signals.fileno:
+                for signum in signals.read():
+                    self._on_signal(signum)
+            else:
+                worker = self._links.get(what)
+                if worker is not None:
+                    self._read_worker(worker)
+        if frontend_ready:
+            self._drain_frontend()
         self._dispatch()
         self._check_deadlines()
 
-    @staticmethod
-    def _drain(sock: zmq.Socket, handle: Callable[[list[bytes]], None]) -> None:
-        # a bounded batch per turn, so that neither side can starve the other
+    def _drain_frontend(self) -> None:
+        """Read and handle the requests waiting on the front end: a bounded batch per turn, so
+        that the workers' replies are not starved. The socket is called through pyzmq's Cython
+        base class with int flags, and frames are read as ``Frame``s (whose ``more`` says
+        whether another follows): the Python layer of ``recv_multipart`` (flag enums, a
+        ``getsockopt`` per frame) cost as much as the rest of the broker's work on a request."""
+        sock = self._frontend
         for _ in range(256):
             try:
-                frames = sock.recv_multipart(zmq.NOBLOCK)
+                frame = _recv(sock, _NOBLOCK, False)
             except zmq.Again:
                 return
-            handle(frames)
+            frames = [frame.bytes]
+            while frame.more:
+                frame = _recv(sock, _NOBLOCK, False)
+                frames.append(frame.bytes)
+            self._on_frontend(frames)
+
+    def _read_worker(self, worker: "_Worker") -> None:
+        try:
+            messages = worker.link.read_messages()
+        except ChannelClosed:  # the worker has gone (exited, killed, or it crashed)
+            self._close_link(worker)
+            if worker.state not in ("gone", "stopping"):
+                status = worker.proc.poll()
+                self._on_worker_lost(worker, "worker process exited" + (
+                    f" with status {status}" if status is not None else " (its connection closed)"))
+            return
+        for message in messages:
+            self._on_backend(worker, message)
 
     def _poll_timeout_ms(self) -> int:
         now = time.monotonic()
@@ -262,8 +292,11 @@ class Server:
     # --- front end ------------------------------------------------------------------------
 
     def _reply(self, envelope: list[bytes], frame: bytes) -> None:
+        sock = self._frontend
         try:
-            self._frontend.send_multipart(envelope + [frame], zmq.NOBLOCK)
+            for part in envelope:
+                _send(sock, part, _SNDMORE_NOBLOCK)
+            _send(sock, frame, _NOBLOCK)
         except zmq.ZMQError as exc:  # peer gone or its queue full: its own retry will ask again
             log.debug("reply dropped: %s", exc)
         self._served += 1
@@ -324,7 +357,7 @@ class Server:
     # --- dispatch to workers --------------------------------------------------------------
 
     def _dispatch(self) -> None:
-        if self._current is None:
+        if self._current is None or not self._queue:
             return
         idle = [w for w in self._current.workers.values() if w.state == "idle"]
         now = time.monotonic()
@@ -349,13 +382,17 @@ class Server:
             job.deadline = now + remaining + max(self.config.hard_grace_s, 0.5 * remaining)
             worker.state, worker.job = "busy", job
             self._in_flight[job.token] = worker
-            self._backend.send_multipart([worker.ident, b"J" + job.token + payload])
+            try:
+                worker.link.send(b"J", job.token, payload)
+            except ChannelClosed as exc:  # it died since we last heard: the job goes to another
+                self._in_flight.pop(job.token, None)
+                worker.job = None
+                self._queue.appendleft(job)
+                self._on_worker_lost(worker, f"worker unreachable ({exc})")
 
-    def _on_backend(self, frames: list[bytes]) -> None:
-        worker = self._find_worker(frames[0])
-        if worker is None or len(frames) != 2 or not frames[1]:
+    def _on_backend(self, worker: "_Worker", message: bytes) -> None:
+        if not message:
             return
-        message = frames[1]
         kind = message[:1]
         if kind == b"D":
             busy = self._in_flight.pop(message[1:9], None)
@@ -391,13 +428,36 @@ class Server:
 
     def _spawn(self, gen: _Generation, slot: int) -> _Worker:
         ident = f"g{gen.number}w{slot}-{os.urandom(3).hex()}".encode()
-        cmd = [sys.executable, "-m", "server.worker", "--connect", self._backend_ep, "--identity", ident.decode(),
-               "--searcher", self.config.searcher, "--index", gen.index_path, "--generation", str(gen.number),
-               "--log-level", str(logging.getLogger().getEffectiveLevel())]
-        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL)
-        worker = _Worker(ident, gen.number, proc)
+        link, theirs = channel.pair()
+        try:
+            cmd = [sys.executable, "-m", "server.worker", "--fd", str(theirs.fileno()), "--identity", ident.decode(),
+                   "--searcher", self.config.searcher, "--index", gen.index_path, "--generation", str(gen.number),
+                   "--log-level", str(logging.getLogger().getEffectiveLevel())]
+            proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, pass_fds=(theirs.fileno(),))
+        except BaseException:
+            link.close()
+            raise
+        finally:
+            theirs.close()  # the worker holds it now: its end of file is the worker's exit
+        worker = _Worker(ident, gen.number, proc, link)
         gen.workers[ident] = worker
+        fd = link.fileno()
+        self._links[fd] = worker
+        for poller in (self._poll_all, self._poll_backend):
+            poller.register(fd, zmq.POLLIN)
         return worker
+
+    def _close_link(self, worker: "_Worker") -> None:
+        """Stop polling a worker's socket and close it (once)."""
+        if worker.link is None:
+            return
+        fd = worker.link.fileno()
+        if self._links.get(fd) is worker:
+            del self._links[fd]
+            for poller in (self._poll_all, self._poll_backend):
+                poller.unregister(fd)
+        worker.link.close()
+        worker.link = None
 
     def _start_reload(self, envelope: list[bytes] | None, request: Request | None) -> None:
         def refuse(code: str, message: str) -> None:
@@ -465,6 +525,9 @@ class Server:
         for worker in self._all_workers():
             if worker.state != "gone" and worker.proc.poll() is not None:
                 self._on_worker_lost(worker, f"worker process exited with status {worker.proc.returncode}")
+        for worker in self._retired:
+            if worker.proc.poll() is not None:
+                self._close_link(worker)
         self._retired = [w for w in self._retired if w.proc.poll() is None]
         if self._respawn_at and now >= self._respawn_at[0] and not self._draining:
             self._respawn_at.pop(0)
@@ -506,21 +569,16 @@ class Server:
 
     def _stop(self, worker: _Worker) -> None:
         worker.state = "stopping"
-        self._backend.send_multipart([worker.ident, b"S"])
+        try:
+            if worker.link is not None:
+                worker.link.send(b"S")
+        except ChannelClosed:  # gone already: the liveness check reaps it
+            pass
 
     @staticmethod
     def _kill(worker: _Worker) -> None:
         if worker.proc.poll() is None:
             worker.proc.kill()
-
-    def _find_worker(self, ident: bytes) -> _Worker | None:
-        for gen in (self._current, self._pending):
-            if gen is not None and ident in gen.workers:
-                return gen.workers[ident]
-        for worker in self._retired:
-            if worker.ident == ident:
-                return worker
-        return None
 
     def _generation_of(self, worker: _Worker) -> _Generation | None:
         for gen in (self._current, self._pending):

@@ -280,9 +280,9 @@ def decode_request(frame: bytes, limits: Limits = Limits()) -> Request:
     if not isinstance(params, dict):
         raise ProtocolError("bad_request", f"request field 'params' must be an object, got {_type_name(params)}",
                             request_id)
-    extra = sorted(set(doc) - {"v", "id", "op", "params"})
-    if extra:
-        raise ProtocolError("bad_request", f"unknown request field(s): {', '.join(map(str, extra))[:200]}", request_id)
+    if not doc.keys() <= _REQUEST_FIELDS:
+        extra = sorted(map(str, doc.keys() - _REQUEST_FIELDS))
+        raise ProtocolError("bad_request", f"unknown request field(s): {', '.join(extra)[:200]}", request_id)
     params = _VALIDATORS[op](params, limits, request_id)
     return Request(request_id, op, params, encoding)
 
@@ -324,12 +324,16 @@ def _int_param(params: dict, name: str, default: int, low: int, high: int, reque
     return value
 
 
+_REQUEST_FIELDS = frozenset(("v", "id", "op", "params"))
+_QUERY_PARAMS = frozenset(("q", "limit", "offset", "time_budget_ms"))
+
+
 def _query_params(params: dict, limits: Limits, request_id: Any) -> dict:
     """``q`` (text or JSON tree), ``limit``, ``offset`` and ``time_budget_ms`` -> normalised params
     with ``time_budget_s`` clamped to the server's maximum."""
-    extra = sorted(set(params) - {"q", "limit", "offset", "time_budget_ms"})
-    if extra:
-        raise ProtocolError("bad_request", f"unknown query param(s): {', '.join(map(str, extra))[:200]}", request_id)
+    if not params.keys() <= _QUERY_PARAMS:
+        extra = sorted(map(str, params.keys() - _QUERY_PARAMS))
+        raise ProtocolError("bad_request", f"unknown query param(s): {', '.join(extra)[:200]}", request_id)
     if "q" not in params:
         raise ProtocolError("bad_request", "query param 'q' (the query text or its JSON tree) is missing", request_id)
     q = params["q"]

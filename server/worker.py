@@ -2,7 +2,8 @@
 has a ``warm()``), answers jobs one at a time.
 
 Run by the broker (``server.app``) as ``python -m server.worker ...``; never by hand. It
-talks to the broker over a DEALER socket on a private ipc:// endpoint:
+talks to the broker over a Unix socket it inherits (``--fd``), one length-prefixed message at
+a time (``server.channel``):
 
     worker -> broker   "R" + json{generation, pid, info}      index opened (ready)
                        "F" + json{code, message}              index refused; the worker exits
@@ -11,11 +12,12 @@ talks to the broker over a DEALER socket on a private ipc:// endpoint:
                                                               op "query" or "fuse")
                        "S"                                    finish and exit (stop)
 
-One frame each way: a query costs the broker and the worker one send and one receive.
+One message each way: a query costs the broker and the worker one write and one read each.
 
 Workers ignore SIGINT/SIGTERM/SIGHUP: the broker decides when they stop (a Ctrl-C reaches
 the whole process group, and in-flight queries must still be answered), and a worker whose
-broker has gone away notices within a second and exits.
+broker has gone away reads the end of its socket and exits (at once when idle, after its
+query when busy).
 """
 from __future__ import annotations
 
@@ -24,14 +26,15 @@ import importlib
 import logging
 import os
 import signal
+import socket
 import sys
 from typing import Any, Callable
 
 import numpy as np
-import zmq
 
 from index.fuse import fuse_search
 from server import protocol
+from server.channel import Channel, ChannelClosed
 
 log = logging.getLogger("motionkeys.worker")
 
@@ -73,20 +76,16 @@ def answer(searcher: Any, job: dict, keyframes: Any = None) -> bytes:
         return protocol.error_reply(request_id, code, message, encoding)
 
 
-def serve(connect: str, identity: bytes, searcher_spec: str, index_path: str, generation: int) -> int:
-    """Open the index, report READY (or FAILED), then answer jobs until STOP."""
-    parent = os.getppid()
-    ctx = zmq.Context(1)
-    sock = ctx.socket(zmq.DEALER)
-    sock.setsockopt(zmq.IDENTITY, identity)
-    sock.setsockopt(zmq.LINGER, 2000)
-    sock.connect(connect)
+def serve(fd: int, identity: str, searcher_spec: str, index_path: str, generation: int) -> int:
+    """Open the index, report READY (or FAILED), then answer jobs until STOP (or until the
+    broker has gone)."""
+    link = Channel(socket.socket(fileno=fd))
     try:
         try:
             searcher = load_factory(searcher_spec)(index_path)
             warm = getattr(searcher, "warm", None)
             if callable(warm):  # optional: build what first queries would (Index: every key's runs)
-                log.debug("worker %s warmed its index in %.3f s", identity.decode(), warm() or 0.0)
+                log.debug("worker %s warmed its index in %.3f s", identity, warm() or 0.0)
             info = searcher.info()
             ready = protocol.dumps({"generation": generation, "pid": os.getpid(), "info": info})
             stats = (info.get("key_stats") or {}) if isinstance(info, dict) else {}
@@ -94,36 +93,31 @@ def serve(connect: str, identity: bytes, searcher_spec: str, index_path: str, ge
         except Exception as exc:
             code = protocol.error_code_for(exc)
             message = str(exc) if code != "internal" else f"{type(exc).__name__}: {exc}"
-            sock.send(b"F" + protocol.dumps({"code": code, "message": message}))
+            link.send(b"F", protocol.dumps({"code": code, "message": message}))
             return 1
-        sock.send(b"R" + ready)
-        sock.setsockopt(zmq.RCVTIMEO, 1000)  # a blocking recv is cheaper than poll + recv
+        link.send(b"R", ready)
         while True:
-            try:
-                message = sock.recv()
-            except zmq.Again:
-                if os.getppid() != parent:  # the broker died without telling us
-                    log.warning("broker gone; worker %s exits", identity.decode())
-                    return 0
-                continue
+            message = link.recv()
             if message[:1] == b"S":
                 return 0
             if message[:1] == b"J":
                 reply = answer(searcher, protocol.loads(message[9:], "json"), keyframes)
-                sock.send(b"D" + message[1:9] + reply)
+                link.send(b"D", message[1:9], reply)
+    except ChannelClosed:  # the broker died without telling us
+        log.warning("broker gone; worker %s exits", identity)
+        return 0
     finally:
         close = getattr(locals().get("searcher"), "close", None)
         if callable(close):
             close()
-        sock.close()
-        ctx.term()
+        link.close()
 
 
 def main(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
     parser = argparse.ArgumentParser(prog="python -m server.worker")
-    parser.add_argument("--connect", required=True)
+    parser.add_argument("--fd", type=int, required=True, help="the inherited Unix socket to the broker")
     parser.add_argument("--identity", required=True)
     parser.add_argument("--searcher", default=DEFAULT_SEARCHER)
     parser.add_argument("--index", required=True)
@@ -131,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--log-level", type=int, default=logging.WARNING)
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="motionkeys: %(levelname)s: %(message)s")
-    return serve(args.connect, args.identity.encode(), args.searcher, args.index, args.generation)
+    return serve(args.fd, args.identity, args.searcher, args.index, args.generation)
 
 
 if __name__ == "__main__":

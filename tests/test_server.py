@@ -659,3 +659,91 @@ def test_a_full_queue_answers_busy(fakes):
         assert list(replies)[0] == "refused"  # refused at once, not after the slow query
     finally:
         served.stop()
+
+
+# --- the broker <-> worker link (server.channel) ------------------------------------------
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from server import channel  # noqa: E402
+
+
+def read_all(link: channel.Channel, count: int, timeout: float = 5.0) -> list[bytes]:
+    sel = selectors.DefaultSelector()
+    sel.register(link.sock, selectors.EVENT_READ)
+    got: list[bytes] = []
+    deadline = time.monotonic() + timeout
+    while len(got) < count and time.monotonic() < deadline:
+        if sel.select(0.5):
+            got += link.read_messages()
+    return got
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.sampled_from([0, 1, 3, 4, 5, 1000, 65_535, 65_536, 65_541, 300_000]), min_size=1, max_size=6),
+       st.integers(0, 2**32 - 1))
+def test_channel_messages_arrive_whole_whatever_the_chunking(sizes, seed):
+    rng = np.random.default_rng(seed)
+    messages = [rng.integers(0, 256, n, dtype=np.uint8).tobytes() for n in sizes]
+    link, theirs = channel.pair()
+    peer = channel.Channel(theirs)
+    # the writer splits each message in two parts at random (send joins them, scatter-gather)
+    cuts = [int(rng.integers(0, len(m) + 1)) for m in messages]
+    writer = threading.Thread(target=lambda: [peer.send(m[:c], m[c:]) for m, c in zip(messages, cuts)])
+    writer.start()
+    try:
+        got = read_all(link, len(messages))
+    finally:
+        writer.join(10)
+    assert got == messages
+    peer.close()
+    with pytest.raises(channel.ChannelClosed):
+        for _ in range(100):  # end of file once everything was read
+            read_all(link, 1, timeout=0.2)
+    link.close()
+
+
+def test_channel_blocking_end_reads_what_the_broker_sends_and_sees_it_go():
+    link, theirs = channel.pair()
+    peer = channel.Channel(theirs)
+    link.send(b"J", b"\x00" * 8, b'{"id": 1}')
+    link.send(b"S")
+    assert peer.recv() == b"J" + b"\x00" * 8 + b'{"id": 1}' and peer.recv() == b"S"
+    link.close()
+    with pytest.raises(channel.ChannelClosed):
+        peer.recv()
+    peer.close()
+
+
+def test_channel_refuses_a_corrupt_length():
+    link, theirs = channel.pair()
+    theirs.sendall((channel.MAX_MESSAGE + 1).to_bytes(4, "little") + b"xx")
+    with pytest.raises(channel.ChannelClosed, match="message of"):
+        read_all(link, 1)
+    link.close()
+    theirs.close()
+
+
+def test_a_worker_exits_when_its_broker_closes_the_link(fakes):
+    link, theirs = channel.pair()
+    cmd = [sys.executable, "-m", "server.worker", "--fd", str(theirs.fileno()), "--identity", "t1",
+           "--searcher", "server.fake:open_fake", "--index", str(fakes["a"]), "--generation", "1"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, pass_fds=(theirs.fileno(),))
+    theirs.close()
+    try:
+        ready = read_all(link, 1, timeout=20)
+        assert ready and ready[0][:1] == b"R" and json.loads(ready[0][1:])["generation"] == 1
+        job = protocol.dumps({"id": "x", "op": "query", "params": {"q": "hello", "limit": 3, "offset": 0,
+                                                                      "time_budget_s": 1.0}})
+        link.send(b"J", b"12345678", job)
+        done = read_all(link, 1)
+        assert done and done[0][:9] == b"D12345678"
+        assert protocol.decode_reply(done[0][9:]).result == results_for("A", "hello", 3).to_json() | {
+            "elapsed_ms": protocol.decode_reply(done[0][9:]).result["elapsed_ms"]}
+        link.close()  # the broker "dies": the idle worker reads end of file and exits 0
+        assert proc.wait(5) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

@@ -1,0 +1,134 @@
+"""Length-prefixed messages over a Unix stream socket: the broker <-> worker link.
+
+Each message is a 4-byte little-endian length and that many bytes. One socketpair per
+worker, made by the broker and inherited by the worker (``pass_fds``), instead of a ZeroMQ
+ipc:// endpoint: a ZeroMQ message crosses two extra I/O threads (the sender's and the
+receiver's) and wakes each, which cost ~90 us of CPU per round trip here against ~12 us for
+a plain socket (2 cores: that CPU is the engine's). The socket also tells each side at once
+when the other has gone (end of file): a worker whose broker died exits, and the broker sees
+a dead worker without waiting for its next liveness check.
+
+The broker's end is non-blocking and read whenever its poller says so (``read_messages``);
+the worker's end blocks (``recv``), one job at a time.
+"""
+from __future__ import annotations
+
+import socket
+import struct
+
+_HEADER = struct.Struct("<I")
+#: the largest message either side accepts (a page of 1,000 results with their matches is
+#: ~1 MB; this bound only guards against a corrupt length)
+MAX_MESSAGE = 1 << 30
+
+
+class ChannelClosed(Exception):
+    """The other end has gone (or sent a length beyond ``MAX_MESSAGE``)."""
+
+
+def pair() -> tuple["Channel", socket.socket]:
+    """(the broker's channel, the worker's socket to pass to its process)."""
+    mine, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+    mine.setblocking(False)
+    theirs.set_inheritable(True)
+    return Channel(mine), theirs
+
+
+class Channel:
+    """One end of a link. ``send`` writes one message; the broker's non-blocking end reads
+    with ``read_messages``, a worker's blocking end with ``recv``."""
+
+    def __init__(self, sock: socket.socket):
+        self.sock = sock
+        self._view = memoryview(bytearray(1 << 16))
+        self._partial: list[bytes] = []  # an incomplete message's bytes so far (header included)
+        self._have = 0  # their length
+        self._need = 0  # the length of the whole message (4 while its header is incomplete)
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def send(self, *parts: bytes) -> None:
+        """Write one message made of ``parts`` (joined; scatter-gather, no copy). On a
+        non-blocking end whose peer has stopped reading, waits up to 2 s, then raises
+        ``ChannelClosed``: a peer that reads nothing for that long is wedged."""
+        data = [_HEADER.pack(sum(map(len, parts))), *parts]
+        total = sum(map(len, data))
+        try:
+            sent = self.sock.sendmsg(data)
+        except BlockingIOError:
+            sent = 0
+        except OSError as exc:
+            raise ChannelClosed(str(exc)) from None
+        if sent < total:  # the socket buffer is full: finish blocking, with a bound
+            rest = b"".join(data)[sent:]
+            blocking = self.sock.gettimeout()
+            self.sock.settimeout(2.0)
+            try:
+                self.sock.sendall(rest)
+            except OSError as exc:  # socket.timeout is one
+                raise ChannelClosed(str(exc)) from None
+            finally:
+                self.sock.settimeout(blocking)
+
+    def read_messages(self) -> list[bytes]:
+        """Every complete message readable now (non-blocking end); raises ``ChannelClosed``
+        at end of file. Reads into one reusable buffer (a fresh 256 kB ``recv`` per read would
+        be an mmap and page faults each time); an incomplete message waits in ``_partial``
+        until all its bytes are there, so a large one is joined once."""
+        try:
+            n = self.sock.recv_into(self._view)
+        except (BlockingIOError, InterruptedError):
+            return []
+        except OSError as exc:
+            raise ChannelClosed(str(exc)) from None
+        if not n:
+            raise ChannelClosed("end of file")
+        data: bytes | memoryview = self._view[:n]
+        if self._partial:
+            self._partial.append(bytes(data))
+            self._have += n
+            if self._have < self._need:
+                return []
+            data = b"".join(self._partial)
+            self._partial = []
+        messages = []
+        start, end = 0, len(data)
+        need = 4
+        while end - start >= 4:
+            (size,) = _HEADER.unpack_from(data, start)
+            if size > MAX_MESSAGE:
+                raise ChannelClosed(f"message of {size} bytes")
+            if end - start - 4 < size:
+                need = 4 + size
+                break
+            messages.append(bytes(data[start + 4:start + 4 + size]))
+            start += 4 + size
+        if start < end:  # the beginning of the next message
+            self._partial = [bytes(data[start:])]
+            self._have, self._need = end - start, need
+        return messages
+
+    def recv(self) -> bytes:
+        """The next message (blocking end); raises ``ChannelClosed`` at end of file."""
+        header = self._exactly(4)
+        (n,) = _HEADER.unpack(header)
+        if n > MAX_MESSAGE:
+            raise ChannelClosed(f"message of {n} bytes")
+        return self._exactly(n)
+
+    def _exactly(self, n: int) -> bytes:
+        if n == 0:
+            return b""
+        data = self.sock.recv(n, socket.MSG_WAITALL)
+        while len(data) < n:  # MSG_WAITALL may still return early (a signal)
+            if not data:
+                raise ChannelClosed("end of file")
+            more = self.sock.recv(n - len(data), socket.MSG_WAITALL)
+            if not more:
+                raise ChannelClosed("end of file")
+            data += more
+        return data
+
+    def close(self) -> None:
+        self.sock.close()
