@@ -219,19 +219,14 @@ class ChainMatches:
     refs: list
 
 
-def _walk_piece(piece: Piece, ra: RunArrays, p, r, parts: bool = True):
+def _walk_piece(piece: Piece, ra: RunArrays, p, r):
     """Walk a whole piece from starts ``p`` (runs ``r``; compiled, ``walk.walk_rows``).
     Returns (indices of the rows that match, their end keyframe, their end run, per element
-    (start, taken, dev) of those rows, or [] when ``parts`` is False)."""
+    (start, taken, dev) of those rows)."""
     luts, mins, maxs, centers = piece.kernel
-    ok, end, end_r, starts, taken, dev = walk_rows(ra.sym, ra.start, luts, mins, maxs, centers,
-                                                   np.asarray(p, dtype=np.int64), np.asarray(r, dtype=np.int64),
-                                                   parts)
-    alive = np.flatnonzero(ok)
-    if not parts:
-        return alive, end[alive], end_r[alive], []
-    parts = [(starts[k, alive], taken[k, alive], dev[k, alive]) for k in range(len(mins))]
-    return alive, end[alive], end_r[alive], parts
+    alive, end, end_r, starts, taken, dev = walk_rows(ra.sym, ra.start, luts, mins, maxs, centers,
+                                                      np.asarray(p, dtype=np.int64), np.asarray(r, dtype=np.int64))
+    return alive, end, end_r, [(starts[k], taken[k], dev[k]) for k in range(len(mins))]
 
 
 def _motion_runs(ra: RunArrays, motions: np.ndarray) -> np.ndarray:
@@ -332,21 +327,22 @@ class _PieceMatches:
 
     def __init__(self, piece: Piece, ra: RunArrays, lo: np.ndarray, r: np.ndarray, before: int = 0):
         self.piece = piece
-        motion = ra.motion[r]
-        mend = ra.offsets[motion + 1]
         alive, end, _, parts = _walk_piece(piece, ra, lo, r)
-        lo, motion, mend = lo[alive], motion[alive], mend[alive]
+        lo = lo[alive]
+        motion = ra.motion[r[alive]]
+        mend = ra.offsets[motion + 1]
         e0 = piece.elements[0]
         hi = lo.copy()
         eff = lo
         if e0.unbounded and len(lo):
-            hi = lo + parts[0][1] - e0.min
+            hi = lo + parts[0][1] - e0.min  # >= lo: a matching row took at least min
             if before:
                 eff = np.maximum(lo, ra.offsets[motion] + before)
-        keep = np.flatnonzero(hi >= eff)
-        self.lo, self.hi, self.end, self.mend = eff[keep], hi[keep], end[keep], mend[keep]
-        self.motion = motion[keep]
-        self.parts = [(s[keep], t[keep], d[keep]) for s, t, d in parts]
+        if before:
+            keep = np.flatnonzero(hi >= eff)
+            eff, hi, end, mend, motion = eff[keep], hi[keep], end[keep], mend[keep], motion[keep]
+            parts = [(s[keep], t[keep], d[keep]) for s, t, d in parts]
+        self.lo, self.hi, self.end, self.mend, self.motion, self.parts = eff, hi, end, mend, motion, parts
 
     def next_at(self, p: np.ndarray, mend: np.ndarray):
         """For each place ``p``: the index of the first match at or after it in the same

@@ -15,38 +15,38 @@ from numba import njit
 
 
 @njit(cache=True, nogil=True)
-def walk_rows(sym, start, luts, mins, maxs, tol_center, p0, r0, parts=True):  # pragma: no cover - compiled
-    """Walk ``len(mins)`` elements from keyframes ``p0`` in runs ``r0``.
+def walk_rows(sym, start, luts, mins, maxs, tol_center, p0, r0):  # pragma: no cover - compiled
+    """Walk ``len(mins)`` elements from keyframes ``p0`` in runs ``r0``; keep the rows that
+    match.
 
     sym: int16 ``[T]`` run values (``size`` at separators); start: int64 ``[T + 1]`` each
     run's first keyframe; luts: bool ``[E, size + 1]`` element sets; mins/maxs: int64 ``[E]``
     (max -1: unbounded); tol_center: int64 ``[E]`` (-1: no tolerance measured).
-    Returns (ok bool ``[n]``, end keyframe ``[n]``, end run ``[n]``, and per element and row
-    where it started, how many keyframes it took and the sum of |value - center| over them:
-    int64 ``[E, n]`` each; rows that fail hold partial values from the failing element on;
-    ``parts=False``: ``[E, 0]``, when only which rows match is wanted).
+    Returns, for the ``k`` rows that match (in order): their indices into ``p0`` ``[k]``, end
+    keyframe ``[k]``, end run ``[k]``, and per element where it started, how many keyframes
+    it took and the sum of |value - center| over them (int64 ``[E, k]`` each). A failing
+    row's values are overwritten by the next row's, so nothing is gathered afterwards.
     """
     n = p0.shape[0]
     E = mins.shape[0]
-    ok = np.zeros(n, dtype=np.bool_)
+    alive = np.empty(n, dtype=np.int64)
     end = np.empty(n, dtype=np.int64)
     end_r = np.empty(n, dtype=np.int64)
-    m = n if parts else 0
-    starts = np.zeros((E, m), dtype=np.int64)
-    taken = np.zeros((E, m), dtype=np.int64)
-    dev = np.zeros((E, m), dtype=np.int64)
+    starts = np.empty((E, n), dtype=np.int64)
+    taken = np.empty((E, n), dtype=np.int64)
+    dev = np.empty((E, n), dtype=np.int64)
+    k = 0
     for i in range(n):
         p = p0[i]
         r = r0[i]
         good = True
-        for k in range(E):
-            if parts:
-                starts[k, i] = p
+        for e in range(E):
+            starts[e, k] = p
             t = 0
             d = 0
-            mx = maxs[k]
-            c = tol_center[k]
-            while luts[k, sym[r]]:
+            mx = maxs[e]
+            c = tol_center[e]
+            while luts[e, sym[r]]:
                 rend = start[r + 1]
                 take = rend - p
                 if mx >= 0 and take > mx - t:
@@ -62,16 +62,17 @@ def walk_rows(sym, start, luts, mins, maxs, tol_center, p0, r0, parts=True):  # 
                     break
                 if mx >= 0 and t >= mx:
                     break
-            if parts:
-                taken[k, i] = t
-                dev[k, i] = d
-            if t < mins[k]:
+            taken[e, k] = t
+            dev[e, k] = d
+            if t < mins[e]:
                 good = False
                 break
-        ok[i] = good
-        end[i] = p
-        end_r[i] = r
-    return ok, end, end_r, starts, taken, dev
+        if good:
+            alive[k] = i
+            end[k] = p
+            end_r[k] = r
+            k += 1
+    return alive[:k], end[:k], end_r[:k], starts[:, :k], taken[:, :k], dev[:, :k]
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -176,8 +177,7 @@ def warm_up() -> None:
     luts[0, 0] = True
     one = np.zeros(1, dtype=np.int64)
     sym, start = np.zeros(2, dtype=np.int16), np.array([0, 1, 1], dtype=np.int64)
-    for parts in (True, False):
-        walk_rows(sym, start, luts, one + 1, one - 1, one - 1, one, one, parts)
+    walk_rows(sym, start, luts, one + 1, one - 1, one - 1, one, one)
     greedy_rows(np.zeros(1, dtype=np.int32), one, one, one)
     for cand in (one, np.zeros(1, dtype=np.int32)):  # anchors: int32 suffix-array slices or int64
         anchor_walk(cand, sym, start, luts, one + 1, one - 1, 0)
