@@ -445,9 +445,15 @@ def _match_block(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.ndarra
         placed.append((q, jj))
     if spec.after:  # the open end's minimum, after the last piece's final place
         ok &= mend - end >= spec.after
-    # rows: first-piece intervals whose chain succeeded (regex level); now constraints
-    start = first.lo
-    row_motion = first.motion
+    # rows: first-piece intervals whose chain succeeded (regex level), the others dropped
+    # now; then constraints
+    start, row_motion, hi = first.lo, first.motion, first.hi
+    whole = bool(ok.all())  # (then piece 0's parts are its rows as they are)
+    if not whole:
+        sel = np.flatnonzero(ok)
+        start, row_motion, hi, end = start[sel], row_motion[sel], hi[sel], end[sel]
+        placed = [(q[sel], jj[sel]) for q, jj in placed]
+        ok = ok[sel]
     mstart = ra.offsets[row_motion]
     # element spans per row: (path, s, e_exclusive), tolerance deviations in element order
     spans, devs = [], []
@@ -462,7 +468,9 @@ def _match_block(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.ndarra
             gaps_kf = gaps_kf + (q - prev_end)
             gap_spans.append((piece.gap_path, prev_end, q))
         for k, el in enumerate(piece.elements):
-            if len(pmi.lo):
+            if i == 0 and whole:
+                s, taken, dev = pmi.parts[k]
+            elif len(pmi.lo):
                 s, taken, dev = (x[jj] for x in pmi.parts[k])
             else:
                 s = taken = dev = np.zeros(len(q), dtype=np.int64)
@@ -493,7 +501,7 @@ def _match_block(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.ndarra
         clash = same & (start[keep][1:] < end[keep][:-1])
         if np.any(clash) and not _first_constrained(spans, local_labels):
             # compiled: the first element's span may shrink without changing acceptance
-            take, q = greedy_rows(m_of, start[keep], end[keep], first.hi[keep])
+            take, q = greedy_rows(m_of, start[keep], end[keep], hi[keep])
             moved = take & (q != start[keep])
             mv, qm = keep[moved], q[moved]
             if len(mv):
@@ -507,7 +515,7 @@ def _match_block(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.ndarra
         elif np.any(clash):
             bad = np.zeros(n_m, dtype=bool)
             bad[m_of[1:][clash]] = True
-            keep = _greedy(keep, m_of, bad[m_of], start, end, first.hi,
+            keep = _greedy(keep, m_of, bad[m_of], start, end, hi,
                            spans, devs, row_motion, mstart, ra, local_labels)
             m_of = row_motion[keep]
     st, en = start[keep], end[keep]
