@@ -59,16 +59,22 @@ def run_factors(atom) -> list[tuple[frozenset[int], ...]]:
             p = p.item
         return p
 
+    known = getattr(atom, "_sets", {})  # the compiled atom's sets of its leaves, by id
+
+    def sset(p):
+        found = known.get(id(p))
+        return found if found is not None else symbol_set(p, atom.alphabet, atom.key)
+
     def walk(p) -> list:
         p = unwrap(p)
         if isinstance(p, single):
-            return [symbol_set(p, atom.alphabet, atom.key)]
+            return [sset(p)]
         if isinstance(p, ast.Seq):
             return [x for it in p.items for x in walk(it)]
         if isinstance(p, ast.Repeat) and p.min >= 1:
             item = unwrap(p.item)
             if isinstance(item, single):
-                s = symbol_set(item, atom.alphabet, atom.key)
+                s = sset(item)
                 # one value: the whole stretch is inside one run; several: the stretch may
                 # span runs, so only its first and last run join their neighbours
                 return [s] if len(s) == 1 else [s, BREAK, s]

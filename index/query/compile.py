@@ -121,7 +121,8 @@ class CompiledAtomic:
     open_left/open_right: the pattern starts/ends with an unbounded gap (Eq. 19 join).
     """
 
-    def __init__(self, atom: ast.Atom, alphabet: Alphabet, index: int, local_labels: frozenset = frozenset()):
+    def __init__(self, atom: ast.Atom, alphabet: Alphabet, index: int, local_labels: frozenset = frozenset(),
+                 known_sets: dict | None = None):
         self.atom = atom
         self.key = atom.key
         self.index = index
@@ -129,6 +130,7 @@ class CompiledAtomic:
         self.edits = atom.edits
         self._size = alphabet.size
         self._sets: dict[int, frozenset] = {}
+        self._known = known_sets or {}  # symbol sets ``validate`` resolved, by (id(node), key)
         self._local_labels = local_labels
         core, before, after, self.open_left, self.open_right = self._strip(atom.pattern)
         if min_len(core) == 0:
@@ -140,6 +142,7 @@ class CompiledAtomic:
         if self.edits:
             _check_fuzzy(core, self.key)
         self._collect_sets(atom.pattern)
+        del self._known
         self.factors = () if self.edits else necessary_factors(core, self._sets, self._size)
         self.factor_choices = self._pigeonhole(core) if self.edits else (self.factors,)
         look_b = f"(?<=.{{{before}}})" if before else ""
@@ -284,7 +287,8 @@ class CompiledAtomic:
 
     def _collect_sets(self, p) -> None:
         if isinstance(p, (ast.Value, ast.Range, ast.Tolerance, ast.Set, ast.Any)):
-            self._sets[id(p)] = symbol_set(p, self.alphabet, self.key)
+            found = self._known.get((id(p), self.key))
+            self._sets[id(p)] = found if found is not None else symbol_set(p, self.alphabet, self.key)
             return
         for c in ast.children(p):
             self._collect_sets(c)
@@ -641,12 +645,13 @@ def _labels_of(p) -> set:
     return out
 
 
-def compile_atoms(query: ast.Query, alphabets: dict[str, Alphabet]) -> list[CompiledAtomic]:
-    """One ``CompiledAtomic`` per atom of a validated query, in order."""
+def compile_atoms(query: ast.Query, alphabets: dict[str, Alphabet], known_sets: dict | None = None) -> list[CompiledAtomic]:
+    """One ``CompiledAtomic`` per atom of a validated query, in order (``known_sets``: what
+    ``validate`` resolved, see there)."""
     out = []
     for i, a in enumerate(ast.atoms(query)):
         alphabet = check_key(a.key, alphabets)
-        out.append(CompiledAtomic(a, alphabet, i, frozenset(_labels_of(a.pattern))))
+        out.append(CompiledAtomic(a, alphabet, i, frozenset(_labels_of(a.pattern)), known_sets))
     return out
 
 
@@ -673,10 +678,11 @@ def compile_query(query, alphabets: dict[str, Alphabet], *, within: float | None
     else:
         raise QueryValueError(f"a query must be text, a JSON object or a tree, got {type(query).__name__}")
     tree = simplify(tree)
-    validate(tree, alphabets)
+    known: dict = {}
+    validate(tree, alphabets, known)
     if within is not None:
         tree = ast.Query(tree.expr, within)
-    atoms = compile_atoms(tree, alphabets)
+    atoms = compile_atoms(tree, alphabets, known)
     # a chain atom's regex (made only if the regex path matches it) is one character class
     # per element, linear in the query's length (itself limited); the others are checked
     total = sum(len(a.regex_text) for a in atoms if a.chain is None)

@@ -88,8 +88,11 @@ def check_key(key: str, alphabets: dict[str, Alphabet]) -> Alphabet:
     raise UnknownKeyError(key, near, len(names))
 
 
-def validate(query: ast.Query, alphabets: dict[str, Alphabet]) -> None:
-    """Raise the first problem of ``query`` (see module docstring); return None if fine."""
+def validate(query: ast.Query, alphabets: dict[str, Alphabet], sets: dict | None = None) -> None:
+    """Raise the first problem of ``query`` (see module docstring); return None if fine.
+
+    sets: if given, filled with the symbol set of every single-keyframe node, by
+    ``(id(node), key)`` (``compile`` reuses them instead of resolving every value again)."""
     atoms = ast.atoms(query)
     if len(atoms) > MAX_ATOMS:
         raise QueryLimitError(f"query has {len(atoms)} atomic queries; the limit is {MAX_ATOMS}")
@@ -102,7 +105,7 @@ def validate(query: ast.Query, alphabets: dict[str, Alphabet]) -> None:
         if not 0 <= atom.edits <= MAX_EDITS:
             raise QueryLimitError(f"{atom.key}: ~{atom.edits} edits; the limit is {MAX_EDITS}")
         counts = {"nodes": 0, "gaps": 0}
-        _walk(atom.pattern, atom, alphabet, False, counts, defined, referenced, ai)
+        _walk(atom.pattern, atom, alphabet, False, counts, defined, referenced, ai, sets)
     _check_not_labels(query.expr, False)
     missing = sorted(referenced - set(defined))
     if missing:
@@ -111,12 +114,14 @@ def validate(query: ast.Query, alphabets: dict[str, Alphabet]) -> None:
         raise QueryLimitError(f"query defines {len(defined)} labels; the limit is {MAX_LABELS}")
 
 
-def _walk(p, atom, alphabet, repeated, counts, defined, referenced, ai) -> None:
+def _walk(p, atom, alphabet, repeated, counts, defined, referenced, ai, sets) -> None:
     counts["nodes"] += 1
     if counts["nodes"] > MAX_PATTERN_NODES:
         raise QueryLimitError(f"{atom.key}: pattern has more than {MAX_PATTERN_NODES} elements")
     if isinstance(p, (ast.Value, ast.Range, ast.Tolerance, ast.Set, ast.Any)):
-        symbol_set(p, alphabet, atom.key)
+        found = symbol_set(p, alphabet, atom.key)
+        if sets is not None:
+            sets[(id(p), atom.key)] = found
         return
     if isinstance(p, ast.Repeat):
         top = p.max if p.max is not None else p.min
@@ -126,7 +131,7 @@ def _walk(p, atom, alphabet, repeated, counts, defined, referenced, ai) -> None:
             counts["gaps"] += 1
             if counts["gaps"] > MAX_UNBOUNDED_GAPS:
                 raise QueryLimitError(f"{atom.key}: more than {MAX_UNBOUNDED_GAPS} unbounded gaps")
-        _walk(p.item, atom, alphabet, True, counts, defined, referenced, ai)
+        _walk(p.item, atom, alphabet, True, counts, defined, referenced, ai, sets)
         return
     if isinstance(p, ast.Tagged):
         if repeated:
@@ -145,11 +150,11 @@ def _walk(p, atom, alphabet, repeated, counts, defined, referenced, ai) -> None:
                 raise QueryValueError(f"{atom.key}: @{c.seconds}s is not a time in a clip")
             elif isinstance(c, ast.AtKeyframe) and not (0 <= c.index < 10**9):
                 raise QueryValueError(f"{atom.key}: @#{c.index} is not a keyframe index")
-        _walk(p.item, atom, alphabet, repeated, counts, defined, referenced, ai)
+        _walk(p.item, atom, alphabet, repeated, counts, defined, referenced, ai, sets)
         return
     if isinstance(p, (ast.Seq, ast.Alt)):
         for c in ast.children(p):
-            _walk(c, atom, alphabet, repeated, counts, defined, referenced, ai)
+            _walk(c, atom, alphabet, repeated, counts, defined, referenced, ai, sets)
         return
     raise QueryValueError(f"{atom.key}: not a pattern element: {p!r}")
 
