@@ -60,8 +60,9 @@ KEYS = ["support", "disp.right_hand", "disp.left_foot", "com_disp", "weight.righ
         "action.right_arm", "balance"]
 LIMIT = 20
 
-_send, _recv = zmq.backend.Socket.send, zmq.backend.Socket.recv  # without pyzmq's Python layer
-_SNDMORE = int(zmq.SNDMORE)
+# pyzmq's Cython socket methods, without its Python layer, and int flags
+_send, _recv, _get = zmq.backend.Socket.send, zmq.backend.Socket.recv, zmq.backend.Socket.get
+_SNDMORE, _EVENTS, _POLLIN = int(zmq.SNDMORE), int(zmq.EVENTS), int(zmq.POLLIN)
 
 
 def real_corpus(hours: float, cache: Path) -> tuple[Path, list[str]] | None:
@@ -229,10 +230,15 @@ def load(endpoint: str, clients: int, seconds: float, expected: dict[str, dict],
         s.setsockopt(zmq.LINGER, 0)
         s.connect(endpoint)
         socks.append(s)
-    poller = zmq.Poller()
-    for s in socks:
-        poller.register(s, zmq.POLLIN)
-    index_of = {s: i for i, s in enumerate(socks)}
+    # Woken by epoll on the sockets' ZMQ_FDs, not zmq_poll: zmq_poll over 64 sockets took
+    # ~100 us per call here (half the generator's CPU). A ZMQ_FD is edge-triggered: it only
+    # says "look at ZMQ_EVENTS", so every socket we touched (or that the FD named) is read
+    # until ZMQ_EVENTS has no POLLIN before the generator sleeps again; a select that times
+    # out looks at every socket (a missed wake-up would show as latency, never be hidden).
+    sel = selectors.DefaultSelector()
+    for i, s in enumerate(socks):
+        sel.register(s.getsockopt(zmq.FD), selectors.EVENT_READ, i)
+    look: set[int] = set()  # sockets whose ZMQ_EVENTS must be read before sleeping
     outstanding: dict[str, tuple[str, float]] = {}
     latencies: list[float] = []
     wrong = 0
@@ -247,6 +253,7 @@ def load(endpoint: str, clients: int, seconds: float, expected: dict[str, dict],
         outstanding[rid] = (q, t_sched)
         _send(socks[i], b"", _SNDMORE)
         _send(socks[i], protocol.encode_request(rid, "query", {"q": q, "limit": LIMIT}), 0)
+        look.add(i)  # a send may have read the socket's commands (and reset its FD)
 
     t_start = time.perf_counter()
     end = t_start + seconds
@@ -271,26 +278,35 @@ def load(endpoint: str, clients: int, seconds: float, expected: dict[str, dict],
             break
         # at least 1 ms: a zero timeout would spin and steal the server's CPU; sends that
         # fall due meanwhile go out together and their latency counts from their due time
-        # one message per readable socket and poll (the poll is level-triggered: a socket with
-        # more is readable again at once), read through pyzmq's Cython layer as Frames: the
-        # generator shares the server's cores, so its Python per reply is kept small
-        for sock, _ in poller.poll(max(1, int(wait * 1000))):
-            frame = _recv(sock, 0, False)
-            while frame.more:  # the empty delimiter, then the reply
+        if look:
+            ready, timeout = look, 0.0
+            look = set()
+        else:
+            ready, timeout = set(), max(0.001, wait)
+        events = sel.select(timeout)
+        ready.update(key.data for key, _ in events)
+        if not events and timeout >= 0.05:  # a quiet spell: look at every socket
+            ready.update(range(clients))
+        for i in ready:
+            sock = socks[i]
+            while _get(sock, _EVENTS) & _POLLIN:
                 frame = _recv(sock, 0, False)
-            t = time.perf_counter()
-            try:
-                q, t_sent, verdict = checker.check(frame.bytes, outstanding)
-            except ValueError:  # not a reply at all
-                q, t_sent, verdict = None, None, False
-            if isinstance(verdict, str):
-                errors[verdict] = errors.get(verdict, 0) + 1
-            elif not verdict:
-                wrong += 1
-            t_sent = t if t_sent is None else t_sent
-            latencies.append(t - t_sent)
-            if rate is None and t < end:
-                send(index_of[sock], t)
+                while frame.more:  # the empty delimiter, then the reply
+                    frame = _recv(sock, 0, False)
+                t = time.perf_counter()
+                try:
+                    q, t_sent, verdict = checker.check(frame.bytes, outstanding)
+                except ValueError:  # not a reply at all
+                    q, t_sent, verdict = None, None, False
+                if isinstance(verdict, str):
+                    errors[verdict] = errors.get(verdict, 0) + 1
+                elif not verdict:
+                    wrong += 1
+                t_sent = t if t_sent is None else t_sent
+                latencies.append(t - t_sent)
+                if rate is None and t < end:
+                    send(i, t)
+        look.difference_update(ready)  # read until no POLLIN just now
     elapsed = min(time.perf_counter(), end) - t_start
     generator_cpu = time.process_time() - g0
     for s in socks:

@@ -21,7 +21,7 @@ import zlib
 from pathlib import Path
 from typing import Any
 
-from index.api import Result, SearchPage
+from index.api import SearchPage, make_result
 from keys.errors import InputError, MotionkeysError
 
 # Named like index.query.errors' classes: the protocol maps errors to codes by class name,
@@ -68,8 +68,10 @@ def results_for(name: str, query: str | dict, limit: int = 100, offset: int = 0)
     """The deterministic answer of a fake named ``name`` to an ordinary query."""
     text = query if isinstance(query, str) else json.dumps(query, sort_keys=True)
     total = zlib.crc32(f"{name}|{text}".encode()) % 40 + 1
+    # make_result: Result(...) without a frozen __setattr__ per field: the fake's queries are
+    # meant to cost nothing, so that a benchmark of the server measures the server
     results = tuple(
-        Result(i, f"{name}/m{i:03d}", i, i + 3, i * 0.5, i * 0.5 + 1.5, round(1.0 - i / (total + 1), 6))
+        make_result(i, f"{name}/m{i:03d}", i, i + 3, i * 0.5, i * 0.5 + 1.5, round(1.0 - i / (total + 1), 6), ())
         for i in range(offset, min(total, offset + limit))
     )
     return SearchPage(results, total, offset)
