@@ -123,8 +123,13 @@ _motions = st.lists(_runs.map(lambda rs: [v for v, n in rs for _ in range(n)]), 
 
 @settings(max_examples=300)
 @given(st.lists(_piece, min_size=1, max_size=3), st.lists(_gap, min_size=2, max_size=2), _lead, _trail,
-       _motions, st.booleans())
+       _motions, st.sampled_from([False, 0, 10 ** 9]))
 def test_chain_equals_the_plain_matcher(pieces, gaps, lead, trail, motions, anchors):
+    """anchors: False = starts from the motions' runs; else from suffix-index anchors with
+    ``ANCHOR_FORWARD_MIN`` = anchors (0: the rest of the piece checked from every anchor
+    before walking back; 10 ** 9: never)."""
+    import index.query.chain as chain_module
+
     body = pieces[0]
     for i, p in enumerate(pieces[1:]):
         body += gaps[i % len(gaps)] + p
@@ -139,7 +144,12 @@ def test_chain_equals_the_plain_matcher(pieces, gaps, lead, trail, motions, anch
         return  # refused (e.g. ``@$a`` without ``$a`` is fine, a label in a repetition is not)
     if cq.atoms[0].chain is None:
         return
-    check(query, motions, anchors)
+    saved = chain_module.ANCHOR_FORWARD_MIN
+    chain_module.ANCHOR_FORWARD_MIN = saved if anchors is False else anchors
+    try:
+        check(query, motions, anchors is not False)
+    finally:
+        chain_module.ANCHOR_FORWARD_MIN = saved
 
 
 def test_blocks_of_starts_give_the_same_matches(monkeypatch):

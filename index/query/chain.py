@@ -279,7 +279,9 @@ def _anchored_starts(piece: Piece, ra: RunArrays, mask: np.ndarray, nruns: int) 
         # suffix order is random text order: sorted, the walk's reads of the run arrays go
         # forward through memory (half the time at 350 h, sort included)
         cand = np.sort(cand)
-    cur = anchor_walk(cand, ra.sym, ra.start, luts, mins, maxs, j)
+    # many anchors: most fail on the rest of the piece, checked before walking back; few: they
+    # mostly match, and the piece's own walk (``_PieceMatches``) is the check
+    cur = anchor_walk(cand, ra.sym, ra.start, luts, mins, maxs, j, len(cand) >= ANCHOR_FORWARD_MIN)
     return sorted_unique(cur, last + 1)
 
 
@@ -354,6 +356,9 @@ class _PieceMatches:
         valid &= q < mend
         return np.where(valid, jj, -1), q
 
+
+#: anchors from which ``anchor_walk`` checks the rest of the piece before walking back
+ANCHOR_FORWARD_MIN = 16384
 
 #: first-piece starts walked at once (bounds the memory of one step: ~40 arrays of this size)
 BLOCK_STARTS = 1 << 18

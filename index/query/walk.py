@@ -101,7 +101,7 @@ def _fits(sym, start, luts, mins, maxs, k0, p, r):  # pragma: no cover - compile
 
 
 @njit(cache=True, nogil=True)
-def anchor_walk(cand, sym, start, luts, mins, maxs, j):  # pragma: no cover - compiled
+def anchor_walk(cand, sym, start, luts, mins, maxs, j, forward=True):  # pragma: no cover - compiled
     """The stretch starts of a piece whose elements ``0..j`` are unbounded runs of pairwise
     disjoint consecutive sets, from the runs ``cand`` where element ``j``'s stretch may end
     (suffix-index anchors: a run of its set followed by one of the next element's set outside
@@ -125,7 +125,7 @@ def anchor_walk(cand, sym, start, luts, mins, maxs, j):  # pragma: no cover - co
         nx = c + 1 if c < last else last  # a separator is in no set: a motion's end ends a stretch
         if luts[j, sym[nx]]:
             continue
-        if j + 1 < E and not _fits(sym, start, luts, mins, maxs, j + 1, start[c + 1], c + 1):
+        if forward and j + 1 < E and not _fits(sym, start, luts, mins, maxs, j + 1, start[c + 1], c + 1):
             continue
         cur = c
         good = True
@@ -180,4 +180,5 @@ def warm_up() -> None:
     walk_rows(sym, start, luts, one + 1, one - 1, one - 1, one, one)
     greedy_rows(np.zeros(1, dtype=np.int32), one, one, one)
     for cand in (one, np.zeros(1, dtype=np.int32)):  # anchors: int32 suffix-array slices or int64
-        anchor_walk(cand, sym, start, luts, one + 1, one - 1, 0)
+        for forward in (True, False):
+            anchor_walk(cand, sym, start, luts, one + 1, one - 1, 0, forward)
