@@ -20,7 +20,7 @@ from keys.errors import MotionkeysError
 
 from .api import SearchPage
 from .format import IndexFiles, read_index
-from .query.sets import intersect_hits
+from .query.sets import as_bitmap, intersect_hits
 from .suffix import MAX_STATES, keep_members, unique_ids
 from .suffix import warm_up as suffix_warm_up
 
@@ -129,7 +129,9 @@ class IndexSource:
 
     def factor_hits(self, key: str, factor, runs: bool = False) -> np.ndarray | None:
         """Motion ids (unsorted, repeated) of every place where ``key`` can hold
-        ``factor``; None for "nearly everywhere" (see KeySuffixIndex.motion_hits).
+        ``factor``, or the same as a bool bitmap over motions when they are many
+        (``index.query.sets.as_bitmap``); None for "nearly everywhere" (see
+        KeySuffixIndex.motion_hits).
         ``runs``: each element of the factor is a run (a run factor), not one keyframe."""
         ck = (key, tuple(factor), runs)
         if ck in self._cache:
@@ -141,6 +143,12 @@ class IndexSource:
             hits = suffix.motion_hits(suffix.ranges(factor, self.max_states))
         else:
             hits = suffix.keyframe_hits(factor, self.max_states)
+        n = len(self._all)
+        if hits is not None and len(hits) * 4 > n:
+            # wide factors (tolerance and set elements) hit most motions many times over:
+            # kept as a bitmap, a fraction of the size, that the next query intersects with
+            # one AND instead of a pass over every hit
+            hits = as_bitmap(hits, n)
         self._cache[ck] = hits
         self._cache_bytes += 0 if hits is None else hits.nbytes
         while self._cache_bytes > CANDIDATE_CACHE_BYTES and len(self._cache) > 1:

@@ -181,7 +181,7 @@ def test_compiled_intersection_equals_numpy(seed, n, k, big, dtype):
     """``intersect_hits`` / ``keep_members`` / ``sorted_unique`` (compiled past a few
     thousand ids) == numpy's bitmap intersection, on repeated, unsorted ids of every dtype
     the index holds, small and large (both code paths), with and without common ids."""
-    from index.query.sets import SMALL, intersect_hits, keep_members, sorted_unique
+    from index.query.sets import SMALL, as_bitmap, intersect_hits, keep_members, sorted_unique
 
     rng = np.random.default_rng(seed)
     size = SMALL * 3 if big else 50
@@ -189,6 +189,12 @@ def test_compiled_intersection_equals_numpy(seed, n, k, big, dtype):
     got = intersect_hits(hits, n)
     assert got.dtype == np.int64
     assert np.array_equal(got, _reference_intersection(hits, n))
+    # some (or all) of the arrays as bitmaps, as the engine caches wide factors
+    mixed = [as_bitmap(h, n) if rng.random() < 0.5 else h for h in hits]
+    assert np.array_equal(intersect_hits(mixed, n), got)
+    assert np.array_equal(intersect_hits([as_bitmap(h, n) for h in hits], n), got)
+    ids0 = np.unique(hits[0].astype(np.int64))
+    assert np.array_equal(keep_members(ids0, as_bitmap(hits[-1], n), n), keep_members(ids0, hits[-1], n))
     assert np.array_equal(sorted_unique(hits[0], n), np.unique(hits[0].astype(np.int64)))
     ids = np.unique(rng.integers(0, n, size)).astype(np.int64)
     want = ids[np.isin(ids, hits[-1])]

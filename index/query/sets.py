@@ -52,9 +52,31 @@ def _keep(ids, mask):  # pragma: no cover - compiled
     return out[:k]
 
 
+def as_bitmap(hits: np.ndarray, n: int) -> np.ndarray:
+    """The motions of ``hits`` as a bool ``[n]`` bitmap (what the engine caches for a factor
+    with more hits than a quarter of the motions: smaller, and intersected with one
+    vectorised AND)."""
+    mask = np.zeros(n, dtype=bool)
+    if len(hits) < SMALL:
+        mask[hits] = True
+    else:
+        _mark(mask, np.ascontiguousarray(hits))
+    return mask
+
+
 def intersect_hits(hits: list[np.ndarray], n: int) -> np.ndarray:
     """Sorted distinct motion ids (int64) present in every array of ``hits`` (ids in
-    ``[0, n)``; at least one array)."""
+    ``[0, n)``, or bool ``[n]`` bitmaps from ``as_bitmap``; at least one array)."""
+    masks = [h for h in hits if h.dtype == np.bool_]
+    if masks:
+        m = masks[0].copy() if len(masks) > 1 else masks[0]
+        for x in masks[1:]:
+            m &= x
+        ids = [h for h in hits if h.dtype != np.bool_]
+        if not ids:
+            return np.flatnonzero(m).astype(np.int64, copy=False)
+        out = intersect_hits(ids, n)
+        return out[m[out]]
     hits = sorted(hits, key=len)
     if len(hits) == 1 or len(hits[0]) * 16 < n:
         # one array, or a small first one: its distinct ids, then kept where the others have them
@@ -74,6 +96,8 @@ def intersect_hits(hits: list[np.ndarray], n: int) -> np.ndarray:
 def keep_members(ids: np.ndarray, members: np.ndarray, n: int) -> np.ndarray:
     """The elements of ``ids`` that occur in ``members`` (both ids in ``[0, n)``; order of
     ``ids`` kept). O(len(ids) + len(members)): a scatter into a bitmap, no sort."""
+    if members.dtype == np.bool_:  # a bitmap (``as_bitmap``)
+        return ids[members[ids]]
     if len(ids) == 0 or len(members) == 0:
         return ids[:0]
     mask = np.zeros(n, dtype=bool)
