@@ -62,7 +62,7 @@ class DenoiseParams:
     0.427, (21, 3) 0.446 / 0.443, (15, 3) 0.436 / 0.422, (15, 4) 0.383 / 0.371. Order 3 at 21
     frames flattens a fast wave (Bandai clips keep 0.86 of their keyframes through it, a
     synthetic right-hand wave half of them, and its query then matched no wave), order 4
-    keeps them: its -3 dB point is 2.4 Hz (order 3: 1.5 Hz, which removes a 2.5 Hz wave;
+    keeps more (0.95 on Bandai): its -3 dB point is 2.4 Hz (order 3: 1.5 Hz, which removes a 2.5 Hz wave;
     the extractor's own 9-frame smoothing: 3.7 Hz).
     """
 
