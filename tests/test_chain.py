@@ -142,6 +142,7 @@ def test_chain_equals_the_plain_matcher(pieces, gaps, lead, trail, motions, anch
         cq = compile_query(query, SMALL)
     except Exception:
         return  # refused (e.g. ``@$a`` without ``$a`` is fine, a label in a repetition is not)
+    assert all(a.is_chain == (a.chain is not None) for a in cq.atoms)  # the cheap test agrees
     if cq.atoms[0].chain is None:
         return
     saved = chain_module.ANCHOR_FORWARD_MIN

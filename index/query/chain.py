@@ -100,19 +100,36 @@ class ChainSpec:
         return [e for p in self.pieces for e in p.elements]
 
 
-def _element(path: str, node, sets: dict, size: int) -> Element | None:
+_LEAF = (ast.Value, ast.Range, ast.Tolerance, ast.Set)
+
+
+def _shape(node) -> tuple | None:
+    """(label, at, leaf, min, max) of a chain element, or None when ``node`` is not one."""
     label, at = None, ()
     if isinstance(node, ast.Tagged):
         label, at, node = node.label, node.at, node.item
-    leaf = (ast.Value, ast.Range, ast.Tolerance, ast.Set)
-    if isinstance(node, leaf):
+    if isinstance(node, _LEAF):
         item, lo, hi = node, 1, 1
-    elif isinstance(node, ast.Repeat) and isinstance(node.item, leaf) and node.min >= 1:
+    elif isinstance(node, ast.Repeat) and isinstance(node.item, _LEAF) and node.min >= 1:
         item, lo, hi = node.item, node.min, node.max
     else:
         return None
     if hi is not None and hi < lo:
         return None
+    return label, at, item, lo, hi
+
+
+def is_chain(items: list) -> bool:
+    """Whether ``chain_spec(items, ...)`` is a chain (not None), without building it."""
+    pieces, _ = split_at_gaps(items)
+    return all(chunk and all(_shape(it) is not None for _, it in chunk) for chunk in pieces)
+
+
+def _element(path: str, node, sets: dict, size: int) -> Element | None:
+    shape = _shape(node)
+    if shape is None:
+        return None
+    label, at, item, lo, hi = shape
     s = sets[id(item)]
     lut = np.zeros(size + 1, dtype=bool)
     lut[[x for x in s if 0 <= x < size]] = True

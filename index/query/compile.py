@@ -30,7 +30,7 @@ import regex
 from keys.alphabet import Alphabet
 
 from index.query import ast
-from index.query.chain import chain_spec
+from index.query.chain import chain_spec, is_chain as _chain_shaped
 from index.query.errors import QueryLimitError, QueryTimeout, QueryValueError
 from index.query.factors import necessary_factors
 from index.query.regexgen import Emitter, encode, is_gap, min_len, safe_for_re, split_at_gaps, unbounded_gap
@@ -154,14 +154,29 @@ class CompiledAtomic:
             self.regex_text = f"(?se){look_b}(?:{body}){{e<={self.edits}}}{look_a}"
             self._pieces = [_Piece(regex.compile(self.regex_text), True, None, em.groups, None, 0, None)]
             self._re2_args = None
-            self.chain = None
+            self._chain_args = None
         else:
             # the regexes' text (``_bare``, ``regex_text``) is made and the pieces' regexes
             # are compiled on first use (``_pieces``): an index matches chain atoms without them
             self._split_args = (items, look_b, look_a)
             self._re2_args = (items, look_b, look_a)
-            self.chain = chain_spec(items, self._sets, self._size, before, after)
+            # the chain form's arrays are built on first use (``chain``): a composite's atoms
+            # with few candidates are matched by their regexes instead
+            self._chain_args = (items, before, after) if _chain_shaped(items) else None
         self._after = after  # keyframes the trailing open gap needs after the match
+
+    @cached_property
+    def chain(self):
+        """The atom's ``index.query.chain.ChainSpec``, or None when it is not a chain."""
+        if self._chain_args is None:
+            return None
+        items, before, after = self._chain_args
+        return chain_spec(items, self._sets, self._size, before, after)
+
+    @property
+    def is_chain(self) -> bool:
+        """``chain is not None``, without building it."""
+        return self._chain_args is not None
 
     @cached_property
     def _pieces(self) -> list[_Piece]:
@@ -685,7 +700,7 @@ def compile_query(query, alphabets: dict[str, Alphabet], *, within: float | None
     atoms = compile_atoms(tree, alphabets, known)
     # a chain atom's regex (made only if the regex path matches it) is one character class
     # per element, linear in the query's length (itself limited); the others are checked
-    total = sum(len(a.regex_text) for a in atoms if a.chain is None)
+    total = sum(len(a.regex_text) for a in atoms if not a.is_chain)
     if total > 200_000:
         raise QueryLimitError(f"query compiles to {total} characters of regular expression; the limit is 200000")
     return CompiledQuery(tree, atoms)

@@ -144,7 +144,7 @@ class CompiledQuery:
         least = CHAIN_MIN_MOTIONS_ALONE if isinstance(self.tree.expr, ast.Atom) else CHAIN_MIN_MOTIONS
         for a in self.atoms:
             ids = np.asarray(source.candidates(a))
-            if run_arrays is not None and a.chain is not None and len(ids) >= least:
+            if run_arrays is not None and len(ids) >= least and a.is_chain:
                 # every match at once, as arrays (index/query/chain.py): an exact filter too
                 ra = run_arrays(a.key)
                 cm = match_chain(a.chain, ra, ids, a.key, a._local_labels, deadline=deadline,
