@@ -50,12 +50,17 @@ def char_class(symbols: frozenset, dialect: str = "regex") -> str:
     if not symbols:
         return "[^\\x{0}-\\x{10ffff}]" if dialect == "re2" else "(?!)"
     xs = sorted(symbols)
+    if len(xs) == 1:
+        return _char(xs[0], dialect)  # one symbol: a bare escape parses faster than a class
     parts, lo = [], xs[0]
     for a, b in zip(xs, xs[1:] + [None]):
         if b is None or b != a + 1:
             parts.append(_char(lo, dialect) if lo == a else f"{_char(lo, dialect)}-{_char(a, dialect)}")
             lo = b
     return "[" + "".join(parts) + "]"
+
+
+_LEAVES = (ast.Value, ast.Range, ast.Set, ast.Tolerance)
 
 
 def is_gap(p: object) -> bool:
@@ -165,10 +170,15 @@ class Emitter:
         if is_gap(p):
             o, c = self._open(rec, gap=True, **want)
             return o + self._gap(p) + c
+        # a leaf is one character (class): no group around it unless one is recorded
         if isinstance(p, ast.Tolerance):
+            if not rec:
+                return char_class(self.sets[id(p)], dialect)
             o, c = self._open(rec, tol=(p.center, p.eps), **want)
             return o + char_class(self.sets[id(p)], dialect) + c
         if isinstance(p, (ast.Value, ast.Range, ast.Set)):
+            if not (rec and want["path"] is not None):
+                return char_class(self.sets[id(p)], dialect)
             o, c = self._open(rec and want["path"] is not None, **want)
             return o + char_class(self.sets[id(p)], dialect) + c
         if isinstance(p, ast.Repeat) and isinstance(p.item, ast.Tolerance):
@@ -183,7 +193,10 @@ class Emitter:
             opts = [self.emit(x, child(i), False, dialect, record, repeated) for i, x in enumerate(p.options)]
             return o + "(?:" + "|".join(opts) + ")" + c
         if isinstance(p, ast.Repeat):
+            groups = len(self.groups)
             inner = self.emit(p.item, child(0), False, dialect, record, True)
+            if isinstance(p.item, _LEAVES) and len(self.groups) == groups and not inner.startswith("("):
+                return o + inner + self._quant(p, dialect) + c  # one character (class), quantified
             return o + "(?:" + inner + ")" + self._quant(p, dialect) + c
         raise TypeError(p)
 
