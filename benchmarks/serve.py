@@ -4,10 +4,13 @@
 
 Each client is its own DEALER socket (its own connection) in a closed loop: one request
 outstanding, the next sent when the reply arrives, cycling through a fixed mix of atomic
-queries. All clients run in one load-generator thread (a poller over the sockets), so the
-generator costs about one request's worth of Python per reply, not a thread per client.
-Every reply is checked against the answer computed in-process before the run: `wrong` counts
-replies that differ (or error replies), `lost` the requests never answered. Both must be 0.
+queries. All clients run in one load-generator thread (epoll over the sockets), so the
+generator costs about one request's worth of Python per reply, not a thread per client; it
+shares the server's cores, so its CPU per reply is printed and kept small. Every reply is
+checked against the answer computed in-process before the run (`ReplyChecker`: a reply that
+is byte for byte the expected page's encoding is right without parsing it, any other is
+parsed and compared): `wrong` counts replies that differ, `lost` the requests never
+answered. Both must be 0.
 
 Backends, side by side: `fake` (server.fake: queries cost nothing, so this is the server's own
 overhead), `index` (the 35 h index), and the in-process baseline (`index.search` in a loop on
@@ -242,6 +245,7 @@ def load(endpoint: str, clients: int, seconds: float, expected: dict[str, dict],
     outstanding: dict[str, tuple[str, float]] = {}
     latencies: list[float] = []
     wrong = 0
+    right_in_time = 0  # right replies received before the end of the run
     errors: dict[str, int] = {}
     sent = 0
 
@@ -304,8 +308,10 @@ def load(endpoint: str, clients: int, seconds: float, expected: dict[str, dict],
                     wrong += 1
                 t_sent = t if t_sent is None else t_sent
                 latencies.append(t - t_sent)
-                if rate is None and t < end:
-                    send(i, t)
+                if t < end:
+                    right_in_time += verdict is True
+                    if rate is None:
+                        send(i, t)
         look.difference_update(ready)  # read until no POLLIN just now
     elapsed = min(time.perf_counter(), end) - t_start
     generator_cpu = time.process_time() - g0
@@ -313,30 +319,32 @@ def load(endpoint: str, clients: int, seconds: float, expected: dict[str, dict],
         s.close()
     lat = np.array(latencies) * 1e3
     pct = (lambda p: float(np.percentile(lat, p))) if len(lat) else (lambda p: float("nan"))
-    answered = len(latencies) - wrong - sum(errors.values())
+    answered = len(latencies) - wrong - sum(errors.values())  # right replies, drain included
     return {"clients": clients, "mode": "closed" if rate is None else f"{rate:g}/s", "replies": len(latencies),
-            "qps": answered / max(elapsed, 1e-9), "p50": pct(50), "p99": pct(99), "max": pct(100),
+            "qps": right_in_time / max(elapsed, 1e-9), "p50": pct(50), "p99": pct(99), "max": pct(100),
             "lost": len(outstanding), "wrong": wrong, "errors": errors, "generator_cpu": generator_cpu,
             "generator_stall_ms": stall * 1e3, "parsed": checker.parsed,
             "engine_us": checker.engine_ms * 1e3 / max(answered, 1)}
 
 
-def cpu_seconds(pid: int) -> float:
-    """User + system CPU of ``pid`` and of its live children (the workers), from /proc."""
-    total = 0.0
-    pids = [pid]
+def cpu_seconds(pid: int) -> tuple[float, float]:
+    """User + system CPU (s) of ``pid`` (the broker, all its threads) and of its live children
+    (the workers), from /proc."""
+    children = []
     try:
         for task in Path(f"/proc/{pid}/task").iterdir():
-            pids += [int(c) for c in (task / "children").read_text().split()]
+            children += [int(c) for c in (task / "children").read_text().split()]
     except OSError:
         pass
-    for p in pids:
+
+    def cpu(p: int) -> float:
         try:
             fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
         except OSError:
-            continue
-        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    return total
+            return 0.0
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+    return cpu(pid), sum(map(cpu, children))
 
 
 def main() -> int:
@@ -384,7 +392,10 @@ def main() -> int:
                         cpu0 = cpu_seconds(proc.pid)
                         row = load(endpoint, clients, args.seconds, expected, rate,
                                    drain_s=2 * args.time_budget + 5.0)
-                        row["server_cpu_us"] = (cpu_seconds(proc.pid) - cpu0) / max(row["replies"], 1) * 1e6
+                        cpu1 = cpu_seconds(proc.pid)
+                        per_reply = 1e6 / max(row["replies"], 1)
+                        row["broker_cpu_us"] = (cpu1[0] - cpu0[0]) * per_reply
+                        row["worker_cpu_us"] = (cpu1[1] - cpu0[1]) * per_reply
                         row["generator_cpu_us"] = row["generator_cpu"] / max(row["replies"], 1) * 1e6
                         row["backend"] = backend
                         rows.append(row)
@@ -398,16 +409,21 @@ def main() -> int:
     print(f"\nserver on loopback, {args.workers} workers, {os.cpu_count()} CPUs, {args.seconds:g} s per run, "
           f"fixed mix of atomic queries (limit {LIMIT}); goal: p99 <= 20 ms at 64 clients, >= 2000 q/s")
     print(f"{'backend':8s} {'mode':>7s} {'clients':>7s} {'replies':>8s} {'q/s':>7s} {'p50 ms':>8s} {'p99 ms':>8s} "
-          f"{'max ms':>8s} {'lost':>5s} {'wrong':>5s} {'errors':>6s} {'srv us/q':>9s} {'gen us/q':>9s} "
+          f"{'max ms':>8s} {'lost':>5s} {'wrong':>5s} {'errors':>6s} {'brk us/q':>8s} {'wrk us/q':>8s} {'eng us/q':>8s} {'gen us/q':>8s} "
           f"{'gen stall':>9s}")
     for r in rows:
         print(f"{r['backend']:8s} {r['mode']:>7s} {r['clients']:7d} {r['replies']:8d} {r['qps']:7.0f} {r['p50']:8.2f} "
               f"{r['p99']:8.2f} {r['max']:8.2f} {r['lost']:5d} {r['wrong']:5d} {sum(r['errors'].values()):6d} "
-              f"{r['server_cpu_us']:9.0f} {r['generator_cpu_us']:9.0f} {r['generator_stall_ms']:7.1f}ms")
-    print("q/s: right answers per second; errors: error replies (busy when the queue overflows, query_timeout "
-          "past the budget; per run above); srv us/q: CPU of the server (broker + workers) per reply; gen us/q: of "
-          "this load generator; gen stall: the longest the generator did not run (a descheduled generator sends late "
-          "in a burst).")
+              f"{r['broker_cpu_us']:8.0f} {r['worker_cpu_us']:8.0f} {r['engine_us']:8.0f} {r['generator_cpu_us']:8.0f} "
+              f"{r['generator_stall_ms']:7.1f}ms")
+    print("q/s: right answers per second received within the run (not during the drain after it); errors: error "
+          "replies (busy when the queue overflows, query_timeout past the budget; per run above); brk/wrk us/q: CPU "
+          "of the broker process (its ZeroMQ I/O thread included) and of the workers per reply; eng us/q: the "
+          "engine's own elapsed time per right reply (wall clock inside the worker, so it includes time the worker "
+          "was preempted); gen us/q: CPU of this load generator (its I/O thread included); gen stall: the longest "
+          "the generator did not run (a descheduled generator sends late in a burst). With a closed loop of N "
+          "clients, mean latency = N / throughput (Little's law): p99 <= 20 ms at 64 clients needs > 3,200 q/s, so "
+          "the goal is read on the open-loop run at 2,000 q/s.")
     print(f"load average at the end: {' '.join(f'{x:.1f}' for x in os.getloadavg())} (other jobs on this machine "
           "skew every figure)")
     if baseline is not None:
