@@ -22,7 +22,10 @@ streaming extractor, in two steps per joint:
    (as ``keys.resample.fill_missing`` does), and one never seen stays NaN with confidence 0.
 2. **smoothing**: a centred Savitzky-Golay filter (``window`` frames, polynomial ``order``;
    zero-phase, so the joints keep their timing relative to each other) over the filled
-   positions, the first and the last frame repeated at the ends of the performance.
+   positions, the first and the last frame repeated at the ends of the performance. The
+   trunk and head (``CORE_JOINTS``) move slowly and carry the body frame every key is
+   measured in, so they are smoothed harder (``core_order``: a lower order passes less of
+   the high frequencies); the limbs keep the detail of a fast wave or kick.
 
 Output frame ``i`` is final once frame ``i + delay`` has arrived (``delay = max_gap_frames +
 window // 2``: 25 frames, 0.83 s at 30 Hz by default); :meth:`PoseDenoiser.finish` flushes the
@@ -41,11 +44,14 @@ import numpy as np
 from scipy import signal
 
 from keys.errors import MotionkeysError
-from keys.joints import NUM_JOINTS
+from keys.joints import JOINT_INDEX, NUM_JOINTS
 from keys.resample import MIN_CONFIDENCE
 
 #: confidence of a joint drawn across a gap (at or above ``MIN_CONFIDENCE``: the extractor uses it)
 FILLED_CONFIDENCE = 0.5
+
+#: joints smoothed with ``DenoiseParams.core_order``: the head and the trunk (the body frame)
+CORE_JOINTS = ("head", "neck", "torso", "left_shoulder", "right_shoulder", "left_hip", "right_hip")
 
 
 @dataclass(frozen=True)
@@ -55,7 +61,8 @@ class DenoiseParams:
     max_gap_frames: a lost joint is interpolated when it comes back within this many frames
         (30 Hz); its lookahead. 0 = hold lost joints (no interpolation).
     window: frames of the Savitzky-Golay smoothing (odd; 1 = no smoothing).
-    order: its polynomial order (< window).
+    order: its polynomial order for the limbs (< window).
+    core_order: its polynomial order for ``CORE_JOINTS`` (< window).
 
     Defaults measured on Bandai through the simulated sensor (docs/quality.md; live keys,
     fused search, two noise seeds): interpolation alone 0.385 / 0.375, with (21, 4) 0.426 /
@@ -69,14 +76,17 @@ class DenoiseParams:
     max_gap_frames: int = 15
     window: int = 21
     order: int = 4
+    core_order: int = 3
 
     def __post_init__(self):
         if self.max_gap_frames < 0:
             raise MotionkeysError(f"denoise: max_gap_frames must be >= 0, got {self.max_gap_frames}")
         if self.window < 1 or self.window % 2 == 0:
             raise MotionkeysError(f"denoise: window must be an odd number of frames >= 1, got {self.window}")
-        if self.window > 1 and not 0 <= self.order < self.window:
-            raise MotionkeysError(f"denoise: order must be in [0, window), got {self.order} for window {self.window}")
+        for name in ("order", "core_order"):
+            value = getattr(self, name)
+            if self.window > 1 and not 0 <= value < self.window:
+                raise MotionkeysError(f"denoise: {name} must be in [0, window), got {value} for window {self.window}")
 
     @property
     def half(self) -> int:
@@ -98,7 +108,13 @@ class PoseDenoiser:
     def __init__(self, params: DenoiseParams | None = None):
         self.p = params or DenoiseParams()
         h = self.p.half
-        self._taps = (signal.savgol_coeffs(self.p.window, self.p.order) if h > 0 else np.ones(1))
+        if h > 0:  # per tap, one weight per joint ``[window, 15, 1]``
+            core = np.isin(np.arange(NUM_JOINTS), [JOINT_INDEX[j] for j in CORE_JOINTS])
+            taps = np.where(core[None, :], signal.savgol_coeffs(self.p.window, self.p.core_order)[:, None],
+                            signal.savgol_coeffs(self.p.window, self.p.order)[:, None])
+        else:
+            taps = np.ones((1, NUM_JOINTS))
+        self._taps = taps[:, :, None]
         self._raw: deque[tuple[np.ndarray, np.ndarray, np.ndarray]] = deque()  # (pos, conf, valid) awaiting fill
         self._next_fill = 0  # absolute index of the frame _raw[0]
         self._prev = np.full((NUM_JOINTS, 3), np.nan)  # last valid raw position per joint

@@ -7,7 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import signal
 
-from capture.denoise import FILLED_CONFIDENCE, DenoiseParams, PoseDenoiser, denoise
+from capture.denoise import CORE_JOINTS, FILLED_CONFIDENCE, DenoiseParams, PoseDenoiser, denoise
+from keys.joints import JOINT_INDEX
 from keys.errors import MotionkeysError
 
 
@@ -15,7 +16,7 @@ def _walk(rng, n=120):
     """Smooth joint trajectories (metres) with a little sensor-like jitter on top."""
     t = np.arange(n)[:, None, None] / 30.0
     phase = rng.uniform(0, 2 * np.pi, (1, 15, 3))
-    clean = 0.3 * np.sin(2 * np.pi * 0.8 * t + phase) + rng.uniform(-1, 1, (1, 15, 3))
+    clean = 0.3 * np.sin(2 * np.pi * 0.5 * t + phase) + rng.uniform(-1, 1, (1, 15, 3))
     return clean, clean + rng.normal(0, 0.01, clean.shape)
 
 
@@ -35,20 +36,28 @@ def test_same_as_interpolation_then_savgol_with_repeated_ends():
     rng = np.random.default_rng(3)
     _, pos = _walk(rng, 90)
     conf = np.ones(pos.shape[:2], np.float32)
-    conf[20:28, 6] = 0.0  # a hand lost for 8 frames
-    conf[50:53, 14] = 0.0  # a foot for 3
+    hand, foot, head = JOINT_INDEX["right_hand"], JOINT_INDEX["right_foot"], JOINT_INDEX["head"]
+    conf[20:28, hand] = 0.0  # a hand lost for 8 frames
+    conf[50:53, foot] = 0.0  # a foot for 3
+    conf[60:64, head] = 0.0  # the head (a core joint) for 4
     pos[conf == 0] += 5.0  # where NiTE's stale guess went: must not leak in
     p = DenoiseParams()
     out, oc = denoise(pos, conf, p)
     ref = pos.astype(np.float64).copy()
     t = np.arange(len(pos))
-    for j in (6, 14):
+    for j in (hand, foot, head):
         good = conf[:, j] > 0
         for a in range(3):
             ref[~good, j, a] = np.interp(t[~good], t[good], pos[good, j, a])
-    ref = signal.savgol_filter(ref, p.window, p.order, axis=0, mode="nearest")
-    assert np.allclose(out, ref, atol=1e-5)
-    assert (oc[20:28, 6] == FILLED_CONFIDENCE).all() and (oc[50:53, 14] == FILLED_CONFIDENCE).all()
+    core = [JOINT_INDEX[j] for j in CORE_JOINTS]
+    limbs = [j for j in range(15) if j not in core]
+    assert p.core_order != p.order and hand in limbs and foot in limbs and head in core
+    want = np.empty_like(ref)
+    want[:, limbs] = signal.savgol_filter(ref[:, limbs], p.window, p.order, axis=0, mode="nearest")
+    want[:, core] = signal.savgol_filter(ref[:, core], p.window, p.core_order, axis=0, mode="nearest")
+    assert np.allclose(out, want, atol=1e-5)
+    assert (oc[20:28, hand] == FILLED_CONFIDENCE).all() and (oc[50:53, foot] == FILLED_CONFIDENCE).all()
+    assert (oc[60:64, head] == FILLED_CONFIDENCE).all()
 
 
 def test_interpolation_is_exact_on_a_line_and_a_long_gap_is_held():
@@ -84,7 +93,8 @@ def test_streaming_equals_batch_and_output_is_final_after_the_delay(n, chunk, se
     rng = np.random.default_rng(seed)
     pos = rng.normal(0, 1, (n, 15, 3))
     conf = np.where(rng.random((n, 15)) < 0.2, 0.0, 1.0).astype(np.float32)
-    p = DenoiseParams(max_gap_frames=gap, window=window, order=min(4, window - 1) if window > 1 else 0)
+    p = DenoiseParams(max_gap_frames=gap, window=window, order=min(4, window - 1) if window > 1 else 0,
+                      core_order=min(3, window - 1) if window > 1 else 0)
     whole, whole_c = denoise(pos, conf, p)
     d = PoseDenoiser(p)
     got = []
@@ -110,6 +120,8 @@ def test_bad_input_is_one_clear_error():
         DenoiseParams(window=4)
     with pytest.raises(MotionkeysError, match="order"):
         DenoiseParams(window=5, order=5)
+    with pytest.raises(MotionkeysError, match="core_order"):
+        DenoiseParams(window=5, core_order=-1)
     with pytest.raises(MotionkeysError, match=r"\[frames, 15, 3\]"):
         denoise(np.zeros((4, 14, 3)))
     d = PoseDenoiser()
