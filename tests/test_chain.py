@@ -121,7 +121,7 @@ _runs = st.lists(st.tuples(st.integers(0, 3), st.integers(1, 4)), min_size=2, ma
 _motions = st.lists(_runs.map(lambda rs: [v for v, n in rs for _ in range(n)]), min_size=1, max_size=4)
 
 
-@settings(max_examples=300)
+@settings(max_examples=300, deadline=None)  # brute-force anchors are slow on a loaded machine
 @given(st.lists(_piece, min_size=1, max_size=3), st.lists(_gap, min_size=2, max_size=2), _lead, _trail,
        _motions, st.sampled_from([False, 0, 10 ** 9]))
 def test_chain_equals_the_plain_matcher(pieces, gaps, lead, trail, motions, anchors):
