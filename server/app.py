@@ -190,7 +190,7 @@ class Server:
         """Stop every worker (STOP, then kill after 2 s), close sockets."""
         workers = self._all_workers()
         for w in workers:
-            if w.proc.poll() is None:
+            if w.proc.poll() is None and w.link is not None:
                 try:
                     w.link.send(b"S")
                 except ChannelClosed:
