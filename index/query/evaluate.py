@@ -37,9 +37,10 @@ _SMALL_PAIRS = 256  # up to this many pairs of hits, a join tests them in plain 
 #: below, a regular expression per motion costs less than the array passes' fixed cost
 CHAIN_MIN_MOTIONS = 48
 #: the same for a query that is one chain atom: its regular expression would be compiled
-#: for this query alone (0.2-0.5 ms, more than the array passes), and its page is ranked
-#: as arrays either way
-CHAIN_MIN_MOTIONS_ALONE = 0
+#: for this query alone, and its page is ranked as arrays either way; only for a handful of
+#: motions is the regex's compile (about 50 us) and scan cheaper than the array passes
+#: (35 h, 2.5 candidates: the same cold, 0.11 instead of 0.22 ms warm)
+CHAIN_MIN_MOTIONS_ALONE = 8
 
 
 class MatchSource(Protocol):
