@@ -747,3 +747,48 @@ def test_a_worker_exits_when_its_broker_closes_the_link(fakes):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+class _ChunkedSocket:
+    """Stands in for a non-blocking socket: ``recv_into`` hands out ``chunks`` one per call,
+    then b"" (end of file)."""
+
+    def __init__(self, chunks: list[bytes]):
+        self.chunks = list(chunks)
+
+    def recv_into(self, view: memoryview) -> int:
+        if not self.chunks:
+            return 0
+        chunk = self.chunks.pop(0)
+        assert len(chunk) <= len(view)
+        view[:len(chunk)] = chunk
+        return len(chunk)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.binary(max_size=70) | st.sampled_from([b"", b"x" * 70_000]), min_size=1, max_size=8),
+       st.lists(st.integers(1, 65_536), min_size=1, max_size=40))
+def test_channel_reassembles_messages_split_anywhere(messages, cuts):
+    stream = b"".join(len(m).to_bytes(4, "little") + m for m in messages)
+    chunks, at = [], 0
+    for cut in cuts * (len(stream) // 1000 + 1):  # cycle the cut sizes until the stream is used up
+        if at >= len(stream):
+            break
+        chunks.append(stream[at:at + cut])
+        at += cut
+    if at < len(stream):
+        chunks += [stream[i:i + 65_536] for i in range(at, len(stream), 65_536)]
+    link = channel.Channel(_ChunkedSocket(chunks))
+    got: list[bytes] = []
+    with pytest.raises(channel.ChannelClosed):
+        while True:
+            got += link.read_messages()
+    assert got == messages
+
+
+def test_channel_end_of_file_inside_a_message_loses_only_that_message():
+    partial = (10).to_bytes(4, "little") + b"abc"
+    link = channel.Channel(_ChunkedSocket([(2).to_bytes(4, "little") + b"ok" + partial]))
+    assert link.read_messages() == [b"ok"]
+    with pytest.raises(channel.ChannelClosed):
+        link.read_messages()
