@@ -451,11 +451,16 @@ def _trie_walk(text, sa, counts, syms, ptr, max_states):  # pragma: no cover - c
 
 
 def warm_up() -> None:
-    """Compile (or load the cached compilation of) the trie walk for both text types."""
+    """Compile (or load the cached compilation of) the trie walk for both text types, on
+    writable arrays and on read-only ones (a memory-mapped index's: numba compiles a version
+    per signature, and read-only is part of it)."""
     for dt in (np.uint8, np.uint16):
-        text = np.array([0, np.iinfo(dt).max], dtype=dt)
-        _trie_walk(text, np.zeros(1, dtype=np.int32), np.array([0, 1], dtype=np.int64),
-                   np.zeros(2, dtype=np.int64), np.array([0, 1, 2], dtype=np.int64), 64)
+        for writable in (True, False):
+            text = np.array([0, np.iinfo(dt).max], dtype=dt)
+            sa, counts = np.zeros(1, dtype=np.int32), np.array([0, 1], dtype=np.int64)
+            for a in (text, sa, counts):
+                a.flags.writeable = writable
+            _trie_walk(text, sa, counts, np.zeros(2, dtype=np.int64), np.array([0, 1, 2], dtype=np.int64), 64)
 
 
 def _merge(ranges: list[tuple[int, int]]) -> list[tuple[int, int]]:

@@ -130,8 +130,10 @@ def warm_up() -> None:
     holds (uint16/uint32 suffix motions, int32 and int64 ids)."""
     mask = np.zeros(2, dtype=bool)
     for dt in (np.uint16, np.uint32, np.int32, np.int64):
-        ids = np.zeros(1, dtype=dt)
-        for ct in (np.uint8, np.int32):
-            _raise(np.zeros(2, dtype=ct), ids, 0)
-        _mark(mask, ids)
+        for writable in (True, False):  # hits may be read-only views of the memory map
+            ids = np.zeros(1, dtype=dt)
+            ids.flags.writeable = writable
+            for ct in (np.uint8, np.int32):
+                _raise(np.zeros(2, dtype=ct), ids, 0)
+            _mark(mask, ids)
     _keep(np.zeros(1, dtype=np.int64), mask)

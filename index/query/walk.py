@@ -179,6 +179,8 @@ def warm_up() -> None:
     sym, start = np.zeros(2, dtype=np.int16), np.array([0, 1, 1], dtype=np.int64)
     walk_rows(sym, start, luts, one + 1, one - 1, one - 1, one, one)
     greedy_rows(np.zeros(1, dtype=np.int32), one, one, one)
-    for cand in (one, np.zeros(1, dtype=np.int32)):  # anchors: int32 suffix-array slices or int64
+    ro = np.zeros(1, dtype=np.int32)
+    ro.flags.writeable = False  # a view of the memory-mapped suffix array
+    for cand in (one, np.zeros(1, dtype=np.int32), ro):  # anchors: int32 suffix-array slices or int64
         for forward in (True, False):
             anchor_walk(cand, sym, start, luts, one + 1, one - 1, 0, forward)
