@@ -216,6 +216,18 @@ def test_warm_builds_per_key_structures_and_freezes_the_heap():
         assert gc.get_freeze_count() > 0
         want = Oracle(golden.synthetic_database(7), ALPH).search("support: BF+ RF+", limit=MAX_LIMIT)
         assert ix.search("support: BF+ RF+", limit=MAX_LIMIT).results == want.results
+        # every compiled kernel a query runs was compiled (or loaded) by warm, for the index's
+        # own (read-only, memory-mapped) arrays: a first query never pays for numba
+        from index import suffix
+        from index.query import sets, walk
+
+        kernels = [walk.walk_rows, walk.anchor_walk, walk.greedy_rows, sets._raise, sets._mark, sets._keep,
+                   suffix._trie_walk]
+        before = [len(k.signatures) for k in kernels]
+        for q in ("support: BF+ RF+ BF+", "disp.right_hand: (3~1)+ (5~1)+ _* (3~1)+", "support: _ BF _",
+                  "com_disp: [2..5]+ @#1", "support: BF+ $a AND disp.right_hand: 4+ @$a"):
+            ix.search(q, limit=MAX_LIMIT)
+        assert [len(k.signatures) for k in kernels] == before
     finally:
         gc.unfreeze()
         ix.close()
