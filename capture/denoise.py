@@ -70,7 +70,9 @@ class DenoiseParams:
     frames flattens a fast wave (Bandai clips keep 0.86 of their keyframes through it, a
     synthetic right-hand wave half of them, and its query then matched no wave), order 4
     keeps more (0.95 on Bandai): its -3 dB point is 2.4 Hz (order 3: 1.5 Hz, which removes a 2.5 Hz wave;
-    the extractor's own 9-frame smoothing: 3.7 Hz).
+    the extractor's own 9-frame smoothing: 3.7 Hz). ``core_order`` 3 on the head and trunk
+    only (limbs at 4): 0.477 / 0.454; the head alone smoothed harder 0.400 (it then moves
+    against the neck), the trunk without the head 0.439.
     """
 
     max_gap_frames: int = 15
