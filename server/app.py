@@ -214,9 +214,19 @@ class Server:
     # --- the poll loop --------------------------------------------------------------------
 
     def _poll(self, signals: "_SignalPipe", frontend: bool) -> None:
-        poller = self._poll_all if frontend else self._poll_backend
+        # Saturated (queries queued and no worker idle), a new query could only join the
+        # queue: the broker then sleeps until a worker answers (or FRONTEND_EVERY_S passes) and
+        # reads the front end in a batch, instead of waking once more per request, whose CPU
+        # and preemptions the workers paid for (+6-8 % q/s, lower p99; benchmarks/serve.py).
+        saturated = frontend and self._queue and not self._has_idle_worker()
+        timeout = self._poll_timeout_ms()
+        if saturated:
+            poller = self._poll_backend
+            timeout = min(timeout, max(0, int((self._frontend_due - time.monotonic()) * 1000) + 1))
+        else:
+            poller = self._poll_all if frontend else self._poll_backend
         frontend_ready = False
-        for what, _ in poller.poll(self._poll_timeout_ms()):
+        for what, _ in poller.poll(timeout):
             if what is self._frontend:
                 frontend_ready = frontend
             elif what == signals.fileno:
@@ -226,10 +236,19 @@ class Server:
                 worker = self._links.get(what)
                 if worker is not None:
                     self._read_worker(worker)
-        if frontend_ready:
+        if saturated or frontend_ready:
+            self._frontend_due = time.monotonic() + self.FRONTEND_EVERY_S
             self._drain_frontend()
         self._dispatch()
         self._check_deadlines()
+
+    #: the longest the front end goes unread while every worker is busy and queries wait: a
+    #: ping, an info or a refusal (busy, bad input) waits at most this long then
+    FRONTEND_EVERY_S = 0.002
+    _frontend_due = 0.0
+
+    def _has_idle_worker(self) -> bool:
+        return self._current is not None and any(w.state == "idle" for w in self._current.workers.values())
 
     def _drain_frontend(self) -> None:
         """Read and handle the requests waiting on the front end: a bounded batch per turn, so

@@ -792,3 +792,30 @@ def test_channel_end_of_file_inside_a_message_loses_only_that_message():
     assert link.read_messages() == [b"ok"]
     with pytest.raises(channel.ChannelClosed):
         link.read_messages()
+
+
+def test_ping_and_refusals_do_not_wait_while_every_worker_is_busy(fakes):
+    served = Served(fakes["a"], "--max-queue", "2", workers=1)
+    try:
+        ctx = zmq.Context.instance()
+        sock = ctx.socket(zmq.DEALER)
+        sock.setsockopt(zmq.LINGER, 0)
+        sock.connect(served.endpoint)
+        sent = {}
+        for rid, op, params in (("running", "query", {"q": "sleep 0.8"}), ("queued", "query", {"q": "a"}),
+                                ("queued2", "query", {"q": "b"}), ("refused", "query", {"q": "c"}),
+                                ("ping", "ping", {}), ("bad", "query", {})):
+            sock.send_multipart([b"", protocol.encode_request(rid, op, params)])
+            sent[rid] = time.monotonic()
+            time.sleep(0.05)  # in this order: the first is running before the others arrive
+        took = {}
+        while len(took) < 6 and sock.poll(3000):
+            reply = protocol.decode_reply(sock.recv_multipart()[-1])
+            took[reply.id] = (time.monotonic() - sent[reply.id], reply)
+        sock.close()
+        assert took["ping"][1].ok and took["refused"][1].code == "busy" and took["bad"][1].code == "bad_request"
+        for rid in ("ping", "refused", "bad"):  # the broker reads the front end while saturated
+            assert took[rid][0] < 0.3, (rid, took[rid][0])
+        assert took["queued"][1].ok and took["queued2"][1].ok and took["queued"][0] > 0.4
+    finally:
+        served.stop()
