@@ -211,7 +211,7 @@ class KeySuffixIndex:
         Compiled (``_trie_walk``): at each depth, every live node is narrowed to the
         children whose symbol is in its next set by two binary searches per symbol over the
         node's range; a run may absorb several consecutive elements holding its symbol
-        (``_absorb``'s rule). Nodes record their parent, and a finished node's counts are
+        (the Python walk's rule). Nodes record their parent, and a finished node's counts are
         read back along that chain."""
         if not len(factor):
             return [(0, len(self.sa), ())]
@@ -320,50 +320,38 @@ class KeySuffixIndex:
         return np.concatenate([np.asarray(self.sa_motion[lo:hi]) for lo, hi in rs])
 
 
-def _absorb(factor, pos: int, c: int, lo: int, hi: int, counts: tuple, out: list, done: list) -> None:
-    """Run symbol ``c`` consumed factor[pos]; it may also consume the following elements
-    that contain ``c``. Each stopping point is a new state (or a finished match)."""
-    p = pos + 1
-    while True:
-        if p == len(factor):
-            done.append((lo, hi, counts + (p - pos,)))
-            return
-        out.append((lo, hi, p, counts + (p - pos,)))
-        if c not in factor[p]:
-            return
-        p += 1
+@njit(cache=True, nogil=True)
+def _room(a, n):  # pragma: no cover - compiled
+    """``a`` (1-D or 2-D, rows) with room for row ``n``: doubled when full."""
+    if n < a.shape[0]:
+        return a
+    b = np.empty((2 * a.shape[0],) + a.shape[1:], dtype=a.dtype)
+    b[:n] = a[:n]
+    return b
 
 
 @njit(cache=True, nogil=True)
 def _trie_walk(text, sa, counts, syms, ptr, max_states):  # pragma: no cover - compiled
-    """``KeySuffixIndex._walk`` compiled. Nodes are rows of growing arrays (lo, hi, parent
-    node, elements its run absorbed, next factor position); returns (lo, hi, parent, took)
-    of every node made and the rows of the finished ones, in the order the Python walk
-    finished them (``fin``). syms/ptr: factor element ``i``'s symbols (sorted, inside the
-    alphabet) are ``syms[ptr[i]:ptr[i + 1]]``."""
+    """``KeySuffixIndex._walk`` compiled. Nodes are rows ``(lo, hi, parent node, elements
+    its run absorbed, next factor position)`` of a growing array; returns (lo, hi, parent,
+    took) of every node made and the rows of the finished ones, in the order the Python
+    walk finished them (``fin``). syms/ptr: factor element ``i``'s symbols (sorted, inside
+    the alphabet) are ``syms[ptr[i]:ptr[i + 1]]``."""
     m = ptr.shape[0] - 1
-    cap = 64
-    lo = np.empty(cap, dtype=np.int64)
-    hi = np.empty(cap, dtype=np.int64)
-    parent = np.empty(cap, dtype=np.int64)
-    took = np.empty(cap, dtype=np.int64)
-    nxt_pos = np.empty(cap, dtype=np.int64)
-    fin = np.empty(cap, dtype=np.int64)
-    n = 0
-    nf = 0
-    live = np.empty(cap, dtype=np.int64)  # nodes alive at this depth
-    nl = 0
-    depth = 0
+    node = np.empty((64, 5), dtype=np.int64)
+    fin = np.empty(64, dtype=np.int64)
+    live = np.empty(1, dtype=np.int64)  # nodes alive at this depth
+    n = nf = nl = depth = 0
     while True:
         # children of every live node (depth 0: the root, from the counts table)
-        new_live = np.empty(max(16, 4 * nl + 16), dtype=np.int64)
+        new_live = np.empty(4 * nl + 16, dtype=np.int64)
         nn = 0
         for li in range(nl if depth > 0 else 1):
             if depth == 0:
                 pos, plo, phi, pi = 0, 0, 0, -1
             else:
                 pi = live[li]
-                pos, plo, phi = nxt_pos[pi], lo[pi], hi[pi]
+                plo, phi, pos = node[pi, 0], node[pi, 1], node[pi, 4]
             for q in range(ptr[pos], ptr[pos + 1]):
                 c = syms[q]
                 if depth == 0:
@@ -388,41 +376,19 @@ def _trie_walk(text, sa, counts, syms, ptr, max_states):  # pragma: no cover - c
                     a, b = s0, a
                 if a >= b:
                     continue
-                # _absorb: the run of c takes factor[pos], and the following elements
-                # holding c, each stopping point a node
+                # the run of c takes factor[pos], and the following elements holding c,
+                # each stopping point a node
                 p = pos + 1
                 while True:
-                    if n == lo.shape[0]:
-                        k = 2 * n
-                        lo2 = np.empty(k, dtype=np.int64)
-                        lo2[:n] = lo
-                        lo = lo2
-                        hi2 = np.empty(k, dtype=np.int64)
-                        hi2[:n] = hi
-                        hi = hi2
-                        pa2 = np.empty(k, dtype=np.int64)
-                        pa2[:n] = parent
-                        parent = pa2
-                        tk2 = np.empty(k, dtype=np.int64)
-                        tk2[:n] = took
-                        took = tk2
-                        np2 = np.empty(k, dtype=np.int64)
-                        np2[:n] = nxt_pos
-                        nxt_pos = np2
-                    lo[n], hi[n], parent[n], took[n], nxt_pos[n] = a, b, pi, p - pos, p
+                    node = _room(node, n)
+                    node[n, 0], node[n, 1], node[n, 2], node[n, 3], node[n, 4] = a, b, pi, p - pos, p
                     if p == m:
-                        if nf == fin.shape[0]:
-                            f2 = np.empty(2 * nf, dtype=np.int64)
-                            f2[:nf] = fin
-                            fin = f2
+                        fin = _room(fin, nf)
                         fin[nf] = n
                         nf += 1
                         n += 1
                         break
-                    if nn == new_live.shape[0]:
-                        nl2 = np.empty(2 * nn, dtype=np.int64)
-                        nl2[:nn] = new_live
-                        new_live = nl2
+                    new_live = _room(new_live, nn)
                     new_live[nn] = n
                     nn += 1
                     n += 1
@@ -440,14 +406,11 @@ def _trie_walk(text, sa, counts, syms, ptr, max_states):  # pragma: no cover - c
         if nl > max_states:
             # too wide: the live nodes answer for the prefix walked so far
             for li in range(nl):
-                if nf == fin.shape[0]:
-                    f2 = np.empty(2 * nf, dtype=np.int64)
-                    f2[:nf] = fin
-                    fin = f2
+                fin = _room(fin, nf)
                 fin[nf] = live[li]
                 nf += 1
             break
-    return lo[:n], hi[:n], parent[:n], took[:n], fin[:nf]
+    return node[:n, 0].copy(), node[:n, 1].copy(), node[:n, 2].copy(), node[:n, 3].copy(), fin[:nf]
 
 
 def warm_up() -> None:

@@ -37,6 +37,7 @@ import numpy as np
 
 from index.query import ast
 from index.query.regexgen import split_at_gaps
+from index.query.sets import sorted_unique
 from index.query.walk import anchor_walk, greedy_rows, walk_rows
 
 #: score weights: the same as compile.py's (imported there from here would be circular)
@@ -584,18 +585,6 @@ def _impossible(spec: ChainSpec, ra: RunArrays) -> bool:
             if a.unbounded and ra.anchor_count((a.symbols, frozenset(b.symbols - a.symbols))) == 0:
                 return True
     return False
-
-
-def sorted_unique(x: np.ndarray, n: int) -> np.ndarray:
-    """Sorted distinct int64 values of ``x`` (all in ``[0, n)``): a sort and a comparison of
-    neighbours when few (numpy's ``unique`` hashes, many times slower here), a bitmap when
-    many."""
-    if len(x) * 16 < n:
-        y = np.sort(np.asarray(x, dtype=np.int64))
-        return y[np.r_[True, y[1:] != y[:-1]]] if len(y) else y
-    seen = np.zeros(n, dtype=bool)
-    seen[x] = True
-    return np.flatnonzero(seen)
 
 
 def _constraints(spans: list, rows: np.ndarray, row_motion, mstart, ra: RunArrays, local_labels) -> np.ndarray:

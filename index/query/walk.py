@@ -78,7 +78,8 @@ def walk_rows(sym, start, luts, mins, maxs, tol_center, p0, r0):  # pragma: no c
 @njit(cache=True, nogil=True, inline="always")
 def _fits(sym, start, luts, mins, maxs, k0, p, r):  # pragma: no cover - compiled
     """``walk_rows``'s walk of one row over elements ``k0..`` from keyframe ``p`` in run
-    ``r``, only for whether it matches."""
+    ``r``, only for whether it matches. (The loop is written out here and there on purpose:
+    one inline helper returning a tuple, shared by both, made both 4-6x slower.)"""
     for k in range(k0, mins.shape[0]):
         t = 0
         mx = maxs[k]
