@@ -220,6 +220,9 @@ class IndexSource:
         from .query.chain import RunArrays
 
         suffix = self.files.keys[key].suffix
+        # the closures below hold no reference to ``self``: no cycle keeps a closed index
+        # alive (``Index.warm`` freezes the heap, and the cyclic collector never sees it)
+        stats, max_states = self.stats, self.max_states
         sa = np.asarray(suffix.sa).view(np.ndarray)
         sa_motion = np.asarray(suffix.sa_motion).view(np.ndarray)
         found: OrderedDict[tuple, list] = OrderedDict()
@@ -228,8 +231,8 @@ class IndexSource:
             f = tuple(factor)
             hit = found.get(f)
             if hit is None:
-                self.stats["factor_lookups"] += 1
-                hit = found[f] = suffix.ranges(f, self.max_states)
+                stats["factor_lookups"] += 1
+                hit = found[f] = suffix.ranges(f, max_states)
                 if len(found) > COMPILE_CACHE:
                     found.popitem(last=False)
             return hit
@@ -454,6 +457,9 @@ class Index:
     def close(self) -> None:
         """Drop the memory maps (the object must not be used afterwards)."""
         self._compiled.clear()
+        if self.source is not None:  # what a query built per key, freed now by reference counts
+            for d in (self.source._runs, self.source._texts, self.source._cache):
+                d.clear()
         self.source = None  # type: ignore[assignment]
         self.files = None  # type: ignore[assignment]
 

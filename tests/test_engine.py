@@ -263,3 +263,24 @@ def _alphabets_of(db):
     from keys.registry import default_registry
 
     return default_registry().alphabets()
+
+
+def test_a_closed_warm_index_is_freed_without_the_cyclic_collector():
+    """``warm`` freezes the heap, so nothing of a closed index may hang in a reference
+    cycle: with the collector off, closing drops the source and the memory maps."""
+    import gc
+    import weakref
+
+    ix = open_index(Path(__file__).parent / "golden" / "v1")
+    ix.warm(freeze=False)
+    ix.search("support: BF+ RF+ BF+")
+    source, files = weakref.ref(ix.source), weakref.ref(ix.files)
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        ix.close()
+        del ix
+        assert source() is None and files() is None
+    finally:
+        if enabled:
+            gc.enable()
