@@ -266,8 +266,9 @@ def _alphabets_of(db):
 
 
 def test_a_closed_warm_index_is_freed_without_the_cyclic_collector():
-    """``warm`` freezes the heap, so nothing of a closed index may hang in a reference
-    cycle: with the collector off, closing drops the source and the memory maps."""
+    """``warm`` freezes the heap, so nothing it built may hang in a reference cycle: with
+    the collector off (after collecting a query's own garbage, which is never frozen),
+    closing drops the source and the memory maps."""
     import gc
     import weakref
 
@@ -276,6 +277,7 @@ def test_a_closed_warm_index_is_freed_without_the_cyclic_collector():
     ix.search("support: BF+ RF+ BF+")
     source, files = weakref.ref(ix.source), weakref.ref(ix.files)
     enabled = gc.isenabled()
+    gc.collect()
     gc.disable()
     try:
         ix.close()
