@@ -83,6 +83,11 @@ class QueryParams:
         this many bits (``KeyStats.band_surprisal``; needs statistics; ``inf`` = never): a
         rare value held throughout says as much as a rare segment in a sequence.
     stillness: a keyframe is still when fewer than this share of keys change symbol.
+    one_sided: an atom on a limb's key (``closest.right_hand``, ``shape.left_leg``, ...) of a
+        performance where that limb moves and the mirror limb is still throughout (its
+        ``action.<limb>`` key) also asks the mirror limb to be still while the atom matches:
+        ``key: _* A+ B+ $one0 C+ _* AND action.left_arm: _* still+ @$one0 _*``
+        (:func:`one_sided_mirror`): a wave of one hand is then not found in two-handed waves.
     combine: "or" (rank by atoms satisfied) or "and" (every atom must match).
     open_ends: wrap each atom in ``_* ... _*`` so that an AND only asks the atoms to match
         somewhere in the same motion, not over the same span (Eq. 19 with open ends).
@@ -95,6 +100,7 @@ class QueryParams:
     min_segments: int = 2
     single_bits: float = 4.0
     stillness: float = 0.05
+    one_sided: bool = True
     combine: str = "or"
     window: str = "typical"
     open_ends: bool = False
@@ -213,10 +219,48 @@ def _format_segment(seg: Segment, alphabet: Alphabet, tolerance: int) -> str:
     return f"({seg.centre}~{tolerance})+"
 
 
+#: the limb a joint or segment name in a key belongs to (for :func:`one_sided_mirror`)
+_LIMB = {"hand": "arm", "elbow": "arm", "shoulder": "arm", "arm": "arm",
+         "foot": "leg", "knee": "leg", "hip": "leg", "leg": "leg"}
+
+#: the symbol of an ``action.*`` key for a segment that does not move
+STILL = "still"
+
+
+def one_sided_mirror(key: str, sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet],
+                     span: tuple[int, int]) -> str | None:
+    """The mirror limb's action key (``action.left_arm`` for ``closest.right_hand``) when,
+    over ``span``, the key's own limb moves (its ``action.<side>_<limb>`` is not still
+    throughout) and the mirror limb is still throughout; else None (not a limb's key, no
+    such action keys, both or neither limb moving)."""
+    _, _, rest = key.partition(".")
+    side, _, part = rest.partition("_")
+    limb = _LIMB.get(part.split(".")[0]) if side in ("left", "right") else None
+    if limb is None:
+        return None
+    other = "right" if side == "left" else "left"
+    mirror, own = f"action.{other}_{limb}", f"action.{side}_{limb}"
+    if mirror not in sequences or own not in sequences or mirror not in alphabets:
+        return None
+    names = alphabets[mirror].names
+    if names is None or STILL not in names:
+        return None
+    still = names.index(STILL)
+    first, last = span
+    m, o = sequences[mirror].symbols[first:last + 1], sequences[own].symbols[first:last + 1]
+    if len(m) == 0 or not (m == still).all() or not (o != still).any():
+        return None
+    return mirror
+
+
 def build_atom(key: str, sequence: KeySequence, alphabet: Alphabet, span: tuple[int, int],
-               params: QueryParams, stats: "KeyStats | None" = None) -> str | None:
+               params: QueryParams, stats: "KeyStats | None" = None, *, still_mirror: str | None = None,
+               label: str = "one0") -> str | None:
     """The atomic query text for one key, or None when the key says nothing here (too few
-    segments). ``span`` is the active keyframe span from :func:`active_span`."""
+    segments). ``span`` is the active keyframe span from :func:`active_span`. With
+    ``still_mirror`` (an ``action.*`` key, :func:`one_sided_mirror`), the atom also asks that
+    key to be still at a keyframe of its middle segment (labelled ``$label``): both parts
+    open-ended, joined by AND."""
     first, last = span
     symbols = sequence.symbols[first:last + 1]
     if len(symbols) == 0:
@@ -232,12 +276,20 @@ def build_atom(key: str, sequence: KeySequence, alphabet: Alphabet, span: tuple[
     else:
         start, stop = choose_window(scores, params.max_segments)
     segments = segments[start:stop]
-    body = " ".join(_format_segment(g, alphabet, tol) for g in segments)
+    runs = [_format_segment(g, alphabet, tol) for g in segments]
+    if still_mirror is not None:
+        runs[len(runs) // 2] += f" ${label}"
+    body = " ".join(runs)
     # the language allows at most MAX_EDITS, and fewer than the pattern's minimum length
     k = min(int(math.floor(params.edits * len(segments))), MAX_EDITS, len(segments) - 1)
-    if params.open_ends or params.combine == "soft":
+    if params.open_ends or params.combine == "soft" or still_mirror is not None:
         body = f"_* {body} _*"
-    return f"{key}: {body}" + (f" ~{k}" if k > 0 else "")
+    atom = f"{key}: {body}" + (f" ~{k}" if k > 0 else "")
+    if still_mirror is not None:
+        # open ends on both parts: the AND then asks only that they occur in the same motion
+        # with the constraint between them, not over the same span (Eq. 19)
+        atom += f" AND {still_mirror}: _* {STILL}+ @${label} _*"
+    return atom
 
 
 def build_query(
@@ -279,7 +331,12 @@ def build_atoms(sequences: dict[str, KeySequence], keys: list[str], alphabets: d
     """The atomic queries :func:`build_query` would combine, one per key that varies."""
     p = params or QueryParams()
     span = active_span(sequences, p.stillness)
-    atoms = [build_atom(k, sequences[k], alphabets[k], span, p, stats) for k in keys if k in sequences and k in alphabets]
+    atoms = []
+    for i, k in enumerate(keys):
+        if k in sequences and k in alphabets:
+            mirror = one_sided_mirror(k, sequences, alphabets, span) if p.one_sided else None
+            atoms.append(build_atom(k, sequences[k], alphabets[k], span, p, stats, still_mirror=mirror,
+                                    label=f"one{i}"))
     return [a for a in atoms if a is not None]
 
 

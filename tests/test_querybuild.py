@@ -283,3 +283,56 @@ def test_a_rare_value_held_throughout_makes_a_one_run_atom():
     with pytest.raises(MotionkeysError):  # a higher bar
         build_query(seqs(k=[8] * 10), ["k"], al, params=QueryParams(tolerance=0, stillness=0.0, single_bits=6.0),
                     stats=stats)
+
+
+ACTION = Alphabet.categorical(["still", "moving"])
+CLOSEST = Alphabet.categorical(["torso", "head", "left_leg", "right_leg"])
+
+
+def _hands(right_moves: bool, left_moves: bool) -> dict[str, KeySequence]:
+    """A wave: the right hand goes to the head and back (its arm moving), the left hand
+    does the same when ``left_moves``, else hangs by the leg with its arm still."""
+    wave = [0, 0, 1, 1, 1, 0, 0, 1, 1, 0]
+    return seqs(**{
+        "closest.right_hand": wave if right_moves else [0] * 10,
+        "action.right_arm": ([0, 1, 1, 1, 1, 1, 1, 1, 1, 0] if right_moves else [0] * 10),
+        "closest.left_hand": wave if left_moves else [2] * 10,
+        "action.left_arm": ([0, 1, 1, 1, 1, 1, 1, 1, 1, 0] if left_moves else [0] * 10),
+    })
+
+
+def test_one_sided_mirror_only_when_one_limb_moves_and_the_other_is_still():
+    from capture.querybuild import one_sided_mirror
+
+    al = {"closest.right_hand": CLOSEST, "closest.left_hand": CLOSEST, "action.right_arm": ACTION,
+          "action.left_arm": ACTION, "support": SUPPORT}
+    one, both = _hands(True, False), _hands(True, True)
+    span = (0, 9)
+    assert one_sided_mirror("closest.right_hand", one, al, span) == "action.left_arm"
+    assert one_sided_mirror("action.right_arm", one, al, span) == "action.left_arm"
+    assert one_sided_mirror("closest.left_hand", one, al, span) is None  # its own arm is still
+    assert one_sided_mirror("closest.right_hand", both, al, span) is None  # both arms move
+    assert one_sided_mirror("support", one, al, span) is None  # not a limb's key
+    assert one_sided_mirror("closest.right_hand", {k: v for k, v in one.items() if k != "action.left_arm"},
+                            al, span) is None  # no action key to ask
+
+
+def test_a_one_handed_wave_does_not_find_the_two_handed_one():
+    """QueryParams.one_sided: the atom asks the still hand to stay still, so of two motions
+    whose right hands do the same, the one whose left hand waves too is not found; without it
+    both are."""
+    from capture.querybuild import build_atoms
+    from index.oracle import Oracle
+    from keys.sequence import MotionKeys
+
+    al = {"closest.right_hand": CLOSEST, "closest.left_hand": CLOSEST, "action.right_arm": ACTION,
+          "action.left_arm": ACTION}
+    db = [MotionKeys(n, 1 / 3, 30.0, s) for n, s in (("one", _hands(True, False)), ("both", _hands(True, True)))]
+    oracle = Oracle(db, al)
+    query = _hands(True, False)
+    (atom,) = build_atoms(query, ["closest.right_hand"], al, params=QueryParams(max_segments=3))
+    assert atom.endswith("AND action.left_arm: _* still+ @$one0 _*") and "$one0" in atom.split("AND")[0]
+    assert {db[r.motion_id].name for r in oracle.search(atom, limit=10).results} == {"one"}
+    (plain,) = build_atoms(query, ["closest.right_hand"], al, params=QueryParams(max_segments=3, one_sided=False))
+    assert "AND" not in plain
+    assert {db[r.motion_id].name for r in oracle.search(plain, limit=10).results} == {"one", "both"}
