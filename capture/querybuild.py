@@ -85,7 +85,8 @@ class QueryParams:
     stillness: a keyframe is still when fewer than this share of keys change symbol.
     one_sided: an atom on a limb's key (``closest.right_hand``, ``shape.left_leg``, ...) of a
         performance where that limb moves and the mirror limb is still throughout (its
-        ``action.<limb>`` key) also asks the mirror limb to be still while the atom matches:
+        ``action.<limb>`` key) also asks the mirror limb to be still at a keyframe of the
+        atom's middle segment:
         ``key: _* A+ B+ $one0 C+ _* AND action.left_arm: _* still+ @$one0 _*``
         (:func:`one_sided_mirror`): a wave of one hand is then not found in two-handed waves.
     combine: "or" (rank by atoms satisfied) or "and" (every atom must match).
