@@ -380,8 +380,10 @@ class Index:
     def warm(self, keys=None, *, freeze: bool = True) -> float:
         """Build the per-key structures queries use on first touch (runs of every key for the
         chain matcher and its compiled loop, the encoded keys of the regular-expression path,
-        the key statistics), so that the first query of a key does not pay for them; returns
-        the seconds it took. A server calls this once after loading.
+        the key statistics) and read one byte of every page of the memory-mapped arrays (a
+        first lookup over a range of the suffix array otherwise waits on page faults, 10-20
+        ms when the pages are not cached), so that the first query of a key does not pay for
+        them; returns the seconds it took. A server calls this once after loading.
 
         freeze: then move every object alive (the manifest's motion list, the motion names and
         offsets, numba's and the modules' objects) into the collector's permanent generation
@@ -399,8 +401,12 @@ class Index:
         sets.warm_up()
         suffix_warm_up()
         for k in (self.files.keys if keys is None else keys):
+            sx = self.files.keys[k].suffix
+            for a in (sx.text, sx.sa, sx.lcp, sx.sa_motion, sx.run_len):
+                _touch(a)
             self.source.run_arrays(k)
             self.source.key_text(k)
+        _touch(self.files.times)
         self.key_stats()
         if freeze:
             gc.collect()
@@ -468,6 +474,13 @@ class Index:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _touch(a: np.ndarray) -> None:
+    """Read one byte of every 4 KiB page of ``a`` (a memory map): the pages are then in
+    memory and mapped, before any query needs them."""
+    b = np.asarray(a).view(np.ndarray).reshape(-1).view(np.uint8)
+    int(b[::4096].sum())
 
 
 def open_index(path: str | Path) -> Index:
