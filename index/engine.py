@@ -210,10 +210,11 @@ class IndexSource:
         return hit
 
     def run_arrays(self, key: str):
-        """``index.query.chain.RunArrays`` of one key (built on first use from the
-        memory-mapped symbols, about 0.1 s per 350 h key, and kept), with the key's suffix
-        index as its anchors: the run positions where a factor of run sets starts (the run
-        text is the suffix index's, position for position)."""
+        """``index.query.chain.RunArrays`` of one key (built on first use and kept), with the
+        key's suffix index as its anchors: the run positions where a factor of run sets
+        starts. Its run values and run offsets are the suffix index's memory-mapped text and
+        run offsets; only the run starts (int32, 4 bytes per run position: 12 MB for a 350 h
+        key) are built, in one compiled pass over the keyframe symbols (about 10 ms)."""
         ra = self._runs.get(key)
         if ra is not None:
             return ra
@@ -246,11 +247,17 @@ class IndexSource:
                 return np.zeros(0, dtype=np.int32)
             return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
-        ra = RunArrays.from_symbols(
-            self._symbols[key], np.asarray(self.files.offsets), self._times, self.files.keys[key].alphabet.size,
-            anchors=anchors, anchor_count=lambda factor: sum(b - a for a, b in ranges(factor)))
-        if len(ra.sym) != len(suffix.text):  # the same run text, so suffix positions are its positions
-            raise MotionkeysError(f"key {key!r}: the index's run text does not match its symbols; rebuild it")
+        try:
+            # the run text and run offsets are the suffix index's own (memory-mapped, shared
+            # by every process); only the run starts are built here
+            ra = RunArrays.from_symbols(
+                self._symbols[key], np.asarray(self.files.offsets), self._times, self.files.keys[key].alphabet.size,
+                text=np.asarray(suffix.text).view(np.ndarray),
+                run_offsets=np.asarray(suffix.run_offsets).view(np.ndarray),
+                anchors=anchors, anchor_count=lambda factor: sum(b - a for a, b in ranges(factor)))
+        except ValueError as exc:
+            raise MotionkeysError(f"key {key!r}: the index's run text does not match its symbols ({exc}); "
+                                  "rebuild it") from None
         self._runs[key] = ra
         return ra
 
@@ -397,9 +404,13 @@ class Index:
         from .query import sets, walk
 
         t0 = time.perf_counter()
-        walk.warm_up()  # the compiled loops (loaded from numba's cache after the first time)
+        # the compiled loops (loaded from numba's cache after the first time), for the array
+        # types this index holds (read-only maps): each signature loaded costs a few ms
+        kinds = {(ka.suffix.text.dtype.type, ka.symbols.dtype.type, bool(ka.suffix.text.flags.writeable))
+                 for ka in self.files.keys.values()}
+        walk.warm_up(kinds)
         sets.warm_up()
-        suffix_warm_up()
+        suffix_warm_up({(dt, w) for dt, _, w in kinds})
         for k in (self.files.keys if keys is None else keys):
             sx = self.files.keys[k].suffix
             for a in (sx.text, sx.sa, sx.lcp, sx.sa_motion, sx.run_len):
@@ -436,11 +447,12 @@ class Index:
         """Database symbol statistics for query building (``capture.keyselect.KeyStats``):
         per key, keyframes holding each symbol; keyframes per motion; the build's noise
         sensitivity per key when the index has one. Counted once, lazily,
-        from the memory-mapped arrays (one bincount per key)."""
+        from the memory-mapped arrays (one compiled pass per key, ~5 ms at 350 h)."""
         if self._key_stats is None:
             f = self.files
-            counts = {k: np.bincount(np.asarray(ka.symbols).view(np.ndarray).astype(np.int64),
-                                     minlength=ka.alphabet.size)[:ka.alphabet.size].tolist()
+            from .query.walk import symbol_counts
+
+            counts = {k: symbol_counts(np.asarray(ka.symbols).view(np.ndarray), ka.alphabet.size).tolist()
                       for k, ka in f.keys.items()}
             self._key_stats = {"motions": len(f.offsets) - 1, "counts": counts,
                                "keyframes": np.diff(np.asarray(f.offsets)).tolist(),

@@ -49,6 +49,13 @@ LEN_CAP = 255
 LENGTH_CHECK_MAX = 8192
 
 
+def text_dtype(alphabet_size: int) -> np.dtype:
+    """The dtype of a key's run text: uint8 below 255 symbols, else uint16; its maximum
+    value is the separator (``KeySuffixIndex.sep``), so a table indexed by run values needs
+    ``np.iinfo(dtype).max + 1`` entries (``index.query.chain.lut_width``)."""
+    return np.dtype(np.uint8 if alphabet_size < 255 else np.uint16)
+
+
 def run_lengths(symbols: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Collapse every motion's keyframe symbols into runs.
 
@@ -413,17 +420,20 @@ def _trie_walk(text, sa, counts, syms, ptr, max_states):  # pragma: no cover - c
     return node[:n, 0].copy(), node[:n, 1].copy(), node[:n, 2].copy(), node[:n, 3].copy(), fin[:nf]
 
 
-def warm_up() -> None:
-    """Compile (or load the cached compilation of) the trie walk for both text types, on
-    writable arrays and on read-only ones (a memory-mapped index's: numba compiles a version
-    per signature, and read-only is part of it)."""
-    for dt in (np.uint8, np.uint16):
-        for writable in (True, False):
-            text = np.array([0, np.iinfo(dt).max], dtype=dt)
-            sa, counts = np.zeros(1, dtype=np.int32), np.array([0, 1], dtype=np.int64)
-            for a in (text, sa, counts):
-                a.flags.writeable = writable
-            _trie_walk(text, sa, counts, np.zeros(2, dtype=np.int64), np.array([0, 1, 2], dtype=np.int64), 64)
+def warm_up(kinds=None) -> None:
+    """Compile (or load the cached compilation of) the trie walk for the text types asked
+    for: ``kinds`` holds ``(text dtype, writable)`` pairs (default: uint8 and uint16, writable
+    and read-only). A memory-mapped index's arrays are read-only, and numba compiles a
+    version per signature (read-only is part of it), so ``Index.warm`` asks for just the
+    kinds its keys hold."""
+    if kinds is None:
+        kinds = [(dt, w) for dt in (np.uint8, np.uint16) for w in (True, False)]
+    for dt, writable in kinds:
+        text = np.array([0, np.iinfo(dt).max], dtype=dt)
+        sa, counts = np.zeros(1, dtype=np.int32), np.array([0, 1], dtype=np.int64)
+        for a in (text, sa, counts):
+            a.flags.writeable = writable
+        _trie_walk(text, sa, counts, np.zeros(2, dtype=np.int64), np.array([0, 1, 2], dtype=np.int64), 64)
 
 
 def _merge(ranges: list[tuple[int, int]]) -> list[tuple[int, int]]:
@@ -448,7 +458,7 @@ def build_key_index(symbols: np.ndarray, offsets: np.ndarray, alphabet_size: int
     offsets = np.asarray(offsets, dtype=np.int64)
     if len(symbols) and (symbols.min() < 0 or symbols.max() >= alphabet_size):
         raise ValueError(f"symbols outside [0, {alphabet_size}): min {symbols.min()}, max {symbols.max()}")
-    dtype = np.uint8 if alphabet_size < 255 else np.uint16
+    dtype = text_dtype(alphabet_size)
     if alphabet_size >= np.iinfo(np.uint16).max:
         raise ValueError(f"alphabet of {alphabet_size} symbols is too large (max 65534)")
     sep = int(np.iinfo(dtype).max)

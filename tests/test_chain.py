@@ -27,10 +27,11 @@ def _anchors(symbols, offsets):
     """A brute-force ``anchors``: every run where a factor of run sets starts."""
     ra = RunArrays.from_symbols(symbols, offsets, np.zeros(len(symbols)), SIZE)
     T = len(ra.sym)
+    motion = np.repeat(np.arange(len(offsets) - 1), np.diff(ra.run_offsets))  # of every run position
 
     def runs(factor, mask=None):  # (a separator holds no symbol of any set)
         out = [r for r in range(T) if all(r + i < T and int(ra.sym[r + i]) in s for i, s in enumerate(factor))
-               and (mask is None or mask[ra.motion[r]])]
+               and (mask is None or mask[motion[r]])]
         return np.array(out, dtype=np.int64)
 
     return runs, (lambda factor: len(runs(factor)))  # never more than the runs: anchors used

@@ -38,7 +38,7 @@ import numpy as np
 from index.query import ast
 from index.query.regexgen import split_at_gaps
 from index.query.sets import sorted_unique
-from index.query.walk import anchor_walk, greedy_rows, walk_rows
+from index.query.walk import anchor_walk, greedy_rows, motion_of, run_starts, walk_rows
 
 #: score weights: the same as compile.py's (imported there from here would be circular)
 GAP_WEIGHT = 0.5
@@ -49,7 +49,9 @@ TOLERANCE_WEIGHT = 0.5
 class Element:
     """One element of a chain: ``min..max`` keyframes (possessive) of the set ``lut``.
 
-    lut: bool ``[size + 1]`` (the last entry, False, stands for "past the end");
+    lut: bool ``[lut_width(size)]``, indexed by a run value of the key's run text (the
+    entries from ``size`` on are False: the separator, the dtype's maximum, stands for "past
+    the end");
     path: the element's tree path when reported, else None; tol: (center, eps) when its
     keyframes' distance to ``center`` counts against the score; label/at: as ``ast.Tagged``.
     """
@@ -104,6 +106,15 @@ class ChainSpec:
 _LEAF = (ast.Value, ast.Range, ast.Tolerance, ast.Set)
 
 
+def lut_width(size: int) -> int:
+    """Entries of an element's table over run values: every value of the run text's dtype
+    (``index.suffix.text_dtype``), separator included, so the compiled walk can index it by
+    any run value without a bounds check."""
+    from index.suffix import text_dtype
+
+    return int(np.iinfo(text_dtype(size)).max) + 1
+
+
 def _shape(node) -> tuple | None:
     """(label, at, leaf, min, max) of a chain element, or None when ``node`` is not one."""
     label, at = None, ()
@@ -132,7 +143,7 @@ def _element(path: str, node, sets: dict, size: int) -> Element | None:
         return None
     label, at, item, lo, hi = shape
     s = sets[id(item)]
-    lut = np.zeros(size + 1, dtype=bool)
+    lut = np.zeros(lut_width(size), dtype=bool)
     lut[[x for x in s if 0 <= x < size]] = True
     tol = (item.center, item.eps) if isinstance(item, ast.Tolerance) and item.eps > 0 else None
     return Element(lut, frozenset(s), lo, hi, path or None, tol, label, tuple(at))
@@ -158,16 +169,18 @@ def chain_spec(items: list, sets: dict, size: int, before: int, after: int) -> C
 @dataclass
 class RunArrays:
     """One key of a database as its run text: every motion's runs, then a separator, motion
-    after motion (``T = R + M`` positions for ``R`` runs and ``M`` motions) — the layout of
-    the key's suffix index (index/suffix.py), so its positions are the same.
+    after motion (``T = R + M`` positions for ``R`` runs and ``M`` motions) — the key's suffix
+    index's text (index/suffix.py), whose positions the anchors are.
 
-    sym: int16 ``[T]`` (int32 for alphabets of 32767 symbols or more) run values, ``size`` at separators (no element's set holds it, so a
-    walk stops at the end of its motion by itself); start: int64 ``[T + 1]`` first keyframe
-    of each run (a separator: its motion's end; ``start[T] = N``); motion: int32 ``[T]``;
-    run_offsets: int64 ``[M + 1]`` (motion ``m``'s runs are ``[run_offsets[m],
-    run_offsets[m + 1] - 1)``, then its separator); offsets: int64 ``[M + 1]`` keyframe
-    offsets; symbols: the keyframe symbols ``[N]``; times: float64 ``[N]`` seconds into
-    each motion.
+    sym: uint8 ``[T]`` (uint16 for alphabets of 255 symbols or more, ``suffix.text_dtype``) run
+    values, the dtype's maximum at separators (no element's set holds it, so a walk stops at
+    the end of its motion by itself); from an index, its memory-mapped text itself, shared by
+    every process. start: int32 ``[T + 1]`` (int64 from 2^31 keyframes) first keyframe of each
+    run (a separator: its motion's end; ``start[T] = N``), the one array built per process
+    (4 bytes per run position); run_offsets: int64 ``[M + 1]`` (motion ``m``'s runs are
+    ``[run_offsets[m], run_offsets[m + 1] - 1)``, then its separator; an index's own array);
+    a position's motion is ``motion_of``. offsets: int64 ``[M + 1]`` keyframe offsets;
+    symbols: the keyframe symbols ``[N]``; times: float64 ``[N]`` seconds into each motion.
     anchors: optional ``(factor, mask) -> positions`` (int32 or int64; a superset of the run
     positions where a factor of run sets starts in the motions of ``mask``, bool ``[M]``, from
     a suffix index, whose motion per suffix filters them in suffix order, without a random
@@ -177,7 +190,6 @@ class RunArrays:
 
     sym: np.ndarray
     start: np.ndarray
-    motion: np.ndarray
     run_offsets: np.ndarray
     offsets: np.ndarray
     symbols: np.ndarray
@@ -187,38 +199,65 @@ class RunArrays:
     anchor_count: Callable | None = None
     _time_cache: dict = field(default_factory=dict)
 
+    def motion_of(self, runs: np.ndarray) -> np.ndarray:
+        """The motion (int64) of each run position in ``runs`` (fastest sorted; compiled)."""
+        return motion_of(self.run_offsets, np.asarray(runs, dtype=np.int64))
+
+    def run_start(self, runs: np.ndarray) -> np.ndarray:
+        """``start[runs]`` as int64 (positions go on into int64 arithmetic)."""
+        return self.start[runs].astype(np.int64)
+
+    @property
+    def nbytes_private(self) -> int:
+        """Bytes of the arrays that are not views of a memory map (what one process holds)."""
+        import mmap
+
+        def mapped(a):
+            while a is not None:
+                if isinstance(a, mmap.mmap):
+                    return True
+                a = getattr(a, "base", None)
+            return False
+
+        arrays = (self.sym, self.start, self.run_offsets, self.offsets, self.symbols, self.times)
+        return sum(int(a.nbytes) for a in arrays if not mapped(a))
+
     @classmethod
-    def from_symbols(cls, symbols: np.ndarray, offsets: np.ndarray, times: np.ndarray, size: int, **kw) -> "RunArrays":
+    def from_symbols(cls, symbols: np.ndarray, offsets: np.ndarray, times: np.ndarray, size: int, *,
+                     text: np.ndarray | None = None, run_offsets: np.ndarray | None = None,
+                     **kw) -> "RunArrays":
+        """The run arrays of keyframe ``symbols`` ``[N]`` with motion ``offsets`` ``[M + 1]``.
+
+        text, run_offsets: the key's suffix-index run text and run offsets (then used as
+        they are, not copied; ValueError when they do not have the runs of ``symbols``);
+        without them both are built here, the same arrays ``suffix.build_key_index`` stores.
+        """
+        from index.suffix import text_dtype
+
         symbols = np.asarray(symbols)
         offsets = np.asarray(offsets, dtype=np.int64)
         n = len(symbols)
         m = len(offsets) - 1
-        is_start = np.zeros(n, dtype=bool)
-        if n:
-            is_start[0] = True
-            is_start[1:] = symbols[1:] != symbols[:-1]
-            inner = offsets[(offsets > 0) & (offsets < n)]
-            is_start[inner] = True
-        starts = np.flatnonzero(is_start)
-        R = len(starts)
-        motion_runs = np.searchsorted(starts, offsets, side="left").astype(np.int64)
-        run_offsets = motion_runs + np.arange(m + 1, dtype=np.int64)
-        # the motion of each run: +1 at every motion's first run, summed
-        run_motion = (np.cumsum(np.bincount(motion_runs[1:-1], minlength=R)[:R]) if R
-                      else np.zeros(0, dtype=np.int64))
-        T = R + m
-        pos = np.arange(R, dtype=np.int64) + run_motion
-        seps = run_offsets[1:] - 1
-        sym = np.full(T, size, dtype=np.int16 if size < np.iinfo(np.int16).max else np.int32)
-        sym[pos] = symbols[starts]
-        start = np.empty(T + 1, dtype=np.int64)
-        start[pos] = starts
-        start[seps] = offsets[1:]
-        start[T] = n
-        motion = np.empty(T, dtype=np.int32)
-        motion[pos] = run_motion
-        motion[seps] = np.arange(m, dtype=np.int32)
-        return cls(sym, start, motion, run_offsets, offsets, symbols, np.asarray(times, dtype=np.float64), size, **kw)
+        if text is None:
+            from index.suffix import run_lengths
+
+            run_syms, _, mro = run_lengths(symbols, offsets)
+            run_offsets = mro + np.arange(m + 1, dtype=np.int64)
+            dt = text_dtype(size)
+            text = np.full(len(run_syms) + m, np.iinfo(dt).max, dtype=dt)
+            keep = np.ones(len(text), dtype=bool)
+            keep[run_offsets[1:] - 1] = False
+            text[keep] = run_syms
+        T = len(text)
+        if run_offsets is None or len(run_offsets) != m + 1 or text.dtype != text_dtype(size):
+            raise ValueError(f"run text of {text.dtype} with {len(run_offsets) if run_offsets is not None else 0} "
+                             f"run offsets, wanted {text_dtype(size)} and {m + 1}")
+        start = np.empty(T + 1, dtype=np.int32 if n < np.iinfo(np.int32).max else np.int64)
+        filled = run_starts(symbols, offsets, start)
+        if filled != T:
+            raise ValueError(f"the keyframe symbols have {filled - m} runs, the run text {T - m}")
+        return cls(text, start, np.asarray(run_offsets), offsets, symbols, np.asarray(times, dtype=np.float64),
+                   size, **kw)
 
 
 @dataclass
@@ -326,15 +365,15 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray, mask: np.ndar
             runs = rr[inset & ~prev_in]
         else:
             runs = rr[inset]
-    lo = ra.start[runs]
+    lo = ra.run_start(runs)
     if e0.unbounded:
         return lo, runs  # the walk finds where the interval ends (``_PieceMatches``)
     # single places: every keyframe of the runs
-    n = ra.start[runs + 1] - lo
+    n = ra.run_start(runs + 1) - lo
     pos = np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()), dtype=np.int64)
     runs = np.repeat(runs, n)
     if first and before:
-        keep = pos - ra.offsets[ra.motion[runs]] >= before
+        keep = pos - ra.offsets[ra.motion_of(runs)] >= before
         pos, runs = pos[keep], runs[keep]
     return pos, runs
 
@@ -349,7 +388,7 @@ class _PieceMatches:
         self.piece = piece
         alive, end, _, parts = _walk_piece(piece, ra, lo, r)
         lo = lo[alive]
-        motion = ra.motion[r[alive]]
+        motion = ra.motion_of(r[alive])
         mend = ra.offsets[motion + 1]
         e0 = piece.elements[0]
         hi = lo.copy()
@@ -413,7 +452,7 @@ def match_chain(spec: ChainSpec, ra: RunArrays, motions: np.ndarray, key: str = 
         out = _match_block(spec, ra, lo, runs, local_labels)
         check_time()
         return out
-    m_of = ra.motion[runs]
+    m_of = ra.motion_of(runs)
     parts: list[ChainMatches] = []
     total = 0
     i = 0

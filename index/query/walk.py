@@ -171,17 +171,102 @@ def greedy_rows(motion, start, end, hi):  # pragma: no cover - compiled
     return take, q
 
 
-def warm_up() -> None:
+@njit(cache=True, nogil=True)
+def run_starts(symbols, offsets, out):  # pragma: no cover - compiled
+    """Fill ``out`` (``[T + 1]``, T = runs + motions) with the first keyframe of every run of
+    every motion, each motion's runs followed by its end (the separator's place in the run
+    text), and ``out[T]`` the total keyframes; returns how many places it filled before
+    ``out[T]`` (T when ``out`` has the run text's length). One pass over the keyframe symbols
+    (the numpy version took several passes and 0.1-0.3 s per 350 h key)."""
+    t = 0
+    cap = out.shape[0] - 1
+    for m in range(offsets.shape[0] - 1):
+        a, b = offsets[m], offsets[m + 1]
+        for i in range(a, b):
+            if i == a or symbols[i] != symbols[i - 1]:
+                if t < cap:
+                    out[t] = i
+                t += 1
+        if t < cap:
+            out[t] = b
+        t += 1
+    if t == cap:
+        out[t] = offsets[offsets.shape[0] - 1]
+    return t
+
+
+@njit(cache=True, nogil=True)
+def motion_of(run_offsets, runs):  # pragma: no cover - compiled
+    """The motion of each run position ``runs`` (int64 ``[n]``): the largest ``m`` with
+    ``run_offsets[m] <= r`` (a separator belongs to the motion it ends). Sorted input (the
+    chain matcher's) is found by galloping from the previous answer, so a sorted array
+    costs about one comparison per row where rows share motions; out-of-order rows search
+    from the start. ``run_offsets[-1]`` must exceed every position (it is the text length)."""
+    n = runs.shape[0]
+    last = run_offsets.shape[0] - 1
+    out = np.empty(n, dtype=np.int64)
+    lo = 0
+    for i in range(n):
+        r = runs[i]
+        if r < run_offsets[lo]:
+            lo = 0
+        hi = lo + 1
+        step = 1
+        while hi < last and run_offsets[hi] <= r:
+            lo = hi
+            step *= 2
+            hi = lo + step
+            if hi > last:
+                hi = last
+        while hi - lo > 1:
+            mid = (lo + hi) >> 1
+            if run_offsets[mid] <= r:
+                lo = mid
+            else:
+                hi = mid
+        out[i] = lo
+    return out
+
+
+@njit(cache=True, nogil=True)
+def symbol_counts(symbols, size):  # pragma: no cover - compiled
+    """Keyframes holding each symbol ``0..size-1`` (int64 ``[size]``; values outside are not
+    counted). ``np.bincount`` of a uint8 memory map took 35 ms per 350 h key (it converts to
+    intp first)."""
+    out = np.zeros(size, dtype=np.int64)
+    for i in range(symbols.shape[0]):
+        v = symbols[i]
+        if v < size:
+            out[v] += 1
+    return out
+
+
+def warm_up(kinds=None) -> None:
     """Compile (or load the cached compilation of) the kernels now, for the argument types
-    the chain matcher passes (numba compiles one version per signature on its first call)."""
+    the chain matcher passes (numba compiles one version per signature on its first call).
+
+    kinds: ``(run text dtype, keyframe symbols dtype, writable)`` triples (default: uint8 and
+    uint16 for both, each writable and read-only); a memory-mapped index's run text, keyframe
+    symbols and run offsets are read-only (``Index.warm`` asks for its own kinds), and its run
+    starts are built in memory (int32, writable)."""
+    if kinds is None:
+        kinds = [(dt, dt, w) for dt in (np.uint8, np.uint16) for w in (True, False)]
     luts = np.zeros((1, 2), dtype=np.bool_)
     luts[0, 0] = True
     one = np.zeros(1, dtype=np.int64)
-    sym, start = np.zeros(2, dtype=np.int16), np.array([0, 1, 1], dtype=np.int64)
-    walk_rows(sym, start, luts, one + 1, one - 1, one - 1, one, one)
-    greedy_rows(np.zeros(1, dtype=np.int32), one, one, one)
+    start = np.array([0, 1, 1], dtype=np.int32)
+    greedy_rows(one, one, one, one)
     ro = np.zeros(1, dtype=np.int32)
     ro.flags.writeable = False  # a view of the memory-mapped suffix array
-    for cand in (one, np.zeros(1, dtype=np.int32), ro):  # anchors: int32 suffix-array slices or int64
-        for forward in (True, False):
-            anchor_walk(cand, sym, start, luts, one + 1, one - 1, 0, forward)
+    for dt, sdt, writable in kinds:
+        sym, symbols = np.zeros(2, dtype=dt), np.zeros(1, dtype=sdt)
+        offsets = np.array([0, 1], dtype=np.int64)
+        run_offsets = np.array([0, 2], dtype=np.int64)
+        for a in (sym, symbols, offsets, run_offsets):
+            a.flags.writeable = writable
+        walk_rows(sym, start, luts, one + 1, one - 1, one - 1, one, one)
+        for cand in (one, np.zeros(1, dtype=np.int32), ro):  # anchors: int32 suffix-array slices or int64
+            anchor_walk(cand, sym, start, luts, one + 1, one - 1, 0, True)
+        run_starts(symbols, offsets, np.zeros(3, dtype=np.int32))
+        motion_of(run_offsets, one)
+        symbol_counts(symbols, 1)
