@@ -214,7 +214,8 @@ class IndexSource:
         key's suffix index as its anchors: the run positions where a factor of run sets
         starts. Its run values and run offsets are the suffix index's memory-mapped text and
         run offsets; only the run starts (int32, 4 bytes per run position: 12 MB for a 350 h
-        key) are built, in one compiled pass over the keyframe symbols (about 10 ms)."""
+        key) are built, the running sum of the stored run lengths (one compiled pass, a few
+        ms)."""
         ra = self._runs.get(key)
         if ra is not None:
             return ra
@@ -254,6 +255,7 @@ class IndexSource:
                 self._symbols[key], np.asarray(self.files.offsets), self._times, self.files.keys[key].alphabet.size,
                 text=np.asarray(suffix.text).view(np.ndarray),
                 run_offsets=np.asarray(suffix.run_offsets).view(np.ndarray),
+                run_len=np.asarray(suffix.run_len).view(np.ndarray),
                 anchors=anchors, anchor_count=lambda factor: sum(b - a for a, b in ranges(factor)))
         except ValueError as exc:
             raise MotionkeysError(f"key {key!r}: the index's run text does not match its symbols ({exc}); "
@@ -447,12 +449,15 @@ class Index:
         """Database symbol statistics for query building (``capture.keyselect.KeyStats``):
         per key, keyframes holding each symbol; keyframes per motion; the build's noise
         sensitivity per key when the index has one. Counted once, lazily,
-        from the memory-mapped arrays (one compiled pass per key, ~5 ms at 350 h)."""
+        from the memory-mapped arrays (one compiled pass per key, ~10 ms at 350 h;
+        none for a key whose run arrays are built: they counted them)."""
         if self._key_stats is None:
             f = self.files
             from .query.walk import symbol_counts
 
-            counts = {k: symbol_counts(np.asarray(ka.symbols).view(np.ndarray), ka.alphabet.size).tolist()
+            runs = self.source._runs  # a key's run arrays counted its values while they were built
+            counts = {k: (runs[k].counts if k in runs else
+                          symbol_counts(np.asarray(ka.symbols).view(np.ndarray), ka.alphabet.size)).tolist()
                       for k, ka in f.keys.items()}
             self._key_stats = {"motions": len(f.offsets) - 1, "counts": counts,
                                "keyframes": np.diff(np.asarray(f.offsets)).tolist(),

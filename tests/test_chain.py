@@ -188,3 +188,78 @@ def test_too_many_matches_is_refused_between_blocks(monkeypatch):
     assert len(match_chain(ca.chain, ra, ids, "k").motion) == int((symbols == 1).sum())
     with pytest.raises(QueryLimitError, match="more than 100"):
         match_chain(ca.chain, ra, ids, "k", max_matches=100)
+
+
+def _long_runs_db(seed: int):
+    """Motions with runs of every length around the stored cap (255), empty motions too."""
+    rng = np.random.default_rng(seed)
+    motions = []
+    for _ in range(12):
+        m = []
+        for _ in range(int(rng.integers(0, 6))):
+            v = int(rng.integers(0, SIZE))
+            if m and m[-1] == v:
+                v = (v + 1) % SIZE
+            m += [v] * int(rng.choice([1, 2, 254, 255, 256, 600]))
+        motions.append(m)
+    return _db(motions)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_run_arrays_are_the_suffix_index_runs(seed):
+    """``RunArrays`` of keyframe symbols: run values and offsets are the suffix index's text
+    and run offsets (given or built alike), run starts the first keyframe of every run (the
+    motion's end at a separator), counts the keyframes of each value, also past runs of
+    255 keyframes (stored as 255) and in empty motions; the motion of any position is
+    found sorted or not."""
+    from index.suffix import build_key_index
+
+    symbols, offsets, times = _long_runs_db(seed)
+    sx = build_key_index(symbols, offsets, SIZE)
+    built = RunArrays.from_symbols(symbols, offsets, times, SIZE)
+    given = RunArrays.from_symbols(symbols, offsets, times, SIZE, text=sx.text, run_offsets=sx.run_offsets,
+                                   run_len=sx.run_len)
+    assert given.sym is sx.text and given.run_offsets is sx.run_offsets
+    n = len(symbols)
+    first = np.r_[True, symbols[1:] != symbols[:-1]] if n else np.zeros(0, dtype=bool)
+    first[offsets[(offsets > 0) & (offsets < n)]] = True
+    want = []
+    for m in range(len(offsets) - 1):
+        want += [i for i in range(offsets[m], offsets[m + 1]) if first[i]] + [int(offsets[m + 1])]
+    want.append(n)
+    motion = np.repeat(np.arange(len(offsets) - 1), np.diff(sx.run_offsets))
+    for ra in (built, given):
+        assert np.array_equal(ra.sym, sx.text) and np.array_equal(ra.run_offsets, sx.run_offsets)
+        assert ra.start.dtype == np.int32 and ra.start.tolist() == want
+        assert ra.counts.tolist() == np.bincount(symbols, minlength=SIZE).tolist()
+        pos = np.random.default_rng(seed).integers(0, len(ra.sym), 50)
+        assert np.array_equal(ra.motion_of(np.sort(pos)), motion[np.sort(pos)])
+        assert np.array_equal(ra.motion_of(pos), motion[pos])
+    assert any(x == 255 for x in sx.run_len) and max(np.diff(want)) > 255  # long runs were made
+
+
+def test_run_arrays_refuse_run_lengths_of_other_symbols():
+    from index.suffix import build_key_index
+
+    symbols, offsets, times = _long_runs_db(4)
+    sx = build_key_index(symbols, offsets, SIZE)
+    bad = sx.run_len.copy()
+    bad[np.flatnonzero((bad > 0) & (bad < 255))[0]] += 1
+    with pytest.raises(ValueError, match="do not add up"):
+        RunArrays.from_symbols(symbols, offsets, times, SIZE, text=sx.text, run_offsets=sx.run_offsets, run_len=bad)
+    with pytest.raises(ValueError, match="run text"):
+        RunArrays.from_symbols(symbols, offsets, times, SIZE, text=sx.text, run_offsets=sx.run_offsets)
+
+
+@settings(deadline=None, max_examples=60)
+@given(st.lists(st.integers(0, 5), min_size=1, max_size=40), st.lists(st.integers(0, 10_000), max_size=60),
+       st.booleans())
+def test_motion_of_is_a_search_of_the_run_offsets(sizes, picks, ordered):
+    """``walk.motion_of`` (galloping from the previous answer) == ``np.searchsorted``."""
+    from index.query.walk import motion_of
+
+    run_offsets = np.r_[0, np.cumsum(np.array(sizes) + 1)].astype(np.int64)  # each motion: its runs + separator
+    pos = np.array(picks, dtype=np.int64) % run_offsets[-1]
+    if ordered:
+        pos = np.sort(pos)
+    assert np.array_equal(motion_of(run_offsets, pos), np.searchsorted(run_offsets, pos, side="right") - 1)

@@ -233,6 +233,23 @@ def test_warm_builds_per_key_structures_and_freezes_the_heap():
         ix.close()
 
 
+def test_key_stats_are_the_same_counted_from_runs_or_keyframes():
+    """``key_stats`` counts a key's values from its run arrays once they are built (while
+    making the run starts) and from the keyframe symbols otherwise: the same numbers."""
+    golden_dir = Path(__file__).parent / "golden" / "v1"
+    cold, warm = open_index(golden_dir), open_index(golden_dir)
+    try:
+        warm.warm(["support"], freeze=False)
+        assert set(warm.source._runs) == {"support"}
+        got, want = warm.key_stats(), cold.key_stats()
+        assert got == want
+        for k, ka in cold.files.keys.items():
+            assert want["counts"][k] == np.bincount(np.asarray(ka.symbols), minlength=ka.alphabet.size).tolist()
+    finally:
+        cold.close()
+        warm.close()
+
+
 def test_index_on_real_keys_equals_oracle(shared_data, tmp_path):
     """Real key sequences of a few Bandai clips: index == oracle on queries cut from them."""
     from keys.extract import extract

@@ -180,7 +180,8 @@ class RunArrays:
     (4 bytes per run position); run_offsets: int64 ``[M + 1]`` (motion ``m``'s runs are
     ``[run_offsets[m], run_offsets[m + 1] - 1)``, then its separator; an index's own array);
     a position's motion is ``motion_of``. offsets: int64 ``[M + 1]`` keyframe offsets;
-    symbols: the keyframe symbols ``[N]``; times: float64 ``[N]`` seconds into each motion.
+    symbols: the keyframe symbols ``[N]``; times: float64 ``[N]`` seconds into each motion;
+    counts: int64 ``[size]`` keyframes holding each value (counted while the starts are made).
     anchors: optional ``(factor, mask) -> positions`` (int32 or int64; a superset of the run
     positions where a factor of run sets starts in the motions of ``mask``, bool ``[M]``, from
     a suffix index, whose motion per suffix filters them in suffix order, without a random
@@ -195,6 +196,7 @@ class RunArrays:
     symbols: np.ndarray
     times: np.ndarray
     size: int
+    counts: np.ndarray | None = None
     anchors: Callable | None = None
     anchor_count: Callable | None = None
     _time_cache: dict = field(default_factory=dict)
@@ -225,39 +227,44 @@ class RunArrays:
     @classmethod
     def from_symbols(cls, symbols: np.ndarray, offsets: np.ndarray, times: np.ndarray, size: int, *,
                      text: np.ndarray | None = None, run_offsets: np.ndarray | None = None,
-                     **kw) -> "RunArrays":
+                     run_len: np.ndarray | None = None, **kw) -> "RunArrays":
         """The run arrays of keyframe ``symbols`` ``[N]`` with motion ``offsets`` ``[M + 1]``.
 
-        text, run_offsets: the key's suffix-index run text and run offsets (then used as
-        they are, not copied; ValueError when they do not have the runs of ``symbols``);
-        without them both are built here, the same arrays ``suffix.build_key_index`` stores.
+        text, run_offsets, run_len: the key's suffix-index run text, run offsets and run
+        lengths (``KeySuffixIndex``), used as they are, not copied (ValueError when they are
+        not the runs of ``symbols``); without them they are built here as
+        ``suffix.build_key_index`` stores them. The run starts are the running sum of the run
+        lengths (``walk.run_starts``, which also counts the keyframes of each value:
+        ``counts``).
         """
-        from index.suffix import text_dtype
+        from index.suffix import LEN_CAP, run_lengths, text_dtype
 
         symbols = np.asarray(symbols)
         offsets = np.asarray(offsets, dtype=np.int64)
         n = len(symbols)
         m = len(offsets) - 1
         if text is None:
-            from index.suffix import run_lengths
-
-            run_syms, _, mro = run_lengths(symbols, offsets)
+            run_syms, starts, mro = run_lengths(symbols, offsets)
             run_offsets = mro + np.arange(m + 1, dtype=np.int64)
             dt = text_dtype(size)
             text = np.full(len(run_syms) + m, np.iinfo(dt).max, dtype=dt)
             keep = np.ones(len(text), dtype=bool)
             keep[run_offsets[1:] - 1] = False
             text[keep] = run_syms
+            run_len = np.zeros(len(text), dtype=np.uint8)
+            run_len[keep] = np.minimum(np.diff(np.r_[starts, n]), LEN_CAP)
         T = len(text)
-        if run_offsets is None or len(run_offsets) != m + 1 or text.dtype != text_dtype(size):
-            raise ValueError(f"run text of {text.dtype} with {len(run_offsets) if run_offsets is not None else 0} "
-                             f"run offsets, wanted {text_dtype(size)} and {m + 1}")
+        if (run_offsets is None or run_len is None or len(run_offsets) != m + 1 or len(run_len) != T
+                or text.dtype != text_dtype(size)):
+            raise ValueError(f"a run text of {text.dtype} [{T}] with run offsets and lengths for "
+                             f"{m} motions is needed, wanted {text_dtype(size)}")
         start = np.empty(T + 1, dtype=np.int32 if n < np.iinfo(np.int32).max else np.int64)
-        filled = run_starts(symbols, offsets, start)
-        if filled != T:
-            raise ValueError(f"the keyframe symbols have {filled - m} runs, the run text {T - m}")
+        counts = np.zeros(size, dtype=np.int64)
+        bad = run_starts(text, run_len, symbols, offsets, start, counts)
+        if bad >= 0:
+            raise ValueError(f"the run lengths of motion {bad} do not add up to its keyframes")
         return cls(text, start, np.asarray(run_offsets), offsets, symbols, np.asarray(times, dtype=np.float64),
-                   size, **kw)
+                   size, counts, **kw)
 
 
 @dataclass

@@ -172,27 +172,43 @@ def greedy_rows(motion, start, end, hi):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def run_starts(symbols, offsets, out):  # pragma: no cover - compiled
-    """Fill ``out`` (``[T + 1]``, T = runs + motions) with the first keyframe of every run of
-    every motion, each motion's runs followed by its end (the separator's place in the run
-    text), and ``out[T]`` the total keyframes; returns how many places it filled before
-    ``out[T]`` (T when ``out`` has the run text's length). One pass over the keyframe symbols
-    (the numpy version took several passes and 0.1-0.3 s per 350 h key)."""
-    t = 0
-    cap = out.shape[0] - 1
-    for m in range(offsets.shape[0] - 1):
-        a, b = offsets[m], offsets[m + 1]
-        for i in range(a, b):
-            if i == a or symbols[i] != symbols[i - 1]:
-                if t < cap:
-                    out[t] = i
-                t += 1
-        if t < cap:
-            out[t] = b
-        t += 1
-    if t == cap:
-        out[t] = offsets[offsets.shape[0] - 1]
-    return t
+def run_starts(text, run_len, symbols, offsets, out, counts):  # pragma: no cover - compiled
+    """Fill ``out`` (``[T + 1]``) with the first keyframe of every run position of a run
+    text ``[T]`` (a separator: its motion's end, which is where the next motion's first run
+    starts; ``out[T]`` the total keyframes) and ``counts`` (``[size]``, zeroed) with the
+    keyframes holding each value; returns -1, or the first motion whose runs do not add up
+    to its keyframes (the run text is not that of ``symbols``).
+
+    The starts are the running sum of the stored run lengths (``run_len``: 0 at
+    separators, 255 for 255 or more keyframes): one pass over the runs. A run stored as
+    255 is measured on the keyframe symbols (only there are they read)."""
+    acc = 0
+    m = 0
+    cap = 255
+    size = counts.shape[0]
+    for t in range(text.shape[0]):
+        out[t] = acc
+        n = np.int64(run_len[t])
+        if n == 0:  # a separator: the motion must end here
+            if m + 1 >= offsets.shape[0] or acc != offsets[m + 1]:
+                return m
+            m += 1
+            continue
+        if n >= cap:
+            lim = offsets[m + 1] if m + 1 < offsets.shape[0] else symbols.shape[0]
+            e = acc + cap
+            v = symbols[acc]
+            while e < lim and symbols[e] == v:
+                e += 1
+            n = e - acc
+        c = text[t]
+        if c < size:
+            counts[c] += n
+        acc += n
+    out[text.shape[0]] = acc
+    if m != offsets.shape[0] - 1 or acc != symbols.shape[0]:
+        return m
+    return -1
 
 
 @njit(cache=True, nogil=True)
@@ -267,6 +283,8 @@ def warm_up(kinds=None) -> None:
         walk_rows(sym, start, luts, one + 1, one - 1, one - 1, one, one)
         for cand in (one, np.zeros(1, dtype=np.int32), ro):  # anchors: int32 suffix-array slices or int64
             anchor_walk(cand, sym, start, luts, one + 1, one - 1, 0, True)
-        run_starts(symbols, offsets, np.zeros(3, dtype=np.int32))
+        run_len = np.array([1, 0], dtype=np.uint8)
+        run_len.flags.writeable = writable
+        run_starts(sym, run_len, symbols, offsets, np.zeros(3, dtype=np.int32), np.zeros(1, dtype=np.int64))
         motion_of(run_offsets, one)
         symbol_counts(symbols, 1)
