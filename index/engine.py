@@ -394,6 +394,12 @@ class Index:
         ms when the pages are not cached), so that the first query of a key does not pay for
         them; returns the seconds it took. A server calls this once after loading.
 
+        What it costs (350 h, ``benchmarks/memory.py``): per key, the run starts (12 MB held
+        by this process, ~5 ms; the run values are the shared memory map), the encoded text
+        (1 byte per keyframe, 6.6 MB, ~4 ms), the page reads (~2 ms); once, the kernels'
+        first load (~0.45 s, nearly all of it numba's own imports, scipy.linalg among them,
+        the first time any compiled function runs) and the statistics.
+
         freeze: then move every object alive (the manifest's motion list, the motion names and
         offsets, numba's and the modules' objects) into the collector's permanent generation
         (``gc.freeze``): the cyclic collector's full passes, which a query's allocations
@@ -422,7 +428,9 @@ class Index:
         _touch(self.files.times)
         self.key_stats()
         if freeze:
-            gc.collect()
+            # the young generations only: the old one holds the loaded index and the modules
+            # (a full pass over a 350 h index is ~50 ms and found 30 unreachable objects)
+            gc.collect(1)
             gc.freeze()
         return time.perf_counter() - t0
 
