@@ -206,7 +206,14 @@ class IndexSource:
         if hit is None:
             from .query.regexgen import encode
 
-            hit = self._texts[key] = (encode(self._symbols[key], self.files.keys[key].alphabet.size), self._offsets)
+            sym, size = self._symbols[key], self.files.keys[key].alphabet.size
+            if sym.dtype == np.uint8 and size <= 256 and sym.flags.c_contiguous:
+                # the same characters as ``encode``, decoded straight from the memory map
+                # (one copy, the string itself, instead of three)
+                text = str(memoryview(sym), "latin-1")
+            else:
+                text = encode(sym, size)
+            hit = self._texts[key] = (text, self._offsets)
         return hit
 
     def run_arrays(self, key: str):

@@ -233,6 +233,20 @@ def test_warm_builds_per_key_structures_and_freezes_the_heap():
         ix.close()
 
 
+def test_key_text_is_the_encoded_symbols():
+    """``key_text`` (decoded straight from the memory map) == ``regexgen.encode``."""
+    from index.query.regexgen import encode
+
+    ix = open_index(Path(__file__).parent / "golden" / "v1")
+    try:
+        for k, ka in ix.files.keys.items():
+            text, offsets = ix.source.key_text(k)
+            assert text == encode(np.asarray(ka.symbols), ka.alphabet.size)
+            assert offsets == np.asarray(ix.files.offsets).tolist()
+    finally:
+        ix.close()
+
+
 def test_key_stats_are_the_same_counted_from_runs_or_keyframes():
     """``key_stats`` counts a key's values from its run arrays once they are built (while
     making the run starts) and from the keyframe symbols otherwise: the same numbers."""
