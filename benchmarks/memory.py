@@ -65,10 +65,12 @@ t0 = time.perf_counter()
 from index.engine import open_index
 ix = open_index(path)
 out = {"open_s": time.perf_counter() - t0, "after_open": rollup(), "keys": {}}
-info = ix.info()
-disk = {k["name"]: k["bytes"] for k in info["keys"]}
-out["hours"], out["disk_shared"] = info["hours"], info["shared_bytes"]
 names = keys.split(",") if keys else list(ix.files.keys)
+
+def add_info():  # after warm: info() runs code that warm would otherwise be the first to run
+    info = ix.info()
+    out["hours"], out["disk_shared"] = info["hours"], info["shared_bytes"]
+    return {k["name"]: k["bytes"] for k in info["keys"]}
 if not barrier:  # per key, built one at a time (the kernels compiled first, not counted)
     from index.query import sets, walk
     from index import suffix
@@ -77,12 +79,16 @@ if not barrier:  # per key, built one at a time (the kernels compiled first, not
         t = time.perf_counter(); ra = ix.source.run_arrays(k); t1 = time.perf_counter()
         text = ix.source.key_text(k)[0]; t2 = time.perf_counter()
         out["keys"][k] = {"runs_bytes": private_bytes(ra), "runs_s": t1 - t, "text_bytes": sys.getsizeof(text),
-                          "text_s": t2 - t1, "disk": disk[k]}
+                          "text_s": t2 - t1}
+    for k, b in add_info().items():
+        if k in out["keys"]:
+            out["keys"][k]["disk"] = b
     ix.close()
     print(json.dumps(out)); sys.exit()
 t = time.perf_counter()
 ix.warm(names)
 out["warm_s"] = time.perf_counter() - t
+add_info()
 open(barrier + "." + str(os.getpid()), "w").close()
 while len([p for p in os.listdir(os.path.dirname(barrier)) if p.startswith(os.path.basename(barrier) + ".")]) < 2:
     time.sleep(0.05)
