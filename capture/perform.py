@@ -5,7 +5,8 @@ Three stages, each a small class over plain arrays so they test without sockets:
 1. ``FrameCleaner``: the wire's frames onto a clean 30 Hz grid. Sequence gaps up to
    ``max_gap_frames`` are filled by linear interpolation (a longer gap breaks the
    performance: tracking was lost); repeated or out-of-order frames are dropped; NaN joints
-   and one-frame spikes (a joint jumping more than ``jitter_m``) get confidence 0, so the
+   and one-frame spikes (a joint jumping more than ``jitter_m``, or ``spike_factor`` times the
+   recent typical jump when the sensor is that noisy) get confidence 0, so the
    streaming extractor holds them at their last valid position. Everything is counted.
 2. ``Segmenter``: where a performance starts and ends. Activity = mean joint speed (m/s) of
    the trusted joints, averaged over ``activity_frames``. A performance starts when activity
@@ -53,7 +54,16 @@ class PerformParams:
     window_s: float | None = None
     min_duration_s: float = 0.5
     max_gap_frames: int = 15
+    #: metres per frame off the constant-velocity prediction that make a one-frame spike, at
+    #: least; the bar rises with the sensor's own jitter (``spike_factor``)
     jitter_m: float = 0.3
+    #: the spike bar is at least this many times the recent typical miss of the prediction
+    #: (median over trusted joints, median over ``spike_frames`` frames): depth noise grows
+    #: with the square of the distance, and a fixed 0.3 m flagged a simulated walker 6.8 m
+    #: away 56 times in 242 frames (Bandai live perform mAP 0.460 with the fixed bar, 0.481
+    #: with no spike test at all; docs/perform.md)
+    spike_factor: float = 4.0
+    spike_frames: int = 15
     activity_frames: int = 5
 
 
@@ -97,10 +107,12 @@ class FrameCleaner:
         self._last: np.ndarray | None = None  # last trusted position per joint
         self._vel = np.zeros((0, 3), np.float32)  # its last per-frame displacement
         self._streak = np.zeros(15, np.int64)     # consecutive frames flagged as a spike
+        self._misses: deque[float] = deque(maxlen=max(1, self.p.spike_frames))  # typical miss per frame
 
     def reset(self) -> None:
         self._last_seq = None
         self._last = None
+        self._misses.clear()
 
     def push(self, frame: PoseFrame) -> list[CleanFrame | None]:
         out: list[CleanFrame | None] = []
@@ -127,7 +139,14 @@ class FrameCleaner:
             # flagged twice in a row is moving that fast for real and is accepted
             pred = self._last + self._vel * (gap + 1)
             trusted = conf >= MIN_CONFIDENCE
-            jump = np.linalg.norm(pos - pred, axis=1) > self.p.jitter_m * (gap + 1)
+            miss = np.linalg.norm(pos - pred, axis=1)
+            bar = self.p.jitter_m
+            if self._misses:  # the sensor's own jitter, from the frames before this one
+                bar = max(bar, self.p.spike_factor * float(np.median(self._misses)))
+            jump = miss > bar * (gap + 1)
+            seen = trusted & np.isfinite(miss)
+            if seen.any():
+                self._misses.append(float(np.median(miss[seen])) / (gap + 1))
             spikes = trusted & jump & (self._streak < 1)
             self._streak = np.where(trusted & jump, self._streak + 1, 0)
             self.stats.jitter_joints += int(spikes.sum())

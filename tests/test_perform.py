@@ -62,6 +62,25 @@ def test_cleaner_nan_low_confidence_and_spikes():
     assert c.push(_pf(5, far))[0].confidence[6] == 1
 
 
+def test_spike_bar_rises_with_the_sensors_own_jitter():
+    """Far from the sensor the depth noise alone misses the constant-velocity prediction by
+    more than 0.3 m: the bar follows the typical miss (PerformParams.spike_factor), so such
+    noise is not flagged, while a jump well above it still is."""
+    rng = np.random.default_rng(5)
+    noisy = FrameCleaner()
+    fixed = FrameCleaner(PerformParams(spike_factor=0.0))
+    for i in range(200):
+        p = rng.normal(0, 0.06, (15, 3))  # ~0.25 m typical miss of the prediction
+        if i == 150:
+            p[4] += [2.5, 0, 0]
+        out = noisy.push(_pf(i, p))[0]
+        fixed.push(_pf(i, p))
+        if i == 150:
+            assert out.confidence[4] == 0  # the jump is a spike
+    assert fixed.stats.jitter_joints > 100  # the fixed 0.3 m bar flags the noise itself
+    assert noisy.stats.jitter_joints <= 10  # the adaptive one hardly any of it
+
+
 def _still_move_still(seconds_still=1.5, seconds_move=2.0):
     frames = []
     n_still, n_move = int(seconds_still * 30), int(seconds_move * 30)
