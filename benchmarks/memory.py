@@ -1,6 +1,6 @@
 """Per-worker memory and warm-up time of a loaded index.
 
-    python benchmarks/memory.py IDX [IDX ...] [--baseline ROOT] [--repeat 3] [--keys K1,K2]
+    python benchmarks/memory.py IDX [IDX ...] [--baseline ROOT] [--repeat 3] [--keys K1,K2] [--queries F]
 
 Every server worker opens the index (``open_index``: memory maps of the arrays, the manifest
 parsed) and warms it (``Index.warm``). Memory-mapped pages are shared by all workers through
@@ -12,7 +12,9 @@ the page cache; what each worker builds on the heap is its own. For each index t
 - the whole process after ``open_index`` and after ``warm``: RSS, USS (private pages),
   anonymous memory and PSS from /proc/self/smaps_rollup, and ``warm``'s seconds;
 - two processes opened side by side (both alive at once): their PSS, which counts a page
-  shared by both at half, so PSS well under RSS shows what the page cache shares.
+  shared by both at half, so PSS well under RSS shows what the page cache shares;
+- with ``--queries F`` (e.g. out/bench/queries.json), the same after each process ran every
+  query once: what a worker holds in its steady state (query temporaries kept by malloc).
 
 Each measurement runs in a fresh process (``--repeat`` times, medians; the machine is
 shared). ``--baseline ROOT`` runs the same measurements with the code under ROOT (e.g. a
@@ -61,6 +63,7 @@ def private_bytes(obj):
     return sum(int(a.nbytes) for a in arrays if not mapped(a))
 
 path, keys, barrier = sys.argv[1], sys.argv[2], sys.argv[3]
+queries = [q for _, q in json.load(open(sys.argv[4]))] if len(sys.argv) > 4 and sys.argv[4] else []
 t0 = time.perf_counter()
 from index.engine import open_index
 ix = open_index(path)
@@ -94,6 +97,15 @@ while len([p for p in os.listdir(os.path.dirname(barrier)) if p.startswith(os.pa
     time.sleep(0.05)
 time.sleep(0.2)  # both warm: the other's pages are mapped too
 out["after_warm"] = rollup()
+if queries:  # the steady state: every query of the mix once, then the memory again
+    t = time.perf_counter()
+    for q in queries:
+        try:
+            ix.search(q, limit=100, time_budget_s=30)
+        except Exception:  # a query refused by a limit still ran
+            pass
+    out["queries_s"] = time.perf_counter() - t
+    out["after_queries"] = rollup()
 print(json.dumps(out))
 open(barrier + ".done." + str(os.getpid()), "w").close()
 while len([p for p in os.listdir(os.path.dirname(barrier)) if ".done." in p]) < 2:
@@ -106,12 +118,13 @@ def _run(root: Path, args: list[str]) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", CHILD, *args], env=env, stdout=subprocess.PIPE, text=True)
 
 
-def measure(root: Path, index: str, keys: str) -> dict:
-    """One per-key run and one pair of whole-process runs side by side."""
+def measure(root: Path, index: str, keys: str, queries: str = "") -> dict:
+    """One per-key run and one pair of whole-process runs side by side (each then running
+    the queries of ``queries``, a JSON list of [class, query], when given)."""
     per_key = json.loads(_run(root, [index, keys, ""]).communicate()[0])
     with tempfile.TemporaryDirectory() as d:
         barrier = os.path.join(d, "b")
-        procs = [_run(root, [index, keys, barrier]) for _ in range(2)]
+        procs = [_run(root, [index, keys, barrier, queries]) for _ in range(2)]
         pair = [json.loads(p.communicate()[0]) for p in procs]
     return {"per_key": per_key, "pair": pair}
 
@@ -130,10 +143,14 @@ def summarise(runs: list[dict]) -> dict:
         row = {f: _median([r["per_key"]["keys"][k][f] for r in runs]) for f in first["keys"][k]}
         keys[k] = row
     proc = {}
-    for stage in ("after_open", "after_warm"):
+    for stage in ("after_open", "after_warm", "after_queries"):
         for f in ("rss", "uss", "anon", "pss"):
-            proc[f"{stage}.{f}"] = _median([p[stage][f] for r in runs for p in r["pair"] if stage in p])
+            vals = [p[stage][f] for r in runs for p in r["pair"] if stage in p]
+            if vals:
+                proc[f"{stage}.{f}"] = _median(vals)
     proc["warm_s"] = _median([p["warm_s"] for r in runs for p in r["pair"]])
+    if all("queries_s" in p for r in runs for p in r["pair"]):
+        proc["queries_s"] = _median([p["queries_s"] for r in runs for p in r["pair"]])
     proc["open_s"] = _median([p["open_s"] for r in runs for p in r["pair"]])
     return {"hours": hours, "keys": keys, "proc": proc, "disk_shared": first["disk_shared"]}
 
@@ -168,15 +185,20 @@ def report(index: str, new: dict, old: dict | None) -> None:
           f"{new['disk_shared'] / mb:.1f} MB shared by all keys")
     print("whole process (median; MB), two processes alive side by side:")
     fields = [("after_open", "rss"), ("after_open", "uss"), ("after_open", "anon"), ("after_warm", "rss"),
-              ("after_warm", "uss"), ("after_warm", "anon"), ("after_warm", "pss")]
+              ("after_warm", "uss"), ("after_warm", "anon"), ("after_warm", "pss"),
+              ("after_queries", "rss"), ("after_queries", "anon"), ("after_queries", "pss")]
     for stage, f in fields:
+        if f"{stage}.{f}" not in new["proc"]:
+            continue
         v = new["proc"][f"{stage}.{f}"]
-        line = f"  {stage:<10} {f:<4} {v / mb:9.1f}"
+        line = f"  {stage:<13} {f:<4} {v / mb:9.1f}"
         if old:
             o = old["proc"][f"{stage}.{f}"]
             line += f"   old {o / mb:9.1f}   ratio {v / max(o, 1):.2f}"
         print(line)
-    for f in ("open_s", "warm_s"):
+    for f in ("open_s", "warm_s", "queries_s"):
+        if f not in new["proc"] or (old and f not in old["proc"]):
+            continue
         v = new["proc"][f]
         print(f"  {f:<15} {v:9.3f}" + (f"   old {old['proc'][f]:9.3f}   ratio {v / old['proc'][f]:.2f}" if old else ""))
 
@@ -187,15 +209,17 @@ def main(argv=None) -> int:
     ap.add_argument("--baseline", type=Path, help="source tree of the code to compare with (e.g. a git archive)")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--keys", default="", help="comma-separated keys (default: every key of the index)")
+    ap.add_argument("--queries", default="", help="JSON list of [class, query] each process runs once after "
+                    "warming (then its memory is measured again: 'after_queries')")
     ap.add_argument("--json", type=Path, help="write the raw measurements here")
     args = ap.parse_args(argv)
     raw = {}
     for index in args.index:
         new_runs, old_runs = [], []
         for _ in range(args.repeat):  # interleaved: both see the same load
-            new_runs.append(measure(ROOT, index, args.keys))
+            new_runs.append(measure(ROOT, index, args.keys, args.queries))
             if args.baseline:
-                old_runs.append(measure(args.baseline, index, args.keys))
+                old_runs.append(measure(args.baseline, index, args.keys, args.queries))
         new = summarise(new_runs)
         old = summarise(old_runs) if old_runs else None
         raw[index] = {"new": new_runs, "old": old_runs}

@@ -405,7 +405,8 @@ class Index:
         by this process, ~5 ms; the run values are the shared memory map), the encoded text
         (1 byte per keyframe, 6.6 MB, ~4 ms), the page reads (~2 ms); once, the kernels'
         first load (~0.45 s, nearly all of it numba's own imports, scipy.linalg among them,
-        the first time any compiled function runs) and the statistics.
+        the first time any compiled function runs) and the statistics. It also sets this
+        process's malloc to keep the large temporaries queries free (``keep_freed_memory``).
 
         freeze: then move every object alive (the manifest's motion list, the motion names and
         offsets, numba's and the modules' objects) into the collector's permanent generation
@@ -419,6 +420,7 @@ class Index:
         from .query import sets, walk
 
         t0 = time.perf_counter()
+        keep_freed_memory()
         # the compiled loops (loaded from numba's cache after the first time), for the array
         # types this index holds (read-only maps): each signature loaded costs a few ms
         kinds = {(ka.suffix.text.dtype.type, ka.symbols.dtype.type, bool(ka.suffix.text.flags.writeable))
@@ -506,6 +508,33 @@ class Index:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+#: glibc's malloc: requests below this (glibc's own dynamic maximum) are served from the
+#: heap, and freed memory goes back to the kernel only when more than the trim threshold of
+#: it lies at the top of the heap (a large query's temporaries are ~70-100 MB at 350 h)
+MALLOC_MMAP_THRESHOLD = 32 << 20
+MALLOC_TRIM_THRESHOLD = 256 << 20
+
+
+def keep_freed_memory() -> bool:
+    """Let this process's malloc keep the large temporaries a query frees for the next one
+    (``mallopt``: mmap threshold 32 MB, trim threshold 256 MB) instead of mapping fresh pages
+    from the kernel for each (page faults, zeroed pages). The per-key run arrays built before
+    left hundreds of MB of freed temporaries in the heap, which queries reused by accident;
+    without them and this, a 350 h tolerance query with 85,000 matches took 17,700 page
+    faults and 69-73 ms instead of 47-50. The worker then holds its largest query's
+    temporaries after it. Returns False where there is no glibc ``mallopt``."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    return bool(mallopt(M_MMAP_THRESHOLD, MALLOC_MMAP_THRESHOLD)) and bool(mallopt(M_TRIM_THRESHOLD, MALLOC_TRIM_THRESHOLD))
 
 
 def _touch(a: np.ndarray) -> None:

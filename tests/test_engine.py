@@ -233,6 +233,17 @@ def test_warm_builds_per_key_structures_and_freezes_the_heap():
         ix.close()
 
 
+def test_keep_freed_memory_sets_glibc_malloc():
+    """On glibc (this machine) both ``mallopt`` calls succeed."""
+    import platform
+
+    from index.engine import keep_freed_memory
+
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("no glibc")
+    assert keep_freed_memory() is True
+
+
 def test_key_text_is_the_encoded_symbols():
     """``key_text`` (decoded straight from the memory map) == ``regexgen.encode``."""
     from index.query.regexgen import encode
