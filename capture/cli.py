@@ -57,6 +57,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     f.add_argument("--tolerance", type=int, default=1, help="symbols either side that still match (default 1)")
     f.add_argument("--edits", type=float, default=0.0, help="edit budget per query segment, 0..1 (default 0)")
     f.add_argument("--limit", type=int, default=10, help="results to print per performance")
+    f.add_argument("--no-denoise", action="store_true",
+                   help="give the extractor the skeleton as the sensor tracked it, without the denoising "
+                        "stage (docs/perform.md, 'Denoising'): for clean sources such as mocap replays")
     f.add_argument("--timeout", type=float, default=3.0, metavar="S", help="server timeout per attempt (s)")
     f.add_argument("--retries", type=int, default=2, help="further attempts when the server does not answer")
     f.add_argument("--count", type=int, metavar="N", help="stop after N performances")
@@ -256,7 +259,8 @@ def _perform(args: argparse.Namespace) -> int:
     performer = Performer(alphabets, lambda q, n: client.query(q, limit=n), keys=keys, params=params,
                           tolerance=args.tolerance, edits=args.edits, stats=stats, limit=max(args.limit, 1),
                           atom_limit=atom_limit, segmenter=segmenter,
-                          fuse_fn=client.fuse if fuses else None)
+                          fuse_fn=client.fuse if fuses else None,
+                          **({"denoise": None} if args.no_denoise else {}))
     sub = None
     if "://" in args.source:
         from capture.perform import subscribed_frames

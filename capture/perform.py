@@ -540,23 +540,15 @@ class Performer:
 def accept_frames(extractor, frames: list[tuple[np.ndarray, np.ndarray]]) -> None:
     """Give a ``keys.stream.StreamingExtractor`` the last ``frames`` (positions ``[15, 3]``,
     confidence ``[15]``) of a performance before its ``finish()``, without the per-frame
-    advance ``push`` makes: ``finish()`` then computes their states, keyframes and keys in one
-    pass, which is what it does with the frames it still holds anyway. The same sequences as
-    ``push``-ing them one by one (tests/test_perform_trigger.py holds the two together):
-    flushing the denoiser's 25 frames cost 44 ms per performance pushed one by one, 9 ms so.
-
-    Stopgap on the extractor's internals (``_accept``, ``_count``) until ``keys.stream``
-    offers it publicly; without them the frames are pushed one by one."""
-    accept = getattr(extractor, "_accept", None)
-    if accept is None or not hasattr(extractor, "_count"):
-        for pos, conf in frames:
-            extractor.push(pos, None, conf)
+    advance ``push`` makes (``push_many(..., advance=False)``): ``finish()`` then computes their
+    states, keyframes and keys in one pass. The same sequences as ``push``-ing them one by one
+    (tests/test_perform_trigger.py holds the two together): flushing the denoiser's 25 frames
+    cost 44 ms per performance pushed one by one, 9 ms so."""
+    if not frames:
         return
-    for pos, conf in frames:
-        # exactly what push() hands on (float32 then float64, one-row confidence)
-        p = np.asarray(pos, dtype=np.float32)
-        extractor._count += 1
-        accept(p.astype(np.float64)[None], np.asarray(conf, dtype=np.float32).reshape(1, -1))
+    positions = np.stack([p for p, _ in frames])
+    confidence = np.stack([np.ones(len(p), np.float32) if c is None else c for p, c in frames])  # None = all 1
+    extractor.push_many(positions, confidence, advance=False)
 
 
 def stats_from_info(info: dict, alphabets: dict[str, Alphabet]):

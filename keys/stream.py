@@ -97,11 +97,30 @@ class StreamingExtractor:
         self._accept(p.astype(np.float64)[None], c)
         return self._advance(final=False)
 
-    def push_many(self, positions: np.ndarray, confidence: np.ndarray | None = None) -> list[StreamKeyframe]:
-        """Push frames ``[n, 15, 3]`` one after the other; all keyframes they finalise."""
+    def push_many(self, positions: np.ndarray, confidence: np.ndarray | None = None, *,
+                  advance: bool = True) -> list[StreamKeyframe]:
+        """Push frames ``[n, 15, 3]`` (``confidence`` ``[n, 15]``) one after the other.
+
+        ``advance=True``: exactly ``push`` per frame; returns every keyframe they finalise.
+        ``advance=False``: the frames are taken in but states, keyframes and keys are worked
+        out only at the next ``push``/``finish`` — in one pass, which is far cheaper when a
+        block of frames arrives at the end of a performance (a denoiser's delayed tail) than
+        one pass per frame; the sequences are the same either way. Returns ``[]`` then."""
+        if self._finished:
+            raise MotionkeysError("push_many() after finish()")
+        p = np.asarray(positions, dtype=np.float32)
+        if p.ndim != 3 or p.shape[1:] != (NUM_JOINTS, 3):
+            raise MotionkeysError(f"poses must be [n, {NUM_JOINTS}, 3], got {p.shape}")
+        c = None if confidence is None else np.asarray(confidence, dtype=np.float32)
+        if c is not None and c.shape != (len(p), NUM_JOINTS):
+            raise MotionkeysError(f"confidence must be [{len(p)}, {NUM_JOINTS}], got {c.shape}")
         out: list[StreamKeyframe] = []
-        for i in range(len(positions)):
-            out += self.push(positions[i], None, None if confidence is None else confidence[i])
+        for i in range(len(p)):
+            if advance:
+                out += self.push(p[i], None, None if c is None else c[i])
+            else:  # what push hands on, without the per-frame advance
+                self._count += 1
+                self._accept(p[i].astype(np.float64)[None], None if c is None else c[i].reshape(1, NUM_JOINTS))
         return out
 
     def finish(self) -> list[StreamKeyframe]:

@@ -304,6 +304,31 @@ def test_perform_cli_on_a_recording(served_index, tmp_path):
     assert "performance(s)" in lines[-1] and "seq gaps" in lines[-1]
 
 
+
+@pytest.mark.parametrize("flag", [False, True])
+def test_perform_cli_no_denoise_turns_the_stage_off(served_index, tmp_path, monkeypatch, capsys, flag):
+    """--no-denoise hands the Performer denoise=None; without it the default denoising runs."""
+    import capture.perform as cp
+    from server.cli import main
+
+    made = []
+
+    class Spy(cp.Performer):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            made.append(self.denoise)
+
+    monkeypatch.setattr(cp, "Performer", Spy)
+    path = _performance(tmp_path, "wave_right", 5)
+    args = ["perform", "--source", str(path), "--server", served_index, "--json"] + (["--no-denoise"] if flag else [])
+    assert main(args) == 0
+    if flag:
+        assert made == [None]
+    else:
+        assert len(made) == 1 and made[0] is not None and made[0] == cp.DEFAULT_DENOISE
+    import json
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[0])["results"]
+
 def _free_port() -> int:
     """A loopback TCP port nobody listens on now (the replay binds it a moment later)."""
     import socket

@@ -129,3 +129,28 @@ def test_stream_equals_offline_on_synthesised_motions(kind):
     rng = np.random.default_rng(7)
     s, got = _stream(m, list(rng.integers(1, 25, size=m.num_frames)))
     _assert_same(m, s, got)
+
+
+@pytest.mark.parametrize("tail", [1, 25, 90])
+def test_frames_taken_in_without_advance_give_the_offline_keys(tail):
+    """push_many(advance=False) before finish (a denoiser's delayed tail) == offline extraction,
+    and nothing is finalised by it until finish."""
+    m = make_motion("walk", seconds=4, seed=5)
+    rng = np.random.default_rng(5)
+    conf = rng.uniform(0.6, 1.0, (m.num_frames, m.positions.shape[1])).astype(np.float32)
+    m = Motion(positions=m.positions, fps=m.fps, name=m.name, confidence=conf)
+    cut = m.num_frames - tail
+    s = StreamingExtractor()
+    got = s.push_many(m.positions[:cut], conf[:cut])
+    assert s.push_many(m.positions[cut:], conf[cut:], advance=False) == []
+    assert s.frames_received == m.num_frames
+    got += s.finish()
+    _assert_same(m, s, got)
+
+
+def test_push_many_refuses_wrong_shapes():
+    s = StreamingExtractor()
+    with pytest.raises(MotionkeysError, match=r"poses must be \[n, 15, 3\]"):
+        s.push_many(np.zeros((4, 14, 3)), advance=False)
+    with pytest.raises(MotionkeysError, match="confidence must be"):
+        s.push_many(np.zeros((4, 15, 3)), np.ones((3, 15)), advance=False)
