@@ -15,12 +15,16 @@ from __future__ import annotations
 import heapq
 import time
 from dataclasses import replace
-from typing import Any, Callable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import numpy as np
 
 from index.api import ElementMatch, Result, SearchPage, Searcher, make_element_match, make_result
+from index.motionbest import motion_best_fn
 from keys.errors import MotionkeysError
+
+if TYPE_CHECKING:
+    from index.query.evaluate import MotionBest
 
 #: a motion longer than the median is divided by ``(keyframes / median) ** LENGTH_ALPHA``: a
 #: long clip holds every short pattern somewhere (on Bandai the one long dance clip was the
@@ -95,11 +99,7 @@ def fuse_results(result_lists: Sequence[Sequence[Result]], limit: int = 100,
     list, receives per returned result ``(score, atoms matched, keyframes or None, matched
     keyframes)``: results with equal keys were ordered by motion id alone.
     """
-    n = max(len(result_lists), 1)
-    total: dict[int, float] = {}
-    hits: dict[int, int] = {}
     covered: dict[int, int] = {}
-    best: dict[int, Result] = {}
     per_atom: list[dict[int, Result]] = []
     for results in result_lists:
         seen: dict[int, Result] = {}  # motion -> the atom's first result with its best score there
@@ -110,13 +110,40 @@ def fuse_results(result_lists: Sequence[Sequence[Result]], limit: int = 100,
                 seen[m] = r
             covered[m] = covered.get(m, 0) + (r.end_keyframe - r.start_keyframe + 1)
         per_atom.append(seen)
-        for m, r in seen.items():
+    scores = [{m: r.score for m, r in seen.items()} for seen in per_atom]
+    order, score, best = _rank(scores, covered, limit, keyframes, alpha, rank_keys)
+    return [_fused(per_atom[best[m]][m], score[m], per_atom, m) for m in order]
+
+
+def _fused(b: Result, score: float, per_atom: Sequence[dict[int, Result]], m: int) -> Result:
+    """The fused result of motion ``m``: the span of ``b`` (its best single match), ``score``,
+    and every atom's best match there (``per_atom``: per atom, motion -> its Result)."""
+    matches: list[ElementMatch] = []
+    for atom, seen in enumerate(per_atom):
+        r = seen.get(m)
+        if r is not None:
+            matches += _atom_matches(atom, r)
+    return make_result(b.motion_id, b.motion_name, b.start_keyframe, b.end_keyframe, b.start_time,
+                       b.end_time, score, tuple(matches))
+
+
+def _rank(per_atom: Sequence[dict[int, float]], covered: dict[int, int], limit: int,
+          keyframes: np.ndarray | None, alpha: float, rank_keys: list | None) -> tuple[list[int], dict, dict]:
+    """The fusion's ranking (:func:`fuse_results`) from per atom ``{motion: best score}`` (in
+    atom order) and per motion the keyframes its matches span: ``(the best limit motions,
+    {motion: fused score}, {motion: the atom whose best match is the motion's best})``."""
+    n = max(len(per_atom), 1)
+    total: dict[int, float] = {}
+    hits: dict[int, int] = {}
+    top: dict[int, float] = {}
+    best: dict[int, int] = {}
+    for atom, seen in enumerate(per_atom):
+        for m, sc in seen.items():
             # atoms in order, so the sums add up in one order wherever this runs
-            total[m] = total.get(m, 0.0) + r.score
+            total[m] = total.get(m, 0.0) + sc
             hits[m] = hits.get(m, 0) + 1
-            b = best.get(m)
-            if b is None or r.score > b.score:  # ties: the earliest atom's match
-                best[m] = r
+            if m not in top or sc > top[m]:  # ties: the earliest atom's match
+                top[m], best[m] = sc, atom
     length: dict[int, int] = {}
     if keyframes is not None and len(keyframes) and total:
         median = max(float(np.median(keyframes)), 1.0)
@@ -137,17 +164,36 @@ def fuse_results(result_lists: Sequence[Sequence[Result]], limit: int = 100,
     order = heapq.nsmallest(limit, total, key=key) if limit > 0 else []
     if rank_keys is not None:
         rank_keys.extend((score[m], hits[m], length.get(m), covered[m]) for m in order)
-    out = []
-    for m in order:
-        b = best[m]
-        matches: list[ElementMatch] = []
-        for atom, seen in enumerate(per_atom):
-            r = seen.get(m)
-            if r is not None:
-                matches += _atom_matches(atom, r)
-        out.append(make_result(b.motion_id, b.motion_name, b.start_keyframe, b.end_keyframe, b.start_time,
-                               b.end_time, score[m], tuple(matches)))
-    return out
+    return order, score, best
+
+
+def fuse_best(bests: Sequence["MotionBest | None"], *, limit: int = 100, keyframes: np.ndarray | None = None,
+              alpha: float = LENGTH_ALPHA, rank_keys: list | None = None) -> list[Result]:
+    """:func:`fuse_results` from each atom's per-motion best matches
+    (``index.query.evaluate.MotionBest``, one per atom; None = no results) instead of its
+    result list: the same ranking, scores and fused results as ``fuse_results`` over the
+    atoms' whole ranked lists; ``Result``s are built only for the motions returned."""
+    per_atom: list[dict[int, float]] = []
+    row: list[dict[int, int]] = []
+    covered: dict[int, int] = {}
+    for b in bests:
+        if b is None:
+            per_atom.append({})
+            row.append({})
+            continue
+        ms, cov = b.motion.tolist(), b.covered.tolist()
+        per_atom.append(dict(zip(ms, b.score.tolist())))
+        row.append({m: i for i, m in enumerate(ms)})
+        for m, c in zip(ms, cov):
+            covered[m] = covered.get(m, 0) + c
+    order, score, best = _rank(per_atom, covered, limit, keyframes, alpha, rank_keys)
+    # the Results of the page's motions only: one gather per atom
+    chosen: list[dict[int, Result]] = []
+    for b, rows in zip(bests, row):
+        want = [m for m in order if m in rows]
+        got = b.results([rows[m] for m in want]) if want else []
+        chosen.append(dict(zip(want, got)))
+    return [_fused(chosen[best[m]][m], score[m], chosen, m) for m in order]
 
 
 def fuse_pages(pages: Sequence["SearchPage | None"], *, limit: int = 100, keyframes: np.ndarray | None = None,
@@ -188,11 +234,18 @@ def motion_keyframes(searcher: Searcher) -> np.ndarray | None:
 
 def fuse_search(searcher: Searcher, atoms: Sequence[Any], *, limit: int = 100,
                 atom_limit: int = DEFAULT_ATOM_LIMIT, keyframes: np.ndarray | None = None,
-                alpha: float = LENGTH_ALPHA, time_budget_s: float | None = None) -> SearchPage:
+                alpha: float = LENGTH_ALPHA, time_budget_s: float | None = None,
+                per_motion: bool = True) -> SearchPage:
     """The fused search of ``atoms`` (query texts or JSON trees) on ``searcher``, in process.
 
-    Equal to :func:`search_atoms` over ``searcher.search`` (same results, same order): this is
-    what the server's ``fuse`` op runs. ``keyframes`` (see :func:`motion_keyframes`; None = no
+    This is what the server's ``fuse`` op runs. A searcher that holds the data
+    (``index.engine.Index``, ``index.oracle.Oracle``: ``index.motionbest.motion_best_fn``)
+    answers each atom with its per-motion best matches as arrays (:func:`fuse_best`), every
+    motion it matches, ``atom_limit`` unused, ``Result``s only for the fused page; equal to
+    :func:`search_atoms` over ``searcher.search`` (same results, same order, same stats) when
+    no atom has more than ``atom_limit`` matches, and ``stats["per_motion"]`` is True. Any
+    other searcher (or ``per_motion=False``) is searched page by page, ``atom_limit`` results
+    per atom: exactly :func:`search_atoms`. ``keyframes`` (see :func:`motion_keyframes`; None = no
     length discount) and ``alpha`` as for :func:`fuse_results`. ``time_budget_s`` is shared by
     all atoms: each gets what the ones before it left. ``elapsed_ms`` is the wall time of the
     whole call, fusion included. An atom's error is raised as :class:`AtomError` naming it
@@ -201,14 +254,28 @@ def fuse_search(searcher: Searcher, atoms: Sequence[Any], *, limit: int = 100,
     """
     t0 = time.perf_counter()
     deadline = None if time_budget_s is None else time.monotonic() + float(time_budget_s)
-    pages = []
+    best_fn = motion_best_fn(searcher) if per_motion else None
+    pages, bests, times = [], [], []
     for i, atom in enumerate(atoms):
         # the budget is shared: each atom gets what the ones before it left (a spent budget
         # still reaches the searcher, which then raises its own timeout)
         budget = None if deadline is None else max(deadline - time.monotonic(), 1e-6)
         try:
-            pages.append(searcher.search(atom, limit=atom_limit, time_budget_s=budget))
+            if best_fn is None:
+                pages.append(searcher.search(atom, limit=atom_limit, time_budget_s=budget))
+            else:
+                ta = time.perf_counter()
+                bests.append(best_fn(atom, budget))
+                times.append((time.perf_counter() - ta) * 1000.0)
         except MotionkeysError as exc:
             raise AtomError(i, len(atoms), atom, exc) from exc
-    page = fuse_pages(pages, limit=limit, keyframes=keyframes, alpha=alpha)
+    if best_fn is None:
+        page = fuse_pages(pages, limit=limit, keyframes=keyframes, alpha=alpha)
+    else:
+        keys: list = []
+        fused = fuse_best(bests, limit=limit, keyframes=keyframes, alpha=alpha, rank_keys=keys)
+        motions = len(set().union(*(b.motion.tolist() for b in bests))) if bests else 0
+        page = SearchPage(tuple(fused), motions, 0, 0.0,
+                          {"atoms": len(atoms), "atom_totals": [b.total for b in bests], "atom_ms": times,
+                           "rank_keys": keys, "per_motion": True})
     return replace(page, elapsed_ms=(time.perf_counter() - t0) * 1000.0)

@@ -17,6 +17,7 @@ from keys.sequence import MotionKeys
 from index.api import SearchPage
 from index.query import compile_query
 from index.query.compile import CompiledAtomic
+from index.query.evaluate import MotionBest
 
 _EMPTY_SYMBOLS = np.zeros(0, dtype=np.int16)
 _EMPTY_TIMES = np.zeros(0, dtype=np.float64)
@@ -65,3 +66,9 @@ class Oracle:
         page = tuple(results[offset: offset + limit])
         return SearchPage(page, len(results), offset, (time.monotonic() - t) * 1000.0,
                           {"candidates": len(self.motion_keys)})
+
+    def motion_best(self, query: str | dict, *, time_budget_s: float | None = None) -> MotionBest:
+        """Each motion's best match of ``query`` (``index.query.evaluate.MotionBest``): the
+        first result of ``search``'s ranked list in every motion, as arrays."""
+        deadline = None if time_budget_s is None else time.monotonic() + time_budget_s
+        return compile_query(query, self.alphabets).motion_best(self, deadline=deadline)

@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import bisect
 import time
-from dataclasses import dataclass
-from typing import Protocol
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
 
 import numpy as np
 
@@ -108,6 +108,56 @@ def _resolve(refs: tuple, labels: tuple) -> tuple | None:
     return tuple(left)
 
 
+def _rank_keys(found: list) -> list[tuple]:
+    """Rank keys of ``[(motion id, _Hit)]``: score (as reported, rounded), then longer,
+    then motion id and start; sorted stably, so ties keep the order they were found in."""
+    return [(-round(h.score_sum / h.parts, 6), h.start - h.end, mid, h.start) for mid, h in found]
+
+
+def _hit_result(source, mid: int, h: _Hit, score: float) -> Result:
+    """The reported ``Result`` of hit ``h`` in motion ``mid`` (``score`` rounded)."""
+    els = (e for x in h.elements for e in (x.expand() if isinstance(x, _Elements) else (x,)))
+    return make_result(mid, source.motion_name(mid), h.start, h.end, h.t0, h.t1, score,
+                       tuple(make_element_match(*e) for e in els))
+
+
+@dataclass(frozen=True)
+class MotionBest:
+    """Each matched motion's best match of one query, one row per motion (ascending id).
+
+    motion: int64 ``[m]`` ids; score: float64 ``[m]`` the best match's score as its
+    ``Result`` reports it (rounded to 6 places); start, end: int64 ``[m]`` its keyframes (end
+    inclusive); covered: int64 ``[m]`` keyframes spanned by all the motion's matches (summed
+    over matches, ``end - start + 1`` each); total: matches in all (``SearchPage.total``).
+    ``results(rows)`` builds the best matches' ``Result``s of rows ``rows`` (int array)."""
+
+    motion: np.ndarray
+    score: np.ndarray
+    start: np.ndarray
+    end: np.ndarray
+    covered: np.ndarray
+    total: int
+    build: Callable[[np.ndarray], list[Result]] = field(repr=False, compare=False, default=lambda rows: [])
+
+    def results(self, rows) -> list[Result]:
+        """The ``Result`` (element matches included) of each row of ``rows``, in that order."""
+        rows = np.asarray(rows, dtype=np.int64)
+        return self.build(rows) if len(rows) else []
+
+
+def _motion_best(motion: np.ndarray, score: np.ndarray, start: np.ndarray, end: np.ndarray, total: int,
+                 build) -> MotionBest:
+    """``MotionBest`` from every match sorted by motion, best first within each motion
+    (``build(i)``: the Results of those sorted positions)."""
+    if not len(motion):
+        e = np.zeros(0, dtype=np.int64)
+        return MotionBest(e, np.zeros(0), e, e, e, total, build)
+    first = np.flatnonzero(np.r_[True, motion[1:] != motion[:-1]])
+    covered = np.add.reduceat((end - start + 1).astype(np.int64), first)
+    return MotionBest(motion[first].astype(np.int64), score[first].astype(np.float64), start[first].astype(np.int64),
+                      end[first].astype(np.int64), covered, int(total), lambda rows: build(first[rows]))
+
+
 class CompiledQuery:
     """A validated, compiled query. ``atoms``: its ``CompiledAtomic`` in query order."""
 
@@ -138,6 +188,49 @@ class CompiledQuery:
         """``(results[offset : offset + limit], total)`` of ``evaluate`` (``limit`` None: to
         the end). Every match is found and ranked, but ``Result`` objects are built only
         for the page asked for."""
+        found = self._collect(source, deadline, max_results)
+        if isinstance(found, _ChainHits):  # the query is one chain atom: ranked as arrays
+            return self._chain_page(found, source, offset, limit, max_results)
+        keys = _rank_keys(found)
+        order = sorted(range(len(found)), key=keys.__getitem__)
+        stop = len(order) if limit is None else offset + limit
+        page = [_hit_result(source, *found[i], -keys[i][0]) for i in order[offset:stop]]
+        return page, len(found)
+
+    def motion_best(self, source: MatchSource, *, deadline: float | None = None,
+                    max_results: int = MAX_RESULTS) -> "MotionBest":
+        """Each motion's best match, as arrays (:class:`MotionBest`): per motion the first
+        result of ``evaluate``'s ranked list in that motion, and the keyframes all its
+        results there span; ``Result`` objects only for the rows asked for later
+        (``MotionBest.results``). What ``index.fuse`` needs of an atom, without a
+        ``Result`` per match. The same limits and errors as ``evaluate``."""
+        found = self._collect(source, deadline, max_results)
+        if isinstance(found, _ChainHits):
+            cm = found.cm
+            if len(cm.motion) > max_results:
+                raise QueryLimitError(f"query matches more than {max_results} sub-clips; make it more specific")
+            # within a motion, _chain_page's ranking: score (rounded), longer, start; lexsort
+            # is stable, so full ties keep the row order there too
+            neg = -np.round(cm.score, 6)
+            order = np.lexsort((cm.start, cm.start - cm.end, neg, cm.motion))
+            motion, start, end = cm.motion[order], cm.start[order], cm.end[order]
+            score = [round(x, 6) for x in cm.score[order].tolist()]  # as the Results report it
+            return _motion_best(motion, np.asarray(score, dtype=np.float64), start, end, len(cm.motion),
+                                lambda rows: found.results(order[rows], source.motion_name))
+        n = len(found)
+        keys = _rank_keys(found)
+        mids = np.fromiter((m for m, _ in found), dtype=np.int64, count=n)
+        starts = np.fromiter((h.start for _, h in found), dtype=np.int64, count=n)
+        ends = np.fromiter((h.end for _, h in found), dtype=np.int64, count=n)
+        neg = np.fromiter((k[0] for k in keys), dtype=np.float64, count=n)
+        # evaluate_page's stable sort on (score, longer, motion, start), within each motion
+        order = np.lexsort((starts, starts - ends, neg, mids))
+        return _motion_best(mids[order], -neg[order], starts[order], ends[order], n,
+                            lambda rows: [_hit_result(source, *found[i], -keys[i][0]) for i in order[rows].tolist()])
+
+    def _collect(self, source: MatchSource, deadline: float | None, max_results: int):
+        """Every match of the query: a ``_ChainHits`` when the query is one chain atom
+        matched as arrays, else ``[(motion id, _Hit)]`` in motion order."""
         key_text = getattr(source, "key_text", None)  # optional: whole keys pre-encoded
         run_arrays = getattr(source, "run_arrays", None)  # optional: keys as runs (chain atoms)
         cand = {}
@@ -152,7 +245,7 @@ class CompiledQuery:
                                  max_matches=max_results)
                 chains[id(a)] = _ChainHits(a, cm, ra)
                 if isinstance(self.tree.expr, ast.Atom):  # the query is this atom: ranked as arrays
-                    return self._chain_page(chains[id(a)], source, offset, limit, max_results)
+                    return chains[id(a)]
                 m = cm.motion  # sorted
                 cand[id(a)] = set(m[np.r_[True, m[1:] != m[:-1]]].tolist()) if len(m) else set()
                 continue
@@ -171,18 +264,7 @@ class CompiledQuery:
             # (a hit with refs left names a label that was never bound: an untaken OR branch)
             if len(found) > max_results:
                 raise QueryLimitError(f"query matches more than {max_results} sub-clips; make it more specific")
-        # rank: score (as reported, rounded), then longer, then motion id and start; the
-        # sort is stable, so ties keep the order they were found in
-        keys = [(-round(h.score_sum / h.parts, 6), h.start - h.end, mid, h.start) for mid, h in found]
-        order = sorted(range(len(found)), key=keys.__getitem__)
-        stop = len(order) if limit is None else offset + limit
-        page = []
-        for i in order[offset:stop]:
-            mid, h = found[i]
-            els = (e for x in h.elements for e in (x.expand() if isinstance(x, _Elements) else (x,)))
-            page.append(make_result(mid, source.motion_name(mid), h.start, h.end, h.t0, h.t1, -keys[i][0],
-                                    tuple(make_element_match(*e) for e in els)))
-        return page, len(found)
+        return found
 
     @staticmethod
     def _chain_page(ch: "_ChainHits", source, offset: int, limit: int | None,

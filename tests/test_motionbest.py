@@ -1,0 +1,157 @@
+"""Per-motion best matches as arrays (index.query.evaluate.MotionBest, index.motionbest) and
+the fused search over them (index.fuse.fuse_best): the same as the fusion of whole pages."""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from index.api import SearchPage
+from index.build import build_index
+from index.engine import MAX_LIMIT, open_index
+from index.fuse import fuse_search, motion_keyframes
+from index.motionbest import index_motion_best, motion_best_fn
+from index.oracle import Oracle
+from keys.errors import MotionkeysError
+
+
+def _load(name: str, path: Path):
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+HERE = Path(__file__).parent
+golden = _load("make_golden", HERE / "golden" / "make_golden.py")
+# the engine tests' random queries of every construct (atoms and composites)
+engine_tests = _load("engine_queries", HERE / "test_engine.py")
+ALPH = golden.ALPHABETS
+
+
+#: every test twice: chain atoms matched as arrays whatever the number of candidates (the chain
+#: matcher's arrays), and never (the plain matcher's hits); the engine tests' own fixture
+chain_mode = engine_tests.chain_mode
+
+
+@pytest.fixture(scope="module")
+def databases(tmp_path_factory):
+    """Seeded databases, built once: (index, oracle)."""
+    out = []
+    for seed, motions, run_p in ((11, 12, 0.6), (12, 30, 0.3), (13, 20, 0.8)):
+        db = golden.synthetic_database(seed, motions=motions, max_keyframes=30, run_p=run_p)
+        path = build_index(db, ALPH, tmp_path_factory.mktemp(f"mb{seed}") / "idx")
+        out.append((open_index(path), Oracle(db, ALPH)))
+    yield out
+    for idx, _ in out:
+        idx.close()
+
+
+def _first_per_motion(results):
+    """Per motion, its first result in the ranked list, and the keyframes all its results span."""
+    first, covered = {}, {}
+    for r in results:
+        first.setdefault(r.motion_id, r)
+        covered[r.motion_id] = covered.get(r.motion_id, 0) + r.end_keyframe - r.start_keyframe + 1
+    return first, covered
+
+
+def _check_best(searcher, best_fn, q):
+    try:
+        page = searcher.search(q, limit=MAX_LIMIT)
+    except MotionkeysError as exc:
+        with pytest.raises(type(exc)):
+            best_fn(q, None)
+        return
+    mb = best_fn(q, None)
+    first, covered = _first_per_motion(page.results)
+    ms = sorted(first)
+    assert mb.motion.tolist() == ms and mb.total == page.total
+    assert mb.score.tolist() == [first[m].score for m in ms]
+    assert mb.start.tolist() == [first[m].start_keyframe for m in ms]
+    assert mb.end.tolist() == [first[m].end_keyframe for m in ms]
+    assert mb.covered.tolist() == [covered[m] for m in ms]
+    rows = np.arange(len(ms))[::-1]  # any order of rows
+    assert mb.results(rows) == [first[ms[i]] for i in rows]
+
+
+@settings(max_examples=120, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(q=engine_tests.query(), which=st.integers(0, 2))
+def test_motion_best_is_each_motions_first_result(databases, q, which):
+    index, oracle = databases[which]
+    _check_best(index, motion_best_fn(index), q)
+    _check_best(oracle, motion_best_fn(oracle), q)
+
+
+@settings(max_examples=80, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(atoms=st.lists(engine_tests.atomic(), min_size=1, max_size=4), which=st.integers(0, 2),
+       limit=st.integers(0, 12), discount=st.booleans())
+def test_fused_search_over_motion_bests_equals_fusing_whole_pages(databases, atoms, which, limit, discount):
+    index, oracle = databases[which]
+    kf = motion_keyframes(index) if discount else None
+    for s in (index, oracle):
+        try:
+            old = fuse_search(s, atoms, limit=limit, atom_limit=MAX_LIMIT, keyframes=kf, per_motion=False)
+        except MotionkeysError as exc:
+            with pytest.raises(type(exc)):
+                fuse_search(s, atoms, limit=limit, keyframes=kf)
+            continue
+        new = fuse_search(s, atoms, limit=limit, keyframes=kf)  # atom_limit unused: every motion
+        assert new.stats["per_motion"] and "per_motion" not in old.stats
+        assert new.results == old.results and new.total == old.total
+        for k in ("atoms", "atom_totals", "rank_keys"):
+            assert new.stats[k] == old.stats[k], k
+    try:  # and the index answers what the oracle answers
+        a = fuse_search(index, atoms, limit=limit, keyframes=kf).results
+    except MotionkeysError:
+        return
+    assert a == fuse_search(oracle, atoms, limit=limit, keyframes=kf).results
+
+
+def test_where_the_atom_limit_truncated_every_motion_is_seen(databases):
+    index, _ = databases[1]
+    atoms = ["support: _* [LF,RF,BF] _*", "com_disp: (3~2)+"]
+    whole = fuse_search(index, atoms, limit=30, atom_limit=MAX_LIMIT, per_motion=False)
+    cut = fuse_search(index, atoms, limit=30, atom_limit=3, per_motion=False)
+    new = fuse_search(index, atoms, limit=30, atom_limit=3)
+    assert cut.total < whole.total  # the old path lost motions beyond each atom's page
+    assert new.results == whole.results and new.total == whole.total
+
+
+def test_a_searcher_without_motion_best_is_searched_page_by_page(databases):
+    index, oracle = databases[0]
+    asked = []
+
+    class Remote:  # a client: pages only
+        def info(self):
+            return {}
+
+        def search(self, q, *, limit=100, offset=0, time_budget_s=None):
+            asked.append(limit)
+            return index.search(q, limit=limit, offset=offset, time_budget_s=time_budget_s)
+
+    assert motion_best_fn(Remote()) is None and motion_best_fn(oracle) is not None
+    atoms = ["support: BF+ RF+", "com_disp: (2~1)+"]
+    got = fuse_search(Remote(), atoms, atom_limit=500)
+    assert asked == [500, 500] and "per_motion" not in got.stats
+    assert got.results == fuse_search(index, atoms).results
+
+
+def test_errors_and_the_time_budget_as_in_search(databases):
+    from index.fuse import AtomError
+    from index.query import QueryTimeout, UnknownKeyError
+
+    index, _ = databases[0]
+    with pytest.raises(UnknownKeyError):
+        index_motion_best(index, "suport: BF+")
+    with pytest.raises(AtomError) as err:
+        fuse_search(index, ["support: BF+", "suport: BF+"])
+    assert err.value.atom == 1 and isinstance(err.value.cause, UnknownKeyError)
+    with pytest.raises(QueryTimeout):
+        index_motion_best(index, "support: _* BF _* RF _*", time_budget_s=-1.0)
