@@ -345,14 +345,19 @@ def live_track(motion: Motion, seed: int):
     return simulate(motion, seed=seed)
 
 
-def run_perform_live(name, searcher, alphabets, clips, queries, *, limit, tolerance, edits, stats=None) -> Run:
+def run_perform_live(name, searcher, alphabets, clips, queries, *, limit, tolerance, edits, stats=None,
+                     page_fusion=False) -> Run:
     """Every query clip through ``capture.perform.Performer`` exactly as ``motionkeys perform``
     runs it: simulated sensor frames -> cleaning -> start/end detection -> streaming extractor
     -> automatic keys (with ``stats``, the index's statistics) -> one query per key, results
-    fused per motion (``capture.querybuild.search_atoms``). A clip the segmenter splits into several
-    performances is scored by its longest one; a clip with none counts as no result."""
+    fused per motion in process as the server's ``fuse`` op does (``index.fuse.fuse_search``;
+    ``page_fusion``: each atom's page searched and fused by ``capture.querybuild.search_atoms``).
+    A clip the segmenter splits into several performances is scored by its longest one; a clip
+    with none counts as no result."""
     from capture.perform import Performer
     from capture.wire import PoseFrame
+
+    from index.fuse import fuse_search
 
     ranked, seconds, splits, none, scores = [], [], 0, 0, []
     for q in queries:
@@ -371,7 +376,17 @@ def run_perform_live(name, searcher, alphabets, clips, queries, *, limit, tolera
                 log.debug("live query %d failed: %s", q, exc)
                 return None
 
-        performer = Performer(alphabets, query_fn, tolerance=tolerance, edits=edits, stats=stats, limit=limit)
+        def fuse_fn(atoms, *, limit, atom_limit, length_alpha):
+            # in process as the server's ``fuse`` op runs it (index.fuse.fuse_search)
+            try:
+                return fuse_search(searcher, atoms, limit=limit, atom_limit=atom_limit,
+                                   keyframes=None if length_alpha is None else stats.keyframes)
+            except MotionkeysError as exc:
+                log.debug("live query %d failed: %s", q, exc)
+                return None
+
+        performer = Performer(alphabets, query_fn, tolerance=tolerance, edits=edits, stats=stats, limit=limit,
+                              fuse_fn=None if page_fusion else fuse_fn)
         done = [r for r in performer.run(frames) if r.page is not None]
         splits += len(done) > 1
         if not done:
@@ -409,31 +424,43 @@ def live_sequences(motion: Motion, registry, alphabets, seed: int, denoise=DEFAU
 
 
 def run_fused(name, searcher, sequences_per_query, alphabets, queries, *, n_keys, params, stats, limit,
-              keys=None) -> Run:
-    """capture.querybuild.search_performance: each selected key's atom searched on its own,
-    results fused per motion (mean of best scores): what ``motionkeys perform`` runs, timed
-    with key selection included."""
-    from capture.querybuild import search_performance
+              keys=None, page_fusion=False) -> Run:
+    """The fused search ``motionkeys perform`` runs: the selected keys' atoms
+    (``capture.querybuild.plan_performance``) fused per motion by ``index.fuse.fuse_search``
+    in process, as the server's ``fuse`` op runs it (each atom's per-motion best matches as
+    arrays; ``page_fusion``: each atom's page of up to 10000 results, the path before), timed
+    with key selection included. The run's ``split`` holds per query (plan, engine, rest) in
+    seconds: key selection and atom texts, the searcher's own time over the atoms, and the
+    fusion with its results."""
+    from capture.querybuild import plan_performance
+    from index.fuse import fuse_search
 
-    def search(text, lim):
-        return searcher.search(text, limit=lim)
-
-    ranked, seconds, scores = [], [], []
+    keyframes = None if stats is None else stats.keyframes
+    ranked, seconds, scores, split = [], [], [], []
     for q, seqs in zip(queries, sequences_per_query):
         t0 = time.perf_counter()
         rank_keys = None
+        engine_s, t1 = 0.0, t0
         try:
             chosen = keys if keys is not None else select_keys(seqs, alphabets, stats=stats, params=params, n_keys=n_keys)
-            _, page = search_performance(search, seqs, chosen, alphabets, params=params, stats=stats, limit=limit)
+            _, atoms = plan_performance(seqs, chosen, alphabets, params=params, stats=stats)
+            t1 = time.perf_counter()
+            page = fuse_search(searcher, atoms, limit=limit, atom_limit=10_000, keyframes=keyframes,
+                               per_motion=not page_fusion)
             results, rank_keys = page.results, page_rank_keys(page)
+            engine_s = sum(page.stats.get("atom_ms", ())) / 1000
         except MotionkeysError as exc:
             log.debug("fused query %d failed: %s", q, exc)
             results = ()
-        seconds.append(time.perf_counter() - t0)
+        t2 = time.perf_counter()
+        seconds.append(t2 - t0)
+        split.append((t1 - t0, engine_s, max(t2 - t1 - engine_s, 0.0)))
         ids, sc = ranked_scored(results, q, rank_keys)
         ranked.append(ids)
         scores.append(sc)
-    return Run(name, ranked, seconds, scores)
+    run = Run(name, ranked, seconds, scores)
+    run.split = split  # type: ignore[attr-defined]
+    return run
 
 
 # ----------------------------------------------------------------------------- speed at scale
@@ -471,12 +498,14 @@ def replicate_keys(mks, alphabets, reps: int, seed: int = 0, relabel: bool = Tru
 
 
 def speed_at_scale(reps: int, mks, alphabets, clips, queries, *, n_queries: int, limit: int, dtw_step: int,
-                   stillness: float) -> None:
+                   stillness: float, page_fusion: bool = False) -> None:
     """Median ms per query of the fused search (key selection included) and of subsequence
     DTW over a database ``reps`` times bandai1 (:func:`replicate_keys`; DTW's series are the
     replicated clips' features, time-stretched alike), on ``n_queries`` evenly spread queries."""
-    from capture.querybuild import search_performance
+    from capture.querybuild import plan_performance
     from dtaidistance.subsequence.dtw import subsequence_alignment
+
+    from index.fuse import fuse_search
 
     db = replicate_keys(mks, alphabets, reps)
     workdir = Path(tempfile.mkdtemp(prefix="motionkeys-quality-scale-"))
@@ -488,8 +517,9 @@ def speed_at_scale(reps: int, mks, alphabets, clips, queries, *, n_queries: int,
     for q in sample:
         t0 = time.perf_counter()
         try:
-            search_performance(lambda t, lim: searcher.search(t, limit=lim), mks[q].sequences, None, alphabets,
-                               params=params, stats=stats, limit=limit)
+            _, atoms = plan_performance(mks[q].sequences, None, alphabets, params=params, stats=stats)
+            fuse_search(searcher, atoms, limit=limit, atom_limit=10_000, keyframes=stats.keyframes,
+                        per_motion=not page_fusion)
         except MotionkeysError:
             continue
         fused.append(time.perf_counter() - t0)
@@ -583,6 +613,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scale-queries", type=int, default=30, help="queries per --scale size")
     ap.add_argument("--tie-orders", type=int, default=5, help="random tie orders to average over (0 = skip)")
     ap.add_argument("--show", type=int, default=0, help="print the first N query texts")
+    ap.add_argument("--page-fusion", action="store_true",
+                    help="fuse each atom's page of results (the path before per-motion best matches)")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(name)s: %(message)s")
@@ -674,8 +706,11 @@ def main(argv: list[str] | None = None) -> int:
         runs.append((run.name, summarise(run, labels, queries), run))
     fused_params = QueryParams(tolerance=args.tolerance, max_segments=3, single_bits=args.single_bits)
     run = run_fused("fused search + statistics", searcher, seqs, alphabets, queries, n_keys=args.n_keys,
-                    params=fused_params, stats=stats, limit=args.limit)
+                    params=fused_params, stats=stats, limit=args.limit, page_fusion=args.page_fusion)
     runs.append((run.name, summarise(run, labels, queries), run))
+    plan, engine_s, rest = np.median(np.array(run.split), axis=0) * 1000
+    print(f"fused search per query ({'pages' if args.page_fusion else 'per-motion best matches'}), medians: "
+          f"{1000 * np.median(run.seconds):.2f} ms = plan {plan:.2f} + engine {engine_s:.2f} + fusion {rest:.2f}")
 
     if not args.no_dtw:
         spans = []
@@ -695,28 +730,30 @@ def main(argv: list[str] | None = None) -> int:
 
         run = run_perform_live("live: perform (simulated sensor)", searcher, alphabets, clips, queries,
                                limit=args.limit, tolerance=args.tolerance, edits=args.edits,
-                               stats=stats_from_info(searcher.info(), alphabets))  # as perform gets them
+                               stats=stats_from_info(searcher.info(), alphabets),  # as perform gets them
+                               page_fusion=args.page_fusion)
         runs.append((run.name, summarise(run, labels, queries), run))
         print(f"live perform run: {run.note}; {time.perf_counter() - t0:.0f} s")
         live = [live_sequences(clips[q].motion, registry, alphabets, seed=q) for q in queries]
         run = perform_like("live keys + index statistics", live, True, stats_params)
         runs.append((run.name, summarise(run, labels, queries), run))
         run = run_fused("live keys, fused + statistics", searcher, live, alphabets, queries, n_keys=args.n_keys,
-                        params=fused_params, stats=stats, limit=args.limit)
+                        params=fused_params, stats=stats, limit=args.limit, page_fusion=args.page_fusion)
         runs.append((run.name, summarise(run, labels, queries), run))
 
     if args.scale:
         print("\nspeed at scale (database replicated; medians; key selection included):")
         for reps in [int(x) for x in args.scale.split(",") if x]:
             speed_at_scale(reps, mks, alphabets, clips, queries, n_queries=args.scale_queries, limit=args.limit,
-                           dtw_step=args.dtw_step, stillness=perform_params.stillness)
+                           dtw_step=args.dtw_step, stillness=perform_params.stillness,
+                           page_fusion=args.page_fusion)
 
     if not args.no_fixed and fixed is None:
         # fixed key sets searched the fused way (the best method), chosen ON THESE LABELS:
         # an optimistic bound for any fixed set, against which automatic selection is judged
         def fixed_map(keys):
             run = run_fused("", searcher, seqs, alphabets, queries, n_keys=len(keys), params=fused_params,
-                            stats=stats, limit=args.limit, keys=keys)
+                            stats=stats, limit=args.limit, keys=keys, page_fusion=args.page_fusion)
             return summarise(run, labels, queries)["mAP"], run
 
         singles = sorted(((fixed_map([key])[0], key) for key in sorted(alphabets)), reverse=True)
