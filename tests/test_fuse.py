@@ -8,8 +8,9 @@ from hypothesis import strategies as st
 
 from index.api import ElementMatch, Result, SearchPage
 from index.fuse import (
-    AtomError, LENGTH_ALPHA, fuse_pages, fuse_results, fuse_search, motion_keyframes, search_atoms,
+    AtomError, LENGTH_ALPHA, fuse_best, fuse_pages, fuse_results, fuse_search, motion_keyframes, search_atoms,
 )
+from index.query.evaluate import MotionBest
 from keys.errors import MotionkeysError
 
 
@@ -117,6 +118,36 @@ def test_fusion_is_the_mean_of_best_scores(lists, limit, discount):
         assert r.score == want[r.motion_id][0]
         atoms = {int(m.path.split(".")[0]) for m in r.matches}
         assert atoms == {i for i, rs in enumerate(lists) if any(x.motion_id == r.motion_id for x in rs)}
+
+
+def _motion_best(results) -> MotionBest | None:
+    """An atom's per-motion best matches as an engine reports them, from its result list:
+    per motion the first result with the best score, and the keyframes all its results span."""
+    best, covered = {}, {}
+    for r in results:
+        if r.motion_id not in best or r.score > best[r.motion_id].score:
+            best[r.motion_id] = r
+        covered[r.motion_id] = covered.get(r.motion_id, 0) + r.end_keyframe - r.start_keyframe + 1
+    if not results:
+        return None  # fuse_best takes None for an atom without results
+    ms = sorted(best)
+    col = lambda f: np.array([f(best[m]) for m in ms], dtype=np.int64)  # noqa: E731
+    return MotionBest(np.array(ms, dtype=np.int64), np.array([best[m].score for m in ms], dtype=np.float64),
+                      col(lambda r: r.start_keyframe), col(lambda r: r.end_keyframe),
+                      np.array([covered[m] for m in ms], dtype=np.int64), len(results),
+                      lambda rows: [best[ms[i]] for i in rows.tolist()])
+
+
+@settings(max_examples=150, deadline=None)
+@given(result_lists(), st.integers(0, 12), st.booleans())
+def test_fusing_per_motion_bests_is_fusing_the_lists(lists, limit, discount):
+    """fuse_best over each atom's per-motion best matches gives what fuse_results gives over
+    the atoms' whole lists: results, scores, element matches and rank keys."""
+    keyframes = np.array([10, 20, 30, 40, 50, 60, 200, 80, 90, 10]) if discount else None
+    want_keys, got_keys = [], []
+    want = fuse_results(lists, limit, keyframes, rank_keys=want_keys)
+    got = fuse_best([_motion_best(rs) for rs in lists], limit=limit, keyframes=keyframes, rank_keys=got_keys)
+    assert got == want and got_keys == want_keys
 
 
 # --- on real searchers ----------------------------------------------------------------------
