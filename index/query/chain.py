@@ -293,14 +293,14 @@ def _walk_piece(piece: Piece, ra: RunArrays, p, r):
     return alive, end, end_r, [(starts[k], taken[k], dev[k]) for k in range(len(mins))]
 
 
-def _motion_runs(ra: RunArrays, motions: np.ndarray) -> np.ndarray:
-    """Every run position of ``motions`` (sorted int64; separators left out)."""
+def _motion_runs(ra: RunArrays, motions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every run position of ``motions`` (sorted int64; separators left out) and its motion."""
     a, b = ra.run_offsets[motions], ra.run_offsets[motions + 1] - 1
     n = b - a
     tot = int(n.sum())
     if not tot:
-        return np.zeros(0, dtype=np.int64)
-    return np.repeat(a - np.cumsum(n) + n, n) + np.arange(tot, dtype=np.int64)
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    return np.repeat(a - np.cumsum(n) + n, n) + np.arange(tot, dtype=np.int64), np.repeat(motions, n)
 
 
 def _anchored_starts(piece: Piece, ra: RunArrays, mask: np.ndarray, nruns: int) -> np.ndarray | None:
@@ -350,39 +350,43 @@ def _anchored_starts(piece: Piece, ra: RunArrays, mask: np.ndarray, nruns: int) 
 
 
 def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray, mask: np.ndarray, first: bool,
-                 before: int) -> tuple[np.ndarray, np.ndarray]:
+                 before: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Candidate starts of ``piece`` in ``motions`` (``mask``: bool ``[M]`` of the same),
-    sorted: (keyframes, their runs). For an unbounded first element these are the starts of
-    its set's stretches (the piece matches alike from every later place of the stretch),
-    else every keyframe of the set."""
+    sorted: (keyframes, their runs, their motions). For an unbounded first element these are
+    the starts of its set's stretches (the piece matches alike from every later place of the
+    stretch), else every keyframe of the set. (The motions come with the candidate motions'
+    runs for the price of a repeat; only anchors' are searched, ``RunArrays.motion_of``.)"""
     e0 = piece.elements[0]
     nruns = int((ra.run_offsets[motions + 1] - ra.run_offsets[motions]).sum()) - len(motions)
     runs = None
     if ra.anchors is not None and e0.unbounded:
         runs = _anchored_starts(piece, ra, mask, nruns)
         if runs is not None and not len(runs):
-            return runs, runs
+            return runs, runs, runs
+        if runs is not None:
+            mo = ra.motion_of(runs)
     if runs is None:
-        rr = _motion_runs(ra, motions)
+        rr, mo = _motion_runs(ra, motions)
         inset = e0.lut[ra.sym[rr]]
         if e0.unbounded:
             prev_in = np.zeros(len(rr), dtype=bool)
             if len(rr):
                 prev_in[1:] = inset[:-1] & (rr[1:] == rr[:-1] + 1)
-            runs = rr[inset & ~prev_in]
+            sel = inset & ~prev_in
         else:
-            runs = rr[inset]
+            sel = inset
+        runs, mo = rr[sel], mo[sel]
     lo = ra.run_start(runs)
     if e0.unbounded:
-        return lo, runs  # the walk finds where the interval ends (``_PieceMatches``)
+        return lo, runs, mo  # the walk finds where the interval ends (``_PieceMatches``)
     # single places: every keyframe of the runs
     n = ra.run_start(runs + 1) - lo
     pos = np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()), dtype=np.int64)
-    runs = np.repeat(runs, n)
+    runs, mo = np.repeat(runs, n), np.repeat(mo, n)
     if first and before:
-        keep = pos - ra.offsets[ra.motion_of(runs)] >= before
-        pos, runs = pos[keep], runs[keep]
-    return pos, runs
+        keep = pos - ra.offsets[mo] >= before
+        pos, runs, mo = pos[keep], runs[keep], mo[keep]
+    return pos, runs, mo
 
 
 class _PieceMatches:
@@ -391,11 +395,12 @@ class _PieceMatches:
     which is ``lo`` unless the atom needs keyframes before its first piece (then ``lo`` is
     later and the first element's span is cut when the match is placed)."""
 
-    def __init__(self, piece: Piece, ra: RunArrays, lo: np.ndarray, r: np.ndarray, before: int = 0):
+    def __init__(self, piece: Piece, ra: RunArrays, lo: np.ndarray, r: np.ndarray, motion: np.ndarray,
+                 before: int = 0):
         self.piece = piece
         alive, end, _, parts = _walk_piece(piece, ra, lo, r)
         lo = lo[alive]
-        motion = ra.motion_of(r[alive])
+        motion = motion[alive]
         mend = ra.offsets[motion + 1]
         e0 = piece.elements[0]
         hi = lo.copy()
@@ -452,14 +457,13 @@ def match_chain(spec: ChainSpec, ra: RunArrays, motions: np.ndarray, key: str = 
 
     check_time()
     if ra.anchor_count is not None and _impossible(spec, ra):
-        lo = runs = np.zeros(0, dtype=np.int64)
+        lo = runs = m_of = np.zeros(0, dtype=np.int64)
     else:
-        lo, runs = piece_starts(spec.pieces[0], ra, motions, mask, True, spec.before)
+        lo, runs, m_of = piece_starts(spec.pieces[0], ra, motions, mask, True, spec.before)
     if len(lo) <= BLOCK_STARTS:
-        out = _match_block(spec, ra, lo, runs, local_labels)
+        out = _match_block(spec, ra, lo, runs, m_of, local_labels)
         check_time()
         return out
-    m_of = ra.motion_of(runs)
     parts: list[ChainMatches] = []
     total = 0
     i = 0
@@ -468,7 +472,7 @@ def match_chain(spec: ChainSpec, ra: RunArrays, motions: np.ndarray, key: str = 
         if j < len(lo):  # end the block at a motion boundary
             j = int(np.searchsorted(m_of, m_of[j - 1], side="right"))
         check_time()
-        part = _match_block(spec, ra, lo[i:j], runs[i:j], local_labels)
+        part = _match_block(spec, ra, lo[i:j], runs[i:j], m_of[i:j], local_labels)
         parts.append(part)
         total += len(part.motion)
         if max_matches is not None and total > max_matches:
@@ -485,12 +489,13 @@ def match_chain(spec: ChainSpec, ra: RunArrays, motions: np.ndarray, key: str = 
                          for k, x in enumerate(parts[0].refs)])
 
 
-def _match_block(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.ndarray,
+def _match_block(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.ndarray, motion: np.ndarray,
                  local_labels: frozenset) -> ChainMatches:
-    """``match_chain`` for the first-piece starts ``lo`` in ``runs`` (whole motions)."""
+    """``match_chain`` for the first-piece starts ``lo`` in ``runs`` of ``motion`` (whole
+    motions)."""
     n_m = len(ra.offsets) - 1
     pieces = spec.pieces
-    pm = [_PieceMatches(pieces[0], ra, lo, runs, spec.before)]
+    pm = [_PieceMatches(pieces[0], ra, lo, runs, motion, spec.before)]
     first = pm[0]
     rows = np.arange(len(first.lo))
     # chain the later pieces from each first-piece interval (same for every start in it)
@@ -504,8 +509,7 @@ def _match_block(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.ndarra
         ms = ms[np.r_[True, ms[1:] != ms[:-1]]] if len(ms) else ms
         mk = np.zeros(n_m, dtype=bool)
         mk[ms] = True
-        lo_i, runs_i = piece_starts(pieces[i], ra, ms, mk, False, 0)
-        pmi = _PieceMatches(pieces[i], ra, lo_i, runs_i)
+        pmi = _PieceMatches(pieces[i], ra, *piece_starts(pieces[i], ra, ms, mk, False, 0))
         pm.append(pmi)
         j, q = pmi.next_at(end + pieces[i].gap_min, mend)
         ok &= j >= 0
