@@ -209,21 +209,6 @@ class RunArrays:
         """``start[runs]`` as int64 (positions go on into int64 arithmetic)."""
         return self.start[runs].astype(np.int64)
 
-    @property
-    def nbytes_private(self) -> int:
-        """Bytes of the arrays that are not views of a memory map (what one process holds)."""
-        import mmap
-
-        def mapped(a):
-            while a is not None:
-                if isinstance(a, mmap.mmap):
-                    return True
-                a = getattr(a, "base", None)
-            return False
-
-        arrays = (self.sym, self.start, self.run_offsets, self.offsets, self.symbols, self.times)
-        return sum(int(a.nbytes) for a in arrays if not mapped(a))
-
     @classmethod
     def from_symbols(cls, symbols: np.ndarray, offsets: np.ndarray, times: np.ndarray, size: int, *,
                      text: np.ndarray | None = None, run_offsets: np.ndarray | None = None,
