@@ -8,7 +8,10 @@ database's median are discounted, and equal scores go to the motion that matched
 atoms, then to the shorter one (:func:`fuse_results`). This module is that fusion, over any ``index.api.Searcher``
 (``index.engine.Index``, ``index.oracle.Oracle``, a fake) or any ``search(text, limit)``
 callable (a server client's ``query``), so that the server can fuse where the data is and
-the client-side path, the benchmarks and the tests run the very same code.
+the client-side path, the benchmarks and the tests run the very same code. Where the data is
+(an Index, the oracle) :func:`fuse_search` fuses each atom's per-motion best matches
+(``index.motionbest``, :func:`fuse_best`) instead of its whole result list: the same ranking,
+without a ``Result`` per match.
 """
 from __future__ import annotations
 
