@@ -195,3 +195,10 @@ def test_cli_build_shows_progress_and_writes_an_index(shared_data, tmp_path, cap
     assert "unknown key(s) nope" in capsys.readouterr().err
     assert main(["index", "build", str(tmp_path / "missing.bvh"), "--out", str(tmp_path / "y")]) == 2
     assert "no such file or folder" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("raw", [b'{"magic": ', b'\xff\xfe{}', b'[1, 2'])
+def test_a_manifest_that_is_not_json_is_unreadable(tmp_path, raw):
+    (tmp_path / "manifest.json").write_bytes(raw)
+    with pytest.raises(IndexFormatError, match="unreadable manifest"):
+        read_index(tmp_path)
