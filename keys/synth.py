@@ -63,6 +63,9 @@ STYLES: dict[str, float] = {"normal": 1.0, "energetic": 1.3, "tired": 0.7}
 
 #: the ground-truth contact columns of ``Synthesis.contacts``
 CONTACT_LIMBS: tuple[str, ...] = ("left_foot", "right_foot", "left_hand", "right_hand")
+#: a planned foot contact holds where the assembled foot joint is within this height (m) of
+#: the plan's foot target (the planner's own bound for a flat foot)
+FOOT_CONTACT_M = 0.001
 
 
 @dataclass(frozen=True, eq=False)
@@ -175,6 +178,12 @@ def synthesize(
     plan = _plan(kind, body, t, fps, speed_j, amp_j, side, distance)
     pos = assemble(body, plan)
     contacts = plan.contacts.copy()
+    # a planned foot contact holds only where the assembled foot is on the floor: at the edge
+    # of a hop by a tall body the leg's IK cannot quite reach the planned plant, and the foot
+    # hangs a millimetre or so above it for a frame or two (hop, seed 12, height 2.0 m)
+    for side, limb in enumerate(("left_foot", "right_foot")):
+        gap = np.abs(pos[:, JOINT_INDEX[limb], 1] - plan.feet[:, side, 1])
+        contacts[:, CONTACT_LIMBS.index(limb)] &= gap < FOOT_CONTACT_M
     # turn to face ``facing`` (0 = +z, pi/2 = +x) and move to ``origin`` (x, z)
     rot = rot_y(np.array([facing]))[0]
     pos = pos @ rot.T
