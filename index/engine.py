@@ -377,6 +377,16 @@ class Index:
         stats["candidates"] = int(sum(len(c) for c in cands.values()))
         return SearchPage(page, total, offset, (time.perf_counter() - t0) * 1e3, stats)
 
+    def motion_best(self, query: str | dict, *, time_budget_s: float | None = None):
+        """Each motion's best match of ``query`` as arrays (``index.query.evaluate.MotionBest``:
+        what ``search`` would rank first per motion, without a Result per match): what the
+        fused search (``index.fuse``) needs of an atom. The same limits and errors as ``search``."""
+        budget = DEFAULT_TIME_BUDGET_S if time_budget_s is None else float(time_budget_s)
+        deadline = time.monotonic() + budget
+        compiled = self._compile(query)
+        cands = query_candidates(compiled, self.source)
+        return compiled.motion_best(_Narrowed(self.source, cands), deadline=deadline)
+
     def _compile(self, query: str | dict):
         from .query import QueryLimitError, compile_query
 
