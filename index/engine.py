@@ -377,6 +377,30 @@ class Index:
         stats["candidates"] = int(sum(len(c) for c in cands.values()))
         return SearchPage(page, total, offset, (time.perf_counter() - t0) * 1e3, stats)
 
+    def search_json(self, query: str | dict, *, limit: int = 100, offset: int = 0,
+                    time_budget_s: float | None = None) -> dict[str, Any]:
+        """``search(...).to_json()`` (the same keys, order and values; ``elapsed_ms`` its own)
+        without a ``Result`` per row where the page comes from match arrays (a query that is
+        one chain atom): what a server replies with. The same limits and errors as ``search``."""
+        t0 = time.perf_counter()
+        compiled, deadline = self._start(query, limit, offset, time_budget_s)
+        cands = query_candidates(compiled, self.source)
+        results, total = compiled.evaluate_page_json(_Narrowed(self.source, cands), offset=offset, limit=limit,
+                                                     deadline=deadline)
+        return {"total": total, "offset": offset, "elapsed_ms": (time.perf_counter() - t0) * 1e3, "results": results}
+
+    def _start(self, query: str | dict, limit: int, offset: int, time_budget_s: float | None):
+        """A page query's start: the page checked against the limits, its deadline (a
+        ``time.monotonic()`` value) set, the query compiled; ``(compiled, deadline)``. (``search``
+        does the same inline.)"""
+        from .query import QueryLimitError
+
+        if not (0 <= limit <= MAX_LIMIT) or offset < 0:
+            raise QueryLimitError(f"limit must be in 0..{MAX_LIMIT} and offset >= 0, got limit {limit}, offset {offset}")
+        budget = DEFAULT_TIME_BUDGET_S if time_budget_s is None else float(time_budget_s)
+        deadline = time.monotonic() + budget
+        return self._compile(query), deadline
+
     def motion_best(self, query: str | dict, *, time_budget_s: float | None = None):
         """Each motion's best match of ``query`` as arrays (``index.query.evaluate.MotionBest``:
         what ``search`` would rank first per motion, without a Result per match): what the

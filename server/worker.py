@@ -63,6 +63,11 @@ def answer(searcher: Any, job: dict, keyframes: Any = None) -> bytes:
                                keyframes=keyframes if alpha is not None else None,
                                alpha=alpha if alpha is not None else 0.0, time_budget_s=params["time_budget_s"])
             return protocol.page_reply(request_id, page, encoding, fused=True)
+        search_json = getattr(searcher, "search_json", None)  # optional: the page's document, no Results
+        if search_json is not None:
+            doc = search_json(params["q"], limit=params["limit"], offset=params["offset"],
+                              time_budget_s=params["time_budget_s"])
+            return protocol.ok_reply(request_id, doc, encoding)
         page = searcher.search(params["q"], limit=params["limit"], offset=params["offset"],
                                time_budget_s=params["time_budget_s"])
         return protocol.page_reply(request_id, page, encoding)

@@ -266,12 +266,34 @@ class CompiledQuery:
                 raise QueryLimitError(f"query matches more than {max_results} sub-clips; make it more specific")
         return found
 
-    @staticmethod
-    def _chain_page(ch: "_ChainHits", source, offset: int, limit: int | None,
+    def evaluate_page_json(self, source: MatchSource, *, offset: int = 0, limit: int | None = None,
+                           deadline: float | None = None, max_results: int = MAX_RESULTS) -> tuple[list[dict], int]:
+        """``evaluate_page`` with each result as its JSON document (``Result.to_json()``: the
+        same keys, order and values), for a server's reply. A query that is one chain atom
+        has its page's documents made straight from the match arrays, without a ``Result`` or
+        ``ElementMatch`` object per row; any other query's from its page's ``Result``s."""
+        found = self._collect(source, deadline, max_results)
+        if isinstance(found, _ChainHits):
+            rows, total = self._chain_rows(found, offset, limit, max_results)
+            return found.documents(rows, source.motion_name), total
+        keys = _rank_keys(found)
+        order = sorted(range(len(found)), key=keys.__getitem__)
+        stop = len(order) if limit is None else offset + limit
+        return [_hit_result(source, *found[i], -keys[i][0]).to_json() for i in order[offset:stop]], len(found)
+
+    @classmethod
+    def _chain_page(cls, ch: "_ChainHits", source, offset: int, limit: int | None,
                     max_results: int) -> tuple[list[Result], int]:
         """``evaluate_page`` of a query that is one chain atom: its matches are arrays, ranked
         as arrays (the same keys as ``evaluate_page``); only the page's rows become
         ``Result``s."""
+        rows, total = cls._chain_rows(ch, offset, limit, max_results)
+        return ch.results(rows, source.motion_name), total
+
+    @staticmethod
+    def _chain_rows(ch: "_ChainHits", offset: int, limit: int | None, max_results: int) -> tuple[np.ndarray, int]:
+        """(the match rows of page ``[offset, offset + limit)`` in rank order, total) of a
+        query that is one chain atom, ranked as arrays."""
         cm = ch.cm
         total = len(cm.motion)
         if total > max_results:
@@ -288,8 +310,7 @@ class CompiledQuery:
             order = np.lexsort((cm.start, cm.motion, cm.start - cm.end, neg))
         else:
             order = rows[np.lexsort((cm.start[rows], cm.motion[rows], cm.start[rows] - cm.end[rows], neg[rows]))]
-        page = ch.results(order[offset:stop], source.motion_name)
-        return page, total
+        return order[offset:stop], total
 
     # -- candidates: a set of motion ids, or None for "every motion"
     def _candidates(self, e, cand) -> set | None:
@@ -565,6 +586,41 @@ class _ChainHits:
             matches += [mk(key, path, a[i], b[i], ta[i], tb[i]) for path, a, b, ta, tb in els if a[i] >= 0]
             out.append(res(mid, motion_name(mid), S[i], E[i], T0[i], T1[i], round(scores[i], 6), tuple(matches)))
         return out
+
+    def documents(self, rows: np.ndarray, motion_name) -> list[dict]:
+        """``[r.to_json() for r in self.results(rows, motion_name)]``, made straight from
+        the arrays (no ``Result`` or ``ElementMatch`` per row): a server's page. The page's
+        keyframes are gathered into one array and their times looked up at once, and the
+        documents built an element (a column over the page's rows) at a time: a few array
+        operations and comprehensions per page, not per element and row."""
+        cm, key, top = self.cm, self.ca.key, str(self.ca.index)
+        n = len(rows)
+        if not n:
+            return []
+        mids = cm.motion[rows]
+        # rows 2j, 2j + 1: the start and end keyframes of element j (0: the whole match)
+        kf = np.empty((2 + 2 * len(cm.elements), n), dtype=np.int64)
+        kf[0], kf[1] = cm.start[rows], cm.end[rows]
+        for j, (_, a, b) in enumerate(cm.elements, 1):
+            kf[2 * j], kf[2 * j + 1] = a[rows], b[rows]
+        times = self.ra.times[self.ra.offsets[mids] + np.maximum(kf, 0)].tolist()
+        there = kf[2::2] >= 0  # per element (the whole match aside): -1 where absent (an empty gap), left out
+        gaps = not there.all()
+        K = kf.tolist()
+        paths = [top] + [f"{top}.{p}" for p, _, _ in cm.elements]
+        cols = [[{"key": key, "path": path, "start_keyframe": x, "end_keyframe": y, "start_time": u, "end_time": v}
+                 for x, y, u, v in zip(K[2 * j], K[2 * j + 1], times[2 * j], times[2 * j + 1])]
+                for j, path in enumerate(paths)]
+        if gaps:
+            for col, ok in zip(cols[1:], there.tolist()):
+                col[:] = [c if o else None for c, o in zip(col, ok)]
+            matches = [[m for m in row if m is not None] for row in zip(*cols)]
+        else:
+            matches = [list(row) for row in zip(*cols)]
+        scores = [round(x, 6) for x in cm.score[rows].tolist()]
+        return [{"motion_id": mid, "motion": motion_name(mid), "start": {"keyframe": s0, "time": t0},
+                 "end": {"keyframe": e0, "time": t1}, "score": sc, "matches": ms}
+                for mid, s0, e0, t0, t1, sc, ms in zip(mids.tolist(), K[0], K[1], times[0], times[1], scores, matches)]
 
 
 class _Motion:

@@ -1,0 +1,144 @@
+"""``Index.search_json``: the page's JSON document without a Result per row, the same as
+``Index.search(...).to_json()`` (keys, their order and values; ``elapsed_ms`` aside), and the
+worker's ``query`` replies made from it the same as from the page."""
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from index.build import build_index
+from index.engine import MAX_LIMIT, open_index
+from keys.errors import MotionkeysError
+from server import protocol
+from server.worker import answer
+
+
+def _load(name: str, path: Path):
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+HERE = Path(__file__).parent
+golden = _load("make_golden", HERE / "golden" / "make_golden.py")
+# the engine tests' random queries of every construct (atoms and composites)
+engine_tests = _load("engine_queries_sj", HERE / "test_engine.py")
+ALPH = golden.ALPHABETS
+
+#: every test twice: chain atoms matched as arrays whatever the number of candidates (the
+#: path search_json builds straight from arrays), and never (its documents from Results)
+chain_mode = engine_tests.chain_mode
+
+
+@pytest.fixture(scope="module")
+def databases(tmp_path_factory):
+    """Seeded databases, built once."""
+    out = []
+    for seed, motions, run_p in ((21, 12, 0.6), (22, 30, 0.3), (23, 20, 0.8)):
+        db = golden.synthetic_database(seed, motions=motions, max_keyframes=30, run_p=run_p)
+        out.append(open_index(build_index(db, ALPH, tmp_path_factory.mktemp(f"sj{seed}") / "idx")))
+    yield out
+    for idx in out:
+        idx.close()
+
+
+def _text(doc: dict) -> str:
+    """The document as JSON text without ``elapsed_ms``: equal texts are equal documents with
+    their keys in the same order."""
+    doc = dict(doc)
+    assert isinstance(doc.pop("elapsed_ms"), float)
+    return json.dumps(doc)
+
+
+def _same(index, q, **page):
+    """search_json(q, **page) is search(q, **page).to_json(), or raises the same error."""
+    try:
+        want = index.search(q, **page).to_json()
+    except MotionkeysError as exc:
+        with pytest.raises(type(exc)) as err:
+            index.search_json(q, **page)
+        assert str(err.value) == str(exc)
+        return None
+    got = index.search_json(q, **page)
+    assert _text(got) == _text(want)
+    return got
+
+
+@settings(max_examples=150, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(q=engine_tests.query(), which=st.integers(0, 2), offset=st.sampled_from([0, 0, 1, 3, 10, 1000]),
+       limit=st.sampled_from([0, 1, 2, 5, 20, MAX_LIMIT]))
+def test_search_json_is_the_pages_json(databases, q, which, offset, limit):
+    _same(databases[which], q, limit=limit, offset=offset)
+
+
+@settings(max_examples=60, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(q=engine_tests.atomic(), which=st.integers(0, 2), offset=st.integers(0, 6), limit=st.integers(0, 6))
+def test_atoms_pages_at_every_offset(databases, q, which, offset, limit):
+    """Atoms (the chain path) with small pages: the ranked cut at the page's last score."""
+    _same(databases[which], q, limit=limit, offset=offset)
+
+
+def test_crafted_queries_with_empty_gaps_and_many_matches(databases, chain_mode):
+    queries = ["support: BF+ RF+", "support: _* BF _*", "support: [LF,RF]{2,3} BF", "support: _",
+               "support: BF+ _* RF+ _* BF", "disp.right_hand: (3~1)+ 5", "com_disp: [2..5]+",
+               "support: BF+ AND com_disp: _* 3 _*", "support: BF+ OR support: RF+", "support: BF+ AND NOT com_disp: 3"]
+    seen = 0
+    for index in databases:
+        for q in queries:
+            for offset, limit in ((0, 20), (0, 0), (2, 3), (0, MAX_LIMIT), (7, 1), (10 ** 6, 5)):
+                got = _same(index, q, limit=limit, offset=offset)
+                seen += bool(got and got["results"])
+    assert seen > 50  # the queries match: the documents compared are not all empty
+
+
+def test_limits_and_the_time_budget_as_in_search(databases):
+    from index.query import QueryLimitError, QueryTimeout, UnknownKeyError
+
+    index = databases[0]
+    for page in ({"limit": -1}, {"limit": MAX_LIMIT + 1}, {"offset": -1}):
+        with pytest.raises(QueryLimitError):
+            index.search_json("support: BF+", **page)
+    with pytest.raises(QueryLimitError):
+        index.search_json("support: " + "BF " * 3000)
+    with pytest.raises(UnknownKeyError):
+        index.search_json("suport: BF+")
+    with pytest.raises(QueryTimeout):
+        index.search_json("support: _* [BF,LF] _*", time_budget_s=-1.0)
+    assert index.search_json("support: BF+", time_budget_s=60)["elapsed_ms"] >= 0
+
+
+def _job(q, limit=20, offset=0, budget=2.0, encoding="json"):
+    return {"id": "r1", "op": "query", "encoding": encoding,
+            "params": {"q": q, "limit": limit, "offset": offset, "time_budget_s": budget}}
+
+
+@pytest.mark.parametrize("encoding", ["json", "msgpack"])
+def test_the_workers_query_replies_are_those_of_the_page(databases, encoding):
+    """A worker answers an Index from search_json: the reply is the page's reply (and an
+    error the same error reply); a searcher without search_json is answered from its pages."""
+    from index.query import QueryTimeout
+
+    index = databases[1]
+
+    class PagesOnly:  # a searcher with pages only (server.fake, a remote client)
+        def search(self, *args, **kwargs):
+            return index.search(*args, **kwargs)
+
+    for q in ["support: BF+ RF+", "support: _* BF _*", "support: BF+ AND com_disp: _* 3 _*", "suport: BF+"]:
+        for limit, offset in ((20, 0), (0, 0), (3, 2)):
+            job = _job(q, limit, offset, encoding=encoding)
+            new = protocol.loads(answer(index, job), encoding)
+            old = protocol.loads(answer(PagesOnly(), job), encoding)
+            if old["ok"]:
+                new["result"].pop("elapsed_ms"), old["result"].pop("elapsed_ms")
+            assert json.dumps(new) == json.dumps(old)
+    doc = protocol.loads(answer(index, _job("support: _* [BF,LF] _*", budget=-1.0)), "json")
+    assert doc["ok"] is False and doc["error"]["code"] == protocol.error_code_for(QueryTimeout("x"))
