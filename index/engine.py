@@ -360,14 +360,8 @@ class Index:
         Raises QueryLimitError for a query too large or a page outside the limits, and
         QueryTimeout when the time budget (default 2 s) runs out.
         """
-        from .query import QueryLimitError
-
         t0 = time.perf_counter()
-        if not (0 <= limit <= MAX_LIMIT) or offset < 0:
-            raise QueryLimitError(f"limit must be in 0..{MAX_LIMIT} and offset >= 0, got limit {limit}, offset {offset}")
-        budget = DEFAULT_TIME_BUDGET_S if time_budget_s is None else float(time_budget_s)
-        deadline = time.monotonic() + budget
-        compiled = self._compile(query)
+        compiled, deadline = self._start(query, limit, offset, time_budget_s)
         before = dict(self.source.stats)
         cands = query_candidates(compiled, self.source)
         results, total = compiled.evaluate_page(_Narrowed(self.source, cands), offset=offset, limit=limit,
@@ -390,9 +384,9 @@ class Index:
         return {"total": total, "offset": offset, "elapsed_ms": (time.perf_counter() - t0) * 1e3, "results": results}
 
     def _start(self, query: str | dict, limit: int, offset: int, time_budget_s: float | None):
-        """A page query's start: the page checked against the limits, its deadline (a
-        ``time.monotonic()`` value) set, the query compiled; ``(compiled, deadline)``. (``search``
-        does the same inline.)"""
+        """A query's start (``search``, ``search_json``, ``motion_best``): the page checked
+        against the limits, its deadline (a ``time.monotonic()`` value) set, the query compiled
+        (through the cache, with its size limit); ``(compiled, deadline)``."""
         from .query import QueryLimitError
 
         if not (0 <= limit <= MAX_LIMIT) or offset < 0:
@@ -405,9 +399,7 @@ class Index:
         """Each motion's best match of ``query`` as arrays (``index.query.evaluate.MotionBest``:
         what ``search`` would rank first per motion, without a Result per match): what the
         fused search (``index.fuse``) needs of an atom. The same limits and errors as ``search``."""
-        budget = DEFAULT_TIME_BUDGET_S if time_budget_s is None else float(time_budget_s)
-        deadline = time.monotonic() + budget
-        compiled = self._compile(query)
+        compiled, deadline = self._start(query, 0, 0, time_budget_s)
         cands = query_candidates(compiled, self.source)
         return compiled.motion_best(_Narrowed(self.source, cands), deadline=deadline)
 
