@@ -175,6 +175,31 @@ def _run(fn, items: list, jobs: int, *extra):
             yield f.result()
 
 
+def distinct_names(names: Sequence[str], paths: Sequence[str]) -> list[str]:
+    """Motion names that tell files apart: a name that two or more files share (their stems:
+    ``subject01/walk.bvh`` and ``subject02/walk.bvh``) gets as many of its file's parent folders
+    as it takes for every file of that name to differ (``subject01/walk``, ``subject02/walk``);
+    every other name stays as it is. Results show motion names, so without this two such
+    files would look alike in every result list."""
+    out = list(names)
+    groups: dict[str, list[int]] = {}
+    for i, n in enumerate(names):
+        groups.setdefault(n, []).append(i)
+    for name, idx in groups.items():
+        if len(idx) < 2:
+            continue
+        parents = [Path(os.path.abspath(paths[i])).parent.parts for i in idx]
+        for depth in range(1, max(map(len, parents)) + 1):
+            cand = ["/".join(p[len(p) - min(depth, len(p)):] + (name,)) for p in parents]
+            if len(set(cand)) == len(cand):
+                break
+        else:  # the same file named twice: number them in order
+            cand = [f"{name}#{k}" for k in range(len(idx))]
+        for i, c in zip(idx, cand):
+            out[i] = c
+    return out
+
+
 def build_from_files(
     paths: Sequence[str | Path],
     out: str | Path,
@@ -230,9 +255,10 @@ def build_from_files(
         raise MotionkeysError(f"none of the {len(files)} motion files could be read")
     alphabets = build_alphabets([extracted[f][1] for f in good], registry)
     motions = []
+    names_of = dict(zip(good, distinct_names([extracted[f][0] for f in good], good)))
     for f in good:  # symbolising is cheap next to extraction: no second pass over the files
-        name, (frames, times, values) = extracted.pop(f)
-        motions.append(motion_keys(name, f, frames, times, values, alphabets))
+        _, (frames, times, values) = extracted.pop(f)
+        motions.append(motion_keys(names_of[f], f, frames, times, values, alphabets))
     names = list(alphabets) if keys == "all" else list(keys)
     unknown = [k for k in names if k not in alphabets]
     if unknown:

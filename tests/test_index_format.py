@@ -202,3 +202,30 @@ def test_a_manifest_that_is_not_json_is_unreadable(tmp_path, raw):
     (tmp_path / "manifest.json").write_bytes(raw)
     with pytest.raises(IndexFormatError, match="unreadable manifest"):
         read_index(tmp_path)
+
+
+def test_distinct_names_tell_files_with_one_stem_apart():
+    from index.build import distinct_names
+
+    paths = ["/db/s01/walk.bvh", "/db/s02/walk.bvh", "/db/s01/run.bvh", "/x/a/b/jump.bvh", "/y/a/b/jump.bvh"]
+    names = ["walk", "walk", "run", "jump", "jump"]
+    assert distinct_names(names, paths) == ["s01/walk", "s02/walk", "run", "x/a/b/jump", "y/a/b/jump"]
+    assert distinct_names(["a", "b"], ["/p/a.bvh", "/p/b.bvh"]) == ["a", "b"]  # unique names stay
+    assert distinct_names(["a", "a"], ["/p/a.bvh", "/p/a.bvh"]) == ["a#0", "a#1"]  # one file twice
+    got = distinct_names(["w", "w", "w"], ["/d/1/w.bvh", "/d/2/w.bvh", "/e/1/w.bvh"])
+    assert len(set(got)) == 3 and all(g.endswith("/w") for g in got)
+
+
+def test_build_from_files_names_files_with_one_stem_by_their_folders(shared_data, tmp_path):
+    import shutil
+
+    from index.build import build_from_files
+
+    clip = sorted((shared_data / "bandai1").rglob("*.bvh"))[0]
+    for sub in ("take1", "take2"):
+        (tmp_path / "src" / sub).mkdir(parents=True)
+        shutil.copy(clip, tmp_path / "src" / sub / clip.name)
+    path, skipped = build_from_files([tmp_path / "src"], tmp_path / "idx", keys=["support"], jobs=1, noise=False)
+    assert skipped == []
+    names = sorted(m["name"] for m in open_index(path).files.manifest["motions"])
+    assert names == [f"take1/{clip.stem}", f"take2/{clip.stem}"]
