@@ -19,7 +19,7 @@ from keys.alphabet import Alphabet
 from keys.errors import MotionkeysError
 
 from .api import SearchPage
-from .format import IndexFiles, read_index
+from .format import IndexFiles, IndexFormatError, check_key_bounds, read_index
 from .query.sets import as_bitmap, intersect_hits
 from .suffix import MAX_STATES, keep_members, unique_ids
 from .suffix import warm_up as suffix_warm_up
@@ -120,6 +120,21 @@ class IndexSource:
         self._symbols = {k: np.asarray(ka.symbols).view(np.ndarray) for k, ka in files.keys.items()}
         self._texts: dict[str, tuple[str, list[int]]] = {}
         self._runs: dict[str, Any] = {}
+        self._sound: set[str] = set()  # keys whose arrays passed check_key_bounds
+
+    def ensure_sound(self, key: str) -> None:
+        """Check ``key``'s arrays once per process (``index.format.check_key_bounds``) before
+        any compiled loop reads them: a damaged array is one clear IndexFormatError, never a
+        read outside memory. ~10 ms per key at 350 h, paid on the key's first query (or warm)."""
+        if key in self._sound:
+            return
+        ka = self.files.keys.get(key)
+        if ka is not None:
+            why = check_key_bounds(ka, len(self._offsets) - 1)
+            if why is not None:
+                raise IndexFormatError(f"{self.files.path}: key {key}: {why} (a damaged index: "
+                                       f"`motionkeys index verify {self.files.path}` lists what is wrong)")
+        self._sound.add(key)
 
     def motion_ids(self) -> np.ndarray:
         return self._all
@@ -302,6 +317,8 @@ def query_candidates(compiled, source: IndexSource) -> dict[int, np.ndarray]:
     from .query import ast
 
     n = len(source.motion_ids())
+    for a in compiled.atoms:
+        source.ensure_sound(a.key)
     lists = [source.atom_hits(a) for a in compiled.atoms]
     it = iter(range(len(lists)))
     defining: set[int] = set()  # atoms whose hits went straight into the root
@@ -458,6 +475,7 @@ class Index:
             sx = self.files.keys[k].suffix
             for a in (sx.text, sx.sa, sx.lcp, sx.sa_motion, sx.run_len):
                 _touch(a)
+            self.source.ensure_sound(k)  # a damaged key refuses the index here, before any query
             self.source.run_arrays(k)
             self.source.key_text(k)
         _touch(self.files.times)

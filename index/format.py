@@ -262,6 +262,35 @@ def verify_index(path: str | Path) -> list[str]:
     return problems
 
 
+def check_key_bounds(k: KeyArrays, m: int) -> str | None:
+    """The cheap part of :func:`verify_index` for one key (a few passes of min/max over its
+    arrays, ~10 ms per key at 350 h): every array the compiled query loops index with points
+    inside what it indexes (suffix array into the text, suffix motions into the motions, run
+    offsets, LCP and counts within bounds). The loops do not check bounds themselves, so a
+    damaged array that passes this cannot make them read outside memory; one that fails it is
+    refused before any query reads it. None when sound, else what is wrong."""
+    s = k.suffix
+    text_n, sa_n = len(s.text), len(s.sa)
+    ro = np.asarray(s.run_offsets)
+    if len(ro) != m + 1 or (m + 1 and (ro[0] != 0 or ro[-1] != text_n or np.any(np.diff(ro) < 0))):
+        return f"run offsets are not a non-decreasing 0..{text_n} boundary list of {m} motions"
+    if text_n != sa_n + m or len(s.sa_motion) != sa_n or len(s.lcp) != sa_n or len(s.run_len) != text_n:
+        return f"{sa_n} suffixes, {len(s.sa_motion)} suffix motions, {len(s.lcp)} LCP entries, " \
+               f"{len(s.run_len)} run lengths for a text of {text_n} and {m} motions"
+    if sa_n:
+        sa, sm, lcp = np.asarray(s.sa), np.asarray(s.sa_motion), np.asarray(s.lcp)
+        if sa.min() < 0 or sa.max() >= text_n:
+            return "suffix array points outside the key's text"
+        if sm.min() < 0 or sm.max() >= m:
+            return "suffix motions point outside the motion list"
+        if lcp.min() < 0 or lcp.max() > text_n:
+            return "LCP entries outside 0..text length"
+    c = np.asarray(s.counts)
+    if len(c) and (c[0] != 0 or c[-1] > sa_n or np.any(np.diff(c.astype(np.int64)) < 0)):
+        return f"counts are not non-decreasing within 0..{sa_n}"
+    return None
+
+
 def _check_key(k: KeyArrays, n: int, m: int) -> list[str]:
     out = []
     s = k.suffix

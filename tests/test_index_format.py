@@ -229,3 +229,38 @@ def test_build_from_files_names_files_with_one_stem_by_their_folders(shared_data
     assert skipped == []
     names = sorted(m["name"] for m in open_index(path).files.manifest["motions"])
     assert names == [f"take1/{clip.stem}", f"take2/{clip.stem}"]
+
+
+@pytest.mark.parametrize("array, needle", [
+    ("sa", "suffix array points outside"),
+    ("sa_motion", "suffix motions point outside"),
+    ("lcp", "LCP entries outside"),
+])
+def test_a_damaged_array_is_refused_before_any_query_reads_it(idx, tmp_path, array, needle):
+    """The compiled loops do not check bounds: an array pointing outside what it indexes is one
+    clear error naming the key (on its first query, and at warm-up), never a crash."""
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(idx, bad)
+    manifest = json.loads((bad / "manifest.json").read_text())
+    key = manifest["keys"][0]
+    a = np.load(bad / f"{key['prefix']}.{array}.npy", mmap_mode="r+")
+    a[len(a) // 2] = np.iinfo(a.dtype).max  # far outside what it indexes, whatever the dtype
+    a.flush()
+    del a
+    ix = open_index(bad)
+    with pytest.raises(IndexFormatError, match=f"key {key['name']}: {needle}"):
+        ix.search(f"{key['name']}: _* {_value(key)} _*")
+    with pytest.raises(IndexFormatError, match=needle):
+        open_index(bad).warm(freeze=False)
+    assert any(needle.split()[0].lower() in p.lower() for p in verify_index(bad))
+    ix.close()
+
+
+def _value(key_entry) -> str:
+    """A value of the key's alphabet, written as a query would."""
+    from keys.alphabet import Alphabet
+
+    alph = Alphabet.from_json(key_entry["alphabet"])
+    return alph.names[0] if alph.names is not None else "0"
