@@ -2,8 +2,6 @@
 the fused search over them (index.fuse.fuse_best): the same as the fusion of whole pages."""
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,17 +17,11 @@ from index.oracle import Oracle
 from keys.errors import MotionkeysError
 
 
-def _load(name: str, path: Path):
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+# the engine tests' random queries of every construct (atoms and composites), their
+# golden databases and their chain_mode fixture: one module, imported once
+import test_engine as engine_tests  # noqa: E402
 
-
-HERE = Path(__file__).parent
-golden = _load("make_golden", HERE / "golden" / "make_golden.py")
-# the engine tests' random queries of every construct (atoms and composites)
-engine_tests = _load("engine_queries", HERE / "test_engine.py")
+golden = engine_tests.golden
 ALPH = golden.ALPHABETS
 
 

@@ -3,9 +3,7 @@
 worker's ``query`` replies made from it the same as from the page."""
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -18,17 +16,11 @@ from server import protocol
 from server.worker import answer
 
 
-def _load(name: str, path: Path):
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+# the engine tests' random queries of every construct (atoms and composites), their
+# golden databases and their chain_mode fixture: one module, imported once
+import test_engine as engine_tests  # noqa: E402
 
-
-HERE = Path(__file__).parent
-golden = _load("make_golden", HERE / "golden" / "make_golden.py")
-# the engine tests' random queries of every construct (atoms and composites)
-engine_tests = _load("engine_queries_sj", HERE / "test_engine.py")
+golden = engine_tests.golden
 ALPH = golden.ALPHABETS
 
 #: every test twice: chain atoms matched as arrays whatever the number of candidates (the
