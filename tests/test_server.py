@@ -102,12 +102,17 @@ def server(fakes):
     served.stop()
 
 
-def raw(endpoint: str, frames: list[bytes], sock_type: int = zmq.REQ, timeout_ms: int = 3000) -> dict | None:
-    """Send raw frames from a fresh socket; the decoded reply, or None when none came."""
-    ctx = zmq.Context.instance()
-    sock = ctx.socket(sock_type)
+def _connect(endpoint: str, sock_type: int = zmq.DEALER) -> zmq.Socket:
+    """A fresh socket (DEALER unless told) connected to ``endpoint``, no linger: requests by hand."""
+    sock = zmq.Context.instance().socket(sock_type)
     sock.setsockopt(zmq.LINGER, 0)
     sock.connect(endpoint)
+    return sock
+
+
+def raw(endpoint: str, frames: list[bytes], sock_type: int = zmq.REQ, timeout_ms: int = 3000) -> dict | None:
+    """Send raw frames from a fresh socket; the decoded reply, or None when none came."""
+    sock = _connect(endpoint, sock_type)
     try:
         sock.send_multipart(frames)
         if not sock.poll(timeout_ms):
@@ -164,10 +169,7 @@ def test_huge_frame_drops_only_its_sender(shared_server):
 
 def test_random_bytes_storm_then_everyone_is_served(shared_server):
     rng = __import__("random").Random(7)
-    ctx = zmq.Context.instance()
-    sock = ctx.socket(zmq.DEALER)
-    sock.setsockopt(zmq.LINGER, 0)
-    sock.connect(shared_server.endpoint)
+    sock = _connect(shared_server.endpoint)
     sent = 0
     for _ in range(200):
         frames = [bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 300))) for _ in range(rng.randint(1, 3))]
@@ -371,10 +373,7 @@ def test_sighup_reloads_the_same_path(server, fakes):
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_stop_signal_answers_in_flight_and_exits_0(server, signum):
-    ctx = zmq.Context.instance()
-    sock = ctx.socket(zmq.DEALER)
-    sock.setsockopt(zmq.LINGER, 0)
-    sock.connect(server.endpoint)
+    sock = _connect(server.endpoint)
     sock.send_multipart([b"", protocol.encode_request("slow", "query", {"q": "sleep 0.8"})])
     time.sleep(0.3)
     server.proc.send_signal(signum)
@@ -642,10 +641,7 @@ def children(pid: int) -> list[int]:
 def test_a_full_queue_answers_busy(fakes):
     served = Served(fakes["a"], "--max-queue", "1", workers=1)
     try:
-        ctx = zmq.Context.instance()
-        sock = ctx.socket(zmq.DEALER)
-        sock.setsockopt(zmq.LINGER, 0)
-        sock.connect(served.endpoint)
+        sock = _connect(served.endpoint)
         for rid, q in (("running", "sleep 0.6"), ("queued", "q"), ("refused", "q")):
             sock.send_multipart([b"", protocol.encode_request(rid, "query", {"q": q})])
             time.sleep(0.1)  # in this order: the first is in the worker before the others arrive
@@ -797,10 +793,7 @@ def test_channel_end_of_file_inside_a_message_loses_only_that_message():
 def test_ping_and_refusals_do_not_wait_while_every_worker_is_busy(fakes):
     served = Served(fakes["a"], "--max-queue", "2", workers=1)
     try:
-        ctx = zmq.Context.instance()
-        sock = ctx.socket(zmq.DEALER)
-        sock.setsockopt(zmq.LINGER, 0)
-        sock.connect(served.endpoint)
+        sock = _connect(served.endpoint)
         sent = {}
         for rid, op, params in (("running", "query", {"q": "sleep 0.8"}), ("queued", "query", {"q": "a"}),
                                 ("queued2", "query", {"q": "b"}), ("refused", "query", {"q": "c"}),
