@@ -564,63 +564,60 @@ class _ChainHits:
             out.append(_Hit(s, e, t0, t1, ca.open_left, ca.open_right, float(cm.score[i]), 1, els, labels, refs))
         return out
 
-    def results(self, rows: np.ndarray, motion_name) -> list[Result]:
-        """The ``Result``s of rows ``rows`` (a page), gathered as arrays first. A chain's
-        elements are in chain order, which is their order by start (each takes at least one
-        keyframe after the previous), so no sort is needed."""
-        cm, key, top = self.cm, self.ca.key, str(self.ca.index)
-        if not len(rows):
-            return []
+    def _columns(self, rows: np.ndarray) -> tuple:
+        """What a page's rows report, gathered as arrays first and then as lists: (motion ids,
+        keyframes ``K``, their times, element present, element paths, scores rounded).
+        ``K[2j]``, ``K[2j + 1]``: the start and end keyframes of element ``j`` per row (``j`` 0:
+        the whole match, then the chain's elements), times alike; ``there[j - 1][i]``: element
+        ``j`` is in row ``i`` (-1 where absent, an empty gap: left out). A chain's elements are
+        in chain order, which is their order by start, so no sort is needed."""
+        cm, top = self.cm, str(self.ca.index)
         mids = cm.motion[rows]
-        base = self.ra.offsets[mids]
-        t = self.ra.times
-        s, e = cm.start[rows], cm.end[rows]
-        S, E, T0, T1 = s.tolist(), e.tolist(), t[base + s].tolist(), t[base + e].tolist()
-        els = [(f"{top}.{p}", a[rows].tolist(), b[rows].tolist(), t[base + np.maximum(a[rows], 0)].tolist(),
-                t[base + np.maximum(b[rows], 0)].tolist()) for p, a, b in cm.elements]
-        scores = cm.score[rows].tolist()
-        mk, res = make_element_match, make_result
-        out = []
-        for i, mid in enumerate(mids.tolist()):
-            matches = [mk(key, top, S[i], E[i], T0[i], T1[i])]
-            matches += [mk(key, path, a[i], b[i], ta[i], tb[i]) for path, a, b, ta, tb in els if a[i] >= 0]
-            out.append(res(mid, motion_name(mid), S[i], E[i], T0[i], T1[i], round(scores[i], 6), tuple(matches)))
-        return out
-
-    def documents(self, rows: np.ndarray, motion_name) -> list[dict]:
-        """``[r.to_json() for r in self.results(rows, motion_name)]``, made straight from
-        the arrays (no ``Result`` or ``ElementMatch`` per row): a server's page. The page's
-        keyframes are gathered into one array and their times looked up at once, and the
-        documents built an element (a column over the page's rows) at a time: a few array
-        operations and comprehensions per page, not per element and row."""
-        cm, key, top = self.cm, self.ca.key, str(self.ca.index)
-        n = len(rows)
-        if not n:
-            return []
-        mids = cm.motion[rows]
-        # rows 2j, 2j + 1: the start and end keyframes of element j (0: the whole match)
-        kf = np.empty((2 + 2 * len(cm.elements), n), dtype=np.int64)
+        kf = np.empty((2 + 2 * len(cm.elements), len(rows)), dtype=np.int64)
         kf[0], kf[1] = cm.start[rows], cm.end[rows]
         for j, (_, a, b) in enumerate(cm.elements, 1):
             kf[2 * j], kf[2 * j + 1] = a[rows], b[rows]
         times = self.ra.times[self.ra.offsets[mids] + np.maximum(kf, 0)].tolist()
-        there = kf[2::2] >= 0  # per element (the whole match aside): -1 where absent (an empty gap), left out
-        gaps = not there.all()
-        K = kf.tolist()
         paths = [top] + [f"{top}.{p}" for p, _, _ in cm.elements]
+        scores = [round(x, 6) for x in cm.score[rows].tolist()]
+        return mids.tolist(), kf.tolist(), times, (kf[2::2] >= 0).tolist(), paths, scores
+
+    def results(self, rows: np.ndarray, motion_name) -> list[Result]:
+        """The ``Result``s of rows ``rows`` (a page)."""
+        if not len(rows):
+            return []
+        key = self.ca.key
+        mids, K, T, there, paths, scores = self._columns(rows)
+        top, S, E, T0, T1 = paths[0], K[0], K[1], T[0], T[1]
+        els = list(zip(paths[1:], K[2::2], K[3::2], T[2::2], T[3::2], there))
+        mk, res = make_element_match, make_result
+        out = []
+        for i, mid in enumerate(mids):
+            matches = [mk(key, top, S[i], E[i], T0[i], T1[i])]
+            matches += [mk(key, path, a[i], b[i], ta[i], tb[i]) for path, a, b, ta, tb, ok in els if ok[i]]
+            out.append(res(mid, motion_name(mid), S[i], E[i], T0[i], T1[i], scores[i], tuple(matches)))
+        return out
+
+    def documents(self, rows: np.ndarray, motion_name) -> list[dict]:
+        """``[r.to_json() for r in self.results(rows, motion_name)]``, made straight from
+        the same columns (no ``Result`` or ``ElementMatch`` per row): a server's page, built
+        an element (a column over the page's rows) at a time."""
+        if not len(rows):
+            return []
+        key = self.ca.key
+        mids, K, times, there, paths, scores = self._columns(rows)
         cols = [[{"key": key, "path": path, "start_keyframe": x, "end_keyframe": y, "start_time": u, "end_time": v}
                  for x, y, u, v in zip(K[2 * j], K[2 * j + 1], times[2 * j], times[2 * j + 1])]
                 for j, path in enumerate(paths)]
-        if gaps:
-            for col, ok in zip(cols[1:], there.tolist()):
+        if not all(map(all, there)):
+            for col, ok in zip(cols[1:], there):
                 col[:] = [c if o else None for c, o in zip(col, ok)]
             matches = [[m for m in row if m is not None] for row in zip(*cols)]
         else:
             matches = [list(row) for row in zip(*cols)]
-        scores = [round(x, 6) for x in cm.score[rows].tolist()]
         return [{"motion_id": mid, "motion": motion_name(mid), "start": {"keyframe": s0, "time": t0},
                  "end": {"keyframe": e0, "time": t1}, "score": sc, "matches": ms}
-                for mid, s0, e0, t0, t1, sc, ms in zip(mids.tolist(), K[0], K[1], times[0], times[1], scores, matches)]
+                for mid, s0, e0, t0, t1, sc, ms in zip(mids, K[0], K[1], times[0], times[1], scores, matches)]
 
 
 class _Motion:
