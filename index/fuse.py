@@ -10,7 +10,7 @@ atoms, then to the shorter one (:func:`fuse_results`). This module is that fusio
 callable (a server client's ``query``), so that the server can fuse where the data is and
 the client-side path, the benchmarks and the tests run the very same code. Where the data is
 (an Index, the oracle) :func:`fuse_search` fuses each atom's per-motion best matches
-(``index.motionbest``, :func:`fuse_best`) instead of its whole result list: the same ranking,
+(their ``motion_best``, :func:`fuse_best`) instead of its whole result list: the same ranking,
 without a ``Result`` per match.
 """
 from __future__ import annotations
@@ -23,7 +23,6 @@ from typing import TYPE_CHECKING, Any, Callable, Sequence
 import numpy as np
 
 from index.api import ElementMatch, Result, SearchPage, Searcher, make_element_match, make_result
-from index.motionbest import motion_best_fn
 from keys.errors import MotionkeysError
 
 if TYPE_CHECKING:
@@ -235,6 +234,16 @@ def motion_keyframes(searcher: Searcher) -> np.ndarray | None:
     return None if kf is None else np.asarray(kf, dtype=np.int64)
 
 
+def motion_best_fn(searcher) -> "Callable[[Any, float | None], MotionBest] | None":
+    """The searcher's per-motion best matches as ``fn(query, time_budget_s)``
+    (``index.query.evaluate.MotionBest``): its own ``motion_best`` method (``index.engine.Index``,
+    ``index.oracle.Oracle``), else None (the searcher only answers pages: a remote client, a fake)."""
+    own = getattr(searcher, "motion_best", None)
+    if callable(own):
+        return lambda q, budget: own(q, time_budget_s=budget)
+    return None
+
+
 def fuse_search(searcher: Searcher, atoms: Sequence[Any], *, limit: int = 100,
                 atom_limit: int = DEFAULT_ATOM_LIMIT, keyframes: np.ndarray | None = None,
                 alpha: float = LENGTH_ALPHA, time_budget_s: float | None = None,
@@ -242,7 +251,7 @@ def fuse_search(searcher: Searcher, atoms: Sequence[Any], *, limit: int = 100,
     """The fused search of ``atoms`` (query texts or JSON trees) on ``searcher``, in process.
 
     This is what the server's ``fuse`` op runs. A searcher that holds the data
-    (``index.engine.Index``, ``index.oracle.Oracle``: ``index.motionbest.motion_best_fn``)
+    (``index.engine.Index``, ``index.oracle.Oracle``: :func:`motion_best_fn`)
     answers each atom with its per-motion best matches as arrays (:func:`fuse_best`), every
     motion it matches, ``atom_limit`` unused, ``Result``s only for the fused page; equal to
     :func:`search_atoms` over ``searcher.search`` (same results, same order, same stats) when

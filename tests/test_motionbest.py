@@ -1,4 +1,4 @@
-"""Per-motion best matches as arrays (index.query.evaluate.MotionBest, index.motionbest) and
+"""Per-motion best matches as arrays (index.query.evaluate.MotionBest, index.fuse.motion_best_fn) and
 the fused search over them (index.fuse.fuse_best): the same as the fusion of whole pages."""
 from __future__ import annotations
 
@@ -11,8 +11,7 @@ from hypothesis import strategies as st
 from index.api import SearchPage
 from index.build import build_index
 from index.engine import MAX_LIMIT, open_index
-from index.fuse import fuse_search, motion_keyframes
-from index.motionbest import index_motion_best, motion_best_fn
+from index.fuse import fuse_search, motion_best_fn, motion_keyframes
 from index.oracle import Oracle
 from keys.errors import MotionkeysError
 
@@ -141,9 +140,9 @@ def test_errors_and_the_time_budget_as_in_search(databases):
 
     index, _ = databases[0]
     with pytest.raises(UnknownKeyError):
-        index_motion_best(index, "suport: BF+")
+        index.motion_best("suport: BF+")
     with pytest.raises(AtomError) as err:
         fuse_search(index, ["support: BF+", "suport: BF+"])
     assert err.value.atom == 1 and isinstance(err.value.cause, UnknownKeyError)
     with pytest.raises(QueryTimeout):
-        index_motion_best(index, "support: _* BF _* RF _*", time_budget_s=-1.0)
+        index.motion_best("support: _* BF _* RF _*", time_budget_s=-1.0)
