@@ -25,8 +25,9 @@ of every larger one, so every query has its source at every size):
   comp4 / comp6: 4 or 6 keys at one instant of a clip: ``k0: p+ q+ $t r+`` and for the
           others ``ki: p+ q+ @$t r+`` (q holds while k0's q holds: the same time), WITHIN 10s.
 Index time is ``Index.search(q, limit=100)`` end to end (parse, compile, candidates, exact
-match, ranking); "cold" is a query's first run, "warm" its second (compile and candidate
-caches hit); "lookup" is the index's own part alone (trie walks and candidate sets, uncached),
+match, ranking; the page's ``Result`` objects are made when first read, timed apart as
+"+read": what a caller that reads all 100 adds, ``Index.search_json`` skips them); "cold" is a
+query's first run, "warm" its second (compile and candidate caches hit); "lookup" is the index's own part alone (trie walks and candidate sets, uncached),
 the rest is the query package's compile and exact matcher, whose cost follows the results. Baseline: each atom's google-re2 pattern (``CompiledAtomic.re2_text``, gaps kept
 inside a motion) scanned with ``finditer`` over the key's whole byte buffer (one byte per
 keyframe, 0xFF between motions), match positions mapped to motions; composites scan once
@@ -305,7 +306,7 @@ def bench(hours: float, base: dict, alphabets: dict, queries, workdir: Path, see
     warm_s = ix.warm()  # per-key runs for the chain matcher, as a server does after loading
     info = ix.info()
     per_key = [k["bytes"] for k in info["keys"]]
-    times: dict[str, dict[str, list]] = {c: {"cold": [], "warm": [], "lookup": [], "re2": [], "total": [], "agree": [],
+    times: dict[str, dict[str, list]] = {c: {"cold": [], "read": [], "warm": [], "lookup": [], "re2": [], "total": [], "agree": [],
                                              "timeouts": []} for c in CLASSES}
     from index.query import QueryTimeout
 
@@ -316,6 +317,10 @@ def bench(hours: float, base: dict, alphabets: dict, queries, workdir: Path, see
         except QueryTimeout:
             page = None  # counted at the budget
         cold = time.perf_counter() - t
+        t = time.perf_counter()
+        if page is not None:
+            page.results  # noqa: B018 - a page's Result objects are made on first read
+        read = time.perf_counter() - t
         t = time.perf_counter()
         try:
             ix.search(q, limit=100, time_budget_s=BUDGET_S)
@@ -334,6 +339,7 @@ def bench(hours: float, base: dict, alphabets: dict, queries, workdir: Path, see
         re2_s = time.perf_counter() - t
         d = times[cls]
         d["cold"].append(cold)
+        d["read"].append(read)
         d["warm"].append(warm)
         d["lookup"].append(lookup)
         d["re2"].append(re2_s)
@@ -354,14 +360,15 @@ def report(r: dict) -> None:
           f"{r['build_s'] / len(KEYS):.1f} s/key), load {1e3 * r['load_s']:.0f} ms, warm-up {1e3 * r['warm_s']:.0f} ms")
     print(f"   index {r['bytes_per_key'] / 1e6:.2f} MB per key = {r['bytes_per_key_per_35h'] / 1e6:.2f} MB per key "
           f"per 35 h (+ {r['shared_bytes'] / 1e6:.1f} MB keyframe times/frames shared by all keys)")
-    print(f"   {'class':8} {'n':>3} {'p50 ms':>8} {'p99 ms':>8} {'warm p50':>9} {'lookup':>7} {'re2 p50':>8} {'re2 p99':>8} "
+    print(f"   {'class':8} {'n':>3} {'p50 ms':>8} {'p99 ms':>8} {'+read':>6} {'warm p50':>9} {'lookup':>7} {'re2 p50':>8} {'re2 p99':>8} "
           f"{'ratio p50':>9} {'results p50':>11} {'subset':>6} {'timeouts':>8}")
     for c in CLASSES:
         d = r["times"][c]
         if not d["cold"]:
             continue
         ratio = float(np.median(np.array(d["re2"]) / np.array(d["cold"])))
-        print(f"   {c:8} {len(d['cold']):3d} {ms(d['cold'], 50):8.2f} {ms(d['cold'], 99):8.2f} {ms(d['warm'], 50):9.2f} "
+        print(f"   {c:8} {len(d['cold']):3d} {ms(d['cold'], 50):8.2f} {ms(d['cold'], 99):8.2f} {ms(d['read'], 50):6.2f} "
+              f"{ms(d['warm'], 50):9.2f} "
               f"{ms(d['lookup'], 50):7.2f} "
               f"{ms(d['re2'], 50):8.2f} {ms(d['re2'], 99):8.2f} {ratio:8.1f}x {np.median(d['total']):11.0f} "
               f"{np.mean(d['agree']) * 100:5.0f}% {sum(d['timeouts']):8d}")

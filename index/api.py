@@ -6,7 +6,7 @@ fakes (after zoekt's Searcher).
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
-from typing import Any, Protocol
+from typing import Any, Callable, Protocol
 
 
 @dataclass(frozen=True)
@@ -68,6 +68,40 @@ class SearchPage:
             "elapsed_ms": self.elapsed_ms,
             "results": [r.to_json() for r in self.results],
         }
+
+    @classmethod
+    def lazy(cls, build: Callable[[], tuple[Result, ...]], total: int, offset: int = 0, elapsed_ms: float = 0.0,
+             stats: dict[str, Any] | None = None) -> "SearchPage":
+        """A page whose ``results`` are ``build()``, called on their first read (then kept):
+        an engine's page of 100 results is 0.3-0.5 ms of Python objects, which a caller that
+        reads only ``total`` or ``stats`` (or never the page) need not pay for. Otherwise the
+        same page as ``SearchPage(build(), total, ...)``: equal to it, the same fields,
+        repr, JSON, copies and pickles (which build the results first)."""
+        page = object.__new__(cls)
+        d = page.__dict__
+        d["total"], d["offset"], d["elapsed_ms"] = total, offset, elapsed_ms
+        d["stats"] = {} if stats is None else stats
+        d["_build"] = build
+        return page
+
+    def __getattr__(self, name: str) -> Any:
+        # only reached for an attribute not in __dict__: a lazy page's results, not yet built
+        d = self.__dict__
+        if name == "results":
+            build = d.get("_build")
+            if build is not None:
+                results = tuple(build())
+                d["results"] = results  # (before the builder goes: another thread reads either)
+                d.pop("_build", None)
+                return results
+            if "results" in d:  # built by another thread since this lookup missed
+                return d["results"]
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    def __getstate__(self) -> dict[str, Any]:
+        # a lazy page's builder is a closure over the engine's arrays: copies get the results
+        self.results  # noqa: B018 - builds them
+        return {k: v for k, v in self.__dict__.items() if k != "_build"}
 
 
 def _maker(cls):

@@ -381,12 +381,14 @@ class Index:
         compiled, deadline = self._start(query, limit, offset, time_budget_s)
         before = dict(self.source.stats)
         cands = query_candidates(compiled, self.source)
-        results, total = compiled.evaluate_page(_Narrowed(self.source, cands), offset=offset, limit=limit,
-                                                deadline=deadline)
-        page = tuple(results)
+        # every match found and ranked now; the page's Result objects made when first read
+        # (``SearchPage.lazy``: 0.3-0.5 ms for 100 results, which a caller reading only the
+        # total, or a JSON reply (``search_json``), does not need)
+        build, total = compiled.evaluate_page_lazy(_Narrowed(self.source, cands), offset=offset, limit=limit,
+                                                   deadline=deadline)
         stats = {k: self.source.stats[k] - before[k] for k in before}
         stats["candidates"] = int(sum(len(c) for c in cands.values()))
-        return SearchPage(page, total, offset, (time.perf_counter() - t0) * 1e3, stats)
+        return SearchPage.lazy(build, total, offset, (time.perf_counter() - t0) * 1e3, stats)
 
     def search_json(self, query: str | dict, *, limit: int = 100, offset: int = 0,
                     time_budget_s: float | None = None) -> dict[str, Any]:

@@ -134,3 +134,92 @@ def test_the_workers_query_replies_are_those_of_the_page(databases, encoding):
             assert json.dumps(new) == json.dumps(old)
     doc = protocol.loads(answer(index, _job("support: _* [BF,LF] _*", budget=-1.0)), "json")
     assert doc["ok"] is False and doc["error"]["code"] == protocol.error_code_for(QueryTimeout("x"))
+
+
+# -- Index.search's lazy pages (SearchPage.lazy): the same page as the eager path ------------
+
+def _eager(index, q, limit, offset):
+    """The page as ``Index.search`` made it before pages were lazy: ``evaluate_page``'s Results."""
+    from index.api import SearchPage
+    from index.engine import _Narrowed, query_candidates
+
+    compiled, deadline = index._start(q, limit, offset, None)
+    cands = query_candidates(compiled, index.source)
+    results, total = compiled.evaluate_page(_Narrowed(index.source, cands), offset=offset, limit=limit,
+                                            deadline=deadline)
+    return SearchPage(tuple(results), total, offset)
+
+
+@settings(max_examples=150, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(q=engine_tests.query(), which=st.integers(0, 2), offset=st.sampled_from([0, 0, 1, 3, 10, 1000]),
+       limit=st.sampled_from([0, 1, 2, 5, 20, MAX_LIMIT]))
+def test_a_lazy_page_is_the_eager_page(databases, q, which, offset, limit):
+    """Every construct, both chain paths: the lazy page's results, fields, equality, repr and
+    JSON are the eager page's (its own elapsed time and stats aside)."""
+    import dataclasses
+
+    index = databases[which]
+    try:
+        want = _eager(index, q, limit, offset)
+    except MotionkeysError as exc:
+        with pytest.raises(type(exc)) as err:
+            index.search(q, limit=limit, offset=offset)
+        assert str(err.value) == str(exc)
+        return
+    got = index.search(q, limit=limit, offset=offset)
+    assert "results" not in got.__dict__  # not built yet
+    assert (got.total, got.offset) == (want.total, want.offset)
+    same = dataclasses.replace(want, elapsed_ms=got.elapsed_ms, stats=got.stats)
+    assert got == same and repr(got) == repr(same)
+    assert isinstance(got.results, tuple) and got.results == want.results
+    assert [dataclasses.astuple(r) for r in got.results] == [dataclasses.astuple(r) for r in want.results]
+    assert _text(got.to_json()) == _text(same.to_json())
+    assert "_build" not in got.__dict__ and set(got.__dict__) == set(same.__dict__)
+
+
+def test_a_lazy_page_builds_once_on_first_read_and_copies_as_a_page():
+    import copy
+    import dataclasses
+    import pickle
+    import threading
+
+    from index.api import ElementMatch, Result, SearchPage
+
+    calls = []
+    rows = (Result(3, "walk_01", 2, 9, 0.5, 2.25, 0.75, (ElementMatch("support", "0", 2, 4, 0.5, 1.0),)),
+            Result(5, "run_02", 0, 3, 0.0, 0.75, 1.0))
+
+    def build():
+        calls.append(1)
+        return list(rows)
+
+    def lazy():
+        return SearchPage.lazy(build, 12, 4, 1.5, {"candidates": 3})
+
+    eager = SearchPage(rows, 12, 4, 1.5, {"candidates": 3})
+    page = lazy()
+    assert (page.total, page.offset, page.elapsed_ms, page.stats) == (12, 4, 1.5, {"candidates": 3})
+    assert not calls  # reading the other fields builds nothing
+    assert page.results == rows and page.results is page.results and len(calls) == 1
+    assert page == eager and repr(page) == repr(eager) and page.to_json() == eager.to_json()
+    with pytest.raises(AttributeError, match="no attribute 'resluts'"):
+        page.resluts  # noqa: B018
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        page.results = ()
+    # copies and pickles of an unread page are whole pages (the builder is not copied)
+    for make in (lambda p: pickle.loads(pickle.dumps(p)), copy.copy, copy.deepcopy,
+                 lambda p: dataclasses.replace(p, total=12)):
+        p = lazy()
+        c = make(p)
+        assert c == eager and "_build" not in c.__dict__ and "results" in c.__dict__
+    assert dataclasses.asdict(lazy()) == dataclasses.asdict(eager)
+    assert SearchPage.lazy(lambda: [], 0).results == () and SearchPage.lazy(lambda: [], 0).stats == {}
+    # threads reading an unread page all get its results
+    page, got = lazy(), []
+    ts = [threading.Thread(target=lambda: got.append(page.results)) for _ in range(8)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    assert got == [rows] * 8

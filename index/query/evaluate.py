@@ -116,8 +116,13 @@ def _rank_keys(found: list) -> list[tuple]:
 
 def _hit_result(source, mid: int, h: _Hit, score: float) -> Result:
     """The reported ``Result`` of hit ``h`` in motion ``mid`` (``score`` rounded)."""
+    return _named_result(source.motion_name, mid, h, score)
+
+
+def _named_result(motion_name, mid: int, h: _Hit, score: float) -> Result:
+    """``_hit_result`` with the source's ``motion_name`` alone (what a lazy page keeps)."""
     els = (e for x in h.elements for e in (x.expand() if isinstance(x, _Elements) else (x,)))
-    return make_result(mid, source.motion_name(mid), h.start, h.end, h.t0, h.t1, score,
+    return make_result(mid, motion_name(mid), h.start, h.end, h.t0, h.t1, score,
                        tuple(make_element_match(*e) for e in els))
 
 
@@ -196,6 +201,26 @@ class CompiledQuery:
         stop = len(order) if limit is None else offset + limit
         page = [_hit_result(source, *found[i], -keys[i][0]) for i in order[offset:stop]]
         return page, len(found)
+
+    def evaluate_page_lazy(self, source: MatchSource, *, offset: int = 0, limit: int | None = None,
+                           deadline: float | None = None,
+                           max_results: int = MAX_RESULTS) -> tuple[Callable[[], list[Result]], int]:
+        """``evaluate_page`` with the page's ``Result``s left to be made: ``(build, total)``,
+        ``build()`` the page ``evaluate_page`` returns. Every match is found and ranked now
+        (the limits and errors are ``evaluate_page``'s, raised here); only the objects wait,
+        for ``SearchPage.lazy``. What ``build`` holds is the page's rows alone: a chain
+        atom's gathered columns (``_ChainPage``), else the page's hits."""
+        found = self._collect(source, deadline, max_results)
+        name = source.motion_name
+        if isinstance(found, _ChainHits):
+            rows, total = self._chain_rows(found, offset, limit, max_results)
+            page = found.page(rows)
+            return (lambda: page.results(name)), total
+        keys = _rank_keys(found)
+        order = sorted(range(len(found)), key=keys.__getitem__)
+        stop = len(order) if limit is None else offset + limit
+        hits = [(*found[i], -keys[i][0]) for i in order[offset:stop]]
+        return (lambda: [_named_result(name, mid, h, score) for mid, h, score in hits]), len(found)
 
     def motion_best(self, source: MatchSource, *, deadline: float | None = None,
                     max_results: int = MAX_RESULTS) -> "MotionBest":
@@ -564,30 +589,59 @@ class _ChainHits:
             out.append(_Hit(s, e, t0, t1, ca.open_left, ca.open_right, float(cm.score[i]), 1, els, labels, refs))
         return out
 
-    def _columns(self, rows: np.ndarray) -> tuple:
-        """What a page's rows report, gathered as arrays first and then as lists: (motion ids,
-        keyframes ``K``, their times, element present, element paths, scores rounded).
-        ``K[2j]``, ``K[2j + 1]``: the start and end keyframes of element ``j`` per row (``j`` 0:
-        the whole match, then the chain's elements), times alike; ``there[j - 1][i]``: element
-        ``j`` is in row ``i`` (-1 where absent, an empty gap: left out). A chain's elements are
-        in chain order, which is their order by start, so no sort is needed."""
-        cm, top = self.cm, str(self.ca.index)
-        mids = cm.motion[rows]
-        kf = np.empty((2 + 2 * len(cm.elements), len(rows)), dtype=np.int64)
-        kf[0], kf[1] = cm.start[rows], cm.end[rows]
-        for j, (_, a, b) in enumerate(cm.elements, 1):
-            kf[2 * j], kf[2 * j + 1] = a[rows], b[rows]
-        times = self.ra.times[self.ra.offsets[mids] + np.maximum(kf, 0)].tolist()
-        paths = [top] + [f"{top}.{p}" for p, _, _ in cm.elements]
-        scores = [round(x, 6) for x in cm.score[rows].tolist()]
-        return mids.tolist(), kf.tolist(), times, (kf[2::2] >= 0).tolist(), paths, scores
+    def page(self, rows: np.ndarray) -> "_ChainPage":
+        """The columns of rows ``rows`` (a page), gathered now as arrays (``_ChainPage``):
+        they hold no reference to this atom's matches, so a lazy page keeps only its rows."""
+        return _ChainPage(self, rows)
 
     def results(self, rows: np.ndarray, motion_name) -> list[Result]:
         """The ``Result``s of rows ``rows`` (a page)."""
-        if not len(rows):
+        return self.page(rows).results(motion_name)
+
+    def documents(self, rows: np.ndarray, motion_name) -> list[dict]:
+        """``[r.to_json() for r in self.results(rows, motion_name)]`` (see ``_ChainPage``)."""
+        return self.page(rows).documents(motion_name)
+
+
+class _ChainPage:
+    """What a page's rows of one chain atom report, gathered as arrays: motion ids ``[n]``,
+    keyframes ``kf`` ``[2 + 2E, n]`` and their times, scores; ``results`` and ``documents``
+    turn them into ``Result``s or their JSON documents.
+
+    ``kf[2j]``, ``kf[2j + 1]``: the start and end keyframes of element ``j`` per row (``j`` 0:
+    the whole match, then the chain's elements), times alike; -1 where an element is absent
+    (an empty gap: left out). A chain's elements are in chain order, which is their order by
+    start, so no sort is needed."""
+
+    __slots__ = ("key", "paths", "mids", "kf", "times", "scores")
+
+    def __init__(self, ch: _ChainHits, rows: np.ndarray):
+        cm, top = ch.cm, str(ch.ca.index)
+        self.key = ch.ca.key
+        self.paths = [top] + [f"{top}.{p}" for p, _, _ in cm.elements]
+        mids = self.mids = cm.motion[rows]
+        kf = self.kf = np.empty((2 + 2 * len(cm.elements), len(rows)), dtype=np.int64)
+        kf[0], kf[1] = cm.start[rows], cm.end[rows]
+        for j, (_, a, b) in enumerate(cm.elements, 1):
+            kf[2 * j], kf[2 * j + 1] = a[rows], b[rows]
+        self.times = ch.ra.times[ch.ra.offsets[mids] + np.maximum(kf, 0)]
+        self.scores = cm.score[rows]
+
+    def __len__(self) -> int:
+        return len(self.mids)
+
+    def _columns(self) -> tuple:
+        """(motion ids, keyframes, times, element present ``[E][n]``, scores rounded) as lists."""
+        kf = self.kf
+        return (self.mids.tolist(), kf.tolist(), self.times.tolist(), (kf[2::2] >= 0).tolist(),
+                [round(x, 6) for x in self.scores.tolist()])
+
+    def results(self, motion_name) -> list[Result]:
+        """The rows' ``Result``s, in row order."""
+        if not len(self):
             return []
-        key = self.ca.key
-        mids, K, T, there, paths, scores = self._columns(rows)
+        key, paths = self.key, self.paths
+        mids, K, T, there, scores = self._columns()
         top, S, E, T0, T1 = paths[0], K[0], K[1], T[0], T[1]
         els = list(zip(paths[1:], K[2::2], K[3::2], T[2::2], T[3::2], there))
         mk, res = make_element_match, make_result
@@ -598,14 +652,14 @@ class _ChainHits:
             out.append(res(mid, motion_name(mid), S[i], E[i], T0[i], T1[i], scores[i], tuple(matches)))
         return out
 
-    def documents(self, rows: np.ndarray, motion_name) -> list[dict]:
-        """``[r.to_json() for r in self.results(rows, motion_name)]``, made straight from
-        the same columns (no ``Result`` or ``ElementMatch`` per row): a server's page, built
-        an element (a column over the page's rows) at a time."""
-        if not len(rows):
+    def documents(self, motion_name) -> list[dict]:
+        """``[r.to_json() for r in self.results(motion_name)]``, made straight from the same
+        columns (no ``Result`` or ``ElementMatch`` per row): a server's page, built an element
+        (a column over the page's rows) at a time."""
+        if not len(self):
             return []
-        key = self.ca.key
-        mids, K, times, there, paths, scores = self._columns(rows)
+        key, paths = self.key, self.paths
+        mids, K, times, there, scores = self._columns()
         cols = [[{"key": key, "path": path, "start_keyframe": x, "end_keyframe": y, "start_time": u, "end_time": v}
                  for x, y, u, v in zip(K[2 * j], K[2 * j + 1], times[2 * j], times[2 * j + 1])]
                 for j, path in enumerate(paths)]
