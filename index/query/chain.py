@@ -30,6 +30,7 @@ tests/test_chain.py holds the two equal on random data.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -73,17 +74,21 @@ class Element:
 @dataclass(frozen=True)
 class Piece:
     """A gap-free stretch of elements; ``gap_min``/``gap_path``: the unbounded gap before it.
-    ``kernel``: the elements as ``walk.walk_rows`` takes them (luts, mins, maxs, centers)."""
+    ``kernel``: the elements as ``walk.walk_rows`` takes them (luts, mins, maxs, centers);
+    ``luts`` when given is that table already (``[len(elements), lut_width]``, each
+    element's ``lut`` a row of it: ``chain_spec`` makes them so), else stacked here."""
 
     elements: tuple
     gap_min: int
     gap_path: str | None
+    luts: np.ndarray | None = field(default=None, repr=False, compare=False)
     kernel: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         els = self.elements
+        luts = self.luts if self.luts is not None else np.stack([e.lut for e in els])
         object.__setattr__(self, "kernel", (
-            np.stack([e.lut for e in els]),
+            luts,
             np.array([e.min for e in els], dtype=np.int64),
             np.array([-1 if e.max is None else e.max for e in els], dtype=np.int64),
             np.array([e.tol[0] if e.tol is not None else -1 for e in els], dtype=np.int64)))
@@ -106,6 +111,7 @@ class ChainSpec:
 _LEAF = (ast.Value, ast.Range, ast.Tolerance, ast.Set)
 
 
+@functools.lru_cache(maxsize=None)
 def lut_width(size: int) -> int:
     """Entries of an element's table over run values: every value of the run text's dtype
     (``index.suffix.text_dtype``), separator included, so the compiled walk can index it by
@@ -137,13 +143,14 @@ def is_chain(items: list) -> bool:
     return all(chunk and all(_shape(it) is not None for _, it in chunk) for chunk in pieces)
 
 
-def _element(path: str, node, sets: dict, size: int) -> Element | None:
+def _element(path: str, node, sets: dict, size: int, lut: np.ndarray) -> Element | None:
+    """The chain element of ``node``, its table ``lut`` (zeros, a row of its piece's
+    table) filled in; None when ``node`` is not one."""
     shape = _shape(node)
     if shape is None:
         return None
     label, at, item, lo, hi = shape
     s = sets[id(item)]
-    lut = np.zeros(lut_width(size), dtype=bool)
     lut[[x for x in s if 0 <= x < size]] = True
     tol = (item.center, item.eps) if isinstance(item, ast.Tolerance) and item.eps > 0 else None
     return Element(lut, frozenset(s), lo, hi, path or None, tol, label, tuple(at))
@@ -156,13 +163,15 @@ def chain_spec(items: list, sets: dict, size: int, before: int, after: int) -> C
     plain matcher's pieces)."""
     pieces, gaps = split_at_gaps(items)
     out = []
+    width = lut_width(size)
     for chunk, (gmin, gpath) in zip(pieces, gaps):
         if not chunk:
             return None
-        els = [_element(path, it, sets, size) for path, it in chunk]
+        luts = np.zeros((len(chunk), width), dtype=bool)  # one table per piece, a row per element
+        els = [_element(path, it, sets, size, luts[i]) for i, (path, it) in enumerate(chunk)]
         if any(e is None for e in els):
             return None
-        out.append(Piece(tuple(els), gmin, gpath))
+        out.append(Piece(tuple(els), gmin, gpath, luts))
     return ChainSpec(tuple(out), before, after, size)
 
 
