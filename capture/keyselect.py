@@ -22,16 +22,18 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
+from numba import njit
 
 from capture.querybuild import (
     QueryParams,
-    Segment,
     active_span,
+    pack_symbols,
     choose_window,
     drop_jitter,
-    segment_symbols,
+    run_segments,
     single_is_rare,
 )
 from keys.alphabet import Alphabet
@@ -94,6 +96,35 @@ class KeyStats:
         hi = np.maximum(np.clip(np.asarray(highs, dtype=np.int64) + 1, 0, size), lo)  # slice ends
         hit = cum[hi] - cum[lo] + (hi - lo)  # one pseudo-count per symbol, as band_surprisal
         return -np.log2(np.maximum(hit, 1) / (cum[-1] + size))
+
+    @cached_property
+    def _memo(self) -> dict:
+        """Tables derived from these statistics on first use (:meth:`centre_surprisals`, key
+        selection's per-key constants): one fused search reads them for every key."""
+        return {}
+
+    def centre_surprisals(self, key: str, tolerance: int, size: int, *, clamp: bool = False,
+                          one_by_one: bool = False) -> np.ndarray:
+        """float64 ``[size]``, read-only: for each symbol ``c``, the surprisal of the band
+        ``[max(c - tolerance, 0), c + tolerance]`` (with ``clamp``, its top at most ``size - 1``):
+        that of a segment centred on ``c``. Computed as :meth:`band_surprisals` of all
+        centres at once, or with ``one_by_one`` as :meth:`band_surprisal` of each (the two may
+        differ in the last bit; each caller reads the table its plain version computed).
+        Built once per key and kind."""
+        memo_key = ("centre", key, int(tolerance), int(size), bool(clamp), bool(one_by_one))
+        table = self._memo.get(memo_key)
+        if table is None:
+            c = np.arange(int(size), dtype=np.int64)
+            lows = np.maximum(c - tolerance, 0)
+            highs = np.minimum(c + tolerance, size - 1) if clamp else c + tolerance
+            if one_by_one:
+                table = np.array([self.band_surprisal(key, int(a), int(b)) for a, b in zip(lows, highs)],
+                                 dtype=np.float64)
+            else:
+                table = self.band_surprisals(key, lows, highs)
+            table.flags.writeable = False
+            self._memo[memo_key] = table
+        return table
 
     def to_json(self) -> dict:
         return {"motions": self.motions, "counts": {k: v.tolist() for k, v in self.counts.items()},
@@ -200,25 +231,6 @@ def divergence(counts: np.ndarray, symbols: np.ndarray) -> float:
     return float(np.sum(perf * np.log2(perf / db)))
 
 
-def run_segments(symbols: np.ndarray, tolerance: int = 0) -> list[Segment]:
-    """``capture.querybuild.segment_symbols`` computed over runs of equal symbols instead of
-    keyframes (a repeated symbol never widens a band, so the greedy bands are the same): most
-    keys hold each value for many keyframes, and key selection segments every key of every
-    performance (this was a fifth of a fused search's time)."""
-    s = np.asarray(symbols, dtype=np.int64)
-    n = len(s)
-    if n == 0:
-        return []
-    change = np.flatnonzero(s[1:] != s[:-1]) + 1
-    if len(change) == 0:
-        return [Segment(int(s[0]), int(s[0]), 0, n - 1)]
-    starts = np.concatenate(([0], change))
-    ends = np.concatenate((change - 1, [n - 1]))
-    if tolerance <= 0:  # the runs are the segments
-        return [Segment(v, v, a, b) for v, a, b in zip(s[starts].tolist(), starts.tolist(), ends.tolist())]
-    return [Segment(g.low, g.high, int(starts[g.start]), int(ends[g.end])) for g in segment_symbols(s[starts], tolerance)]
-
-
 #: keys are judged on segments lasting at least this many keyframes (one-keyframe segments are
 #: jitter: a diagonal walk flickering between ``right`` and ``forward`` is a walk to the right)
 SELECT_MIN_RUN = 2
@@ -240,7 +252,28 @@ def score_keys(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet]
     single segment whose value band is rare (at least ``params.single_bits`` bits, with
     ``stats``): it scores that surprisal, whatever the method. Each score is discounted
     by the key's :func:`robustness` under sensor noise. ``span``: the active span when the
-    caller has it (:func:`capture.querybuild.active_span`)."""
+    caller has it (:func:`capture.querybuild.active_span`). Compiled for "rarest" and "bits"
+    (:func:`_score_packed`; equal to the plain loop, :func:`_score_keys_python`, by property test)."""
+    p = params or QueryParams()
+    if method not in ("rarest", "bits", "kl"):
+        raise ValueError(f"unknown key scoring method {method!r} (rarest, bits, kl)")
+    packed = pack_symbols(sequences)
+    if span is None:
+        span = active_span(sequences, p.stillness, packed=packed)
+    got = _scores(sequences, alphabets, stats, p, method, select_min_run, span, packed)
+    if got is None:
+        return _score_keys_python(sequences, alphabets, stats=stats, params=p, method=method,
+                                  select_min_run=select_min_run, span=span)
+    names, order, bits, segments = got
+    return [KeyScore(names[i], float(bits[i]), int(segments[i])) for i in order.tolist()]
+
+
+def _score_keys_python(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet], *,
+                       stats: KeyStats | None = None, params: QueryParams | None = None,
+                       method: str = "rarest", select_min_run: int = SELECT_MIN_RUN,
+                       span: tuple[int, int] | None = None) -> list[KeyScore]:
+    """:func:`score_keys` as a plain loop over the keys: the "kl" method, symbols outside
+    their alphabet, and the oracle the compiled scoring is tested against."""
     p = params or QueryParams()
     if method not in ("rarest", "bits", "kl"):
         raise ValueError(f"unknown key scoring method {method!r} (rarest, bits, kl)")
@@ -292,6 +325,289 @@ def score_keys(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet]
     return out
 
 
+# The compiled loops over a performance's symbols live in this one file: numba's on-disk cache
+# is invalidated by the file's own modification only, so a loop inlined from another module
+# would stay stale in the cache when that module changed.
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _runs_into(symbols, base, m, run_value, run_start, run_end):  # pragma: no cover (compiled)
+    """Runs of equal symbols in ``symbols[base:base + m]`` into the three arrays; their count."""
+    runs = 0
+    for i in range(m):
+        v = symbols[base + i]
+        if runs == 0 or v != run_value[runs - 1]:
+            run_value[runs] = v
+            run_start[runs] = i
+            runs += 1
+        run_end[runs - 1] = i
+    return runs
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _bands_into(run_value, run_start, run_end, runs, tol, min_run, low, high, start, end):  # pragma: no cover
+    """``run_segments`` over ``runs`` runs, then ``drop_jitter`` with ``min_run``, into
+    ``low, high, start, end``; the segments' count (compiled, the same integer steps)."""
+    segs = 0
+    i = 0
+    while i < runs:  # greedy bands of width 2 * tol over the runs
+        lo = run_value[i]
+        hi = lo
+        j = i + 1
+        while j < runs and tol > 0 and max(hi, run_value[j]) - min(lo, run_value[j]) <= 2 * tol:
+            lo = min(lo, run_value[j])
+            hi = max(hi, run_value[j])
+            j += 1
+        low[segs], high[segs], start[segs], end[segs] = lo, hi, run_start[i], run_end[j - 1]
+        segs += 1
+        i = j
+    if min_run <= 1 or segs == 0:
+        return segs
+    kept = 0
+    longest = 0
+    for j in range(segs):
+        if end[j] - start[j] + 1 >= min_run:
+            kept += 1
+        if end[j] - start[j] > end[longest] - start[longest]:
+            longest = j
+    if kept == 0:  # nothing lasts: the (first) longest alone
+        low[0], high[0], start[0], end[0] = low[longest], high[longest], start[longest], end[longest]
+        return 1
+    k = 0
+    for j in range(segs):
+        if end[j] - start[j] + 1 < min_run:
+            continue
+        if k > 0 and max(high[k - 1], high[j]) - min(low[k - 1], low[j]) <= 2 * tol:
+            low[k - 1] = min(low[k - 1], low[j])
+            high[k - 1] = max(high[k - 1], high[j])
+            end[k - 1] = end[j]
+            continue
+        low[k], high[k], start[k], end[k] = low[j], high[j], start[j], end[j]
+        k += 1
+    return k
+
+
+@njit(cache=True, nogil=True)
+def _segment_arrays(symbols, tol, min_run):  # pragma: no cover (compiled; tested against the lists)
+    m = len(symbols)
+    w = max(m, 1)
+    run_value = np.empty(w, dtype=np.int64)
+    run_start = np.empty(w, dtype=np.int64)
+    run_end = np.empty(w, dtype=np.int64)
+    low = np.empty(w, dtype=np.int64)
+    high = np.empty(w, dtype=np.int64)
+    start = np.empty(w, dtype=np.int64)
+    end = np.empty(w, dtype=np.int64)
+    runs = _runs_into(symbols, 0, m, run_value, run_start, run_end)
+    segs = _bands_into(run_value, run_start, run_end, runs, tol, min_run, low, high, start, end)
+    return low[:segs], high[:segs], start[:segs], end[:segs]
+
+
+def segment_arrays(symbols: np.ndarray, tolerance: int = 0, min_run: int = 1):
+    """``capture.querybuild.drop_jitter(run_segments(symbols, tolerance), min_run, tolerance)`` as four int64
+    arrays ``(low, high, start, end)`` (one entry per segment), compiled: no ``Segment`` per
+    band (building the atoms' segments was most of an atom's time)."""
+    return _segment_arrays(np.asarray(symbols), int(tolerance), int(min_run))
+
+
+@dataclass(frozen=True)
+class _SelectTable:
+    """Key selection's per-key constants for one alphabet dict, statistics and tolerance,
+    in the arrays the compiled scoring reads (built once per ``KeyStats``; a plain loop
+    rebuilt them for every key of every performance).
+
+    row: key -> row. tolerance: int64 ``[keys]`` (0 for categorical keys). robust: float64
+    ``[keys]`` (:func:`robustness`). rank: int64 ``[keys]``, the key's place in name order
+    (ties in score go to the name). bits, single_bits: float64, per key its
+    ``KeyStats.centre_surprisals`` for a window's segments (all at once, as the plain loop
+    computes them) and for a single band (one by one, likewise); ones without statistics;
+    key ``r`` at ``[offsets[r]:offsets[r + 1]]``."""
+
+    alphabets: dict
+    row: dict[str, int]
+    tolerance: np.ndarray
+    robust: np.ndarray
+    rank: np.ndarray
+    offsets: np.ndarray
+    bits: np.ndarray
+    single_bits: np.ndarray
+
+
+def _select_table(alphabets: dict[str, Alphabet], stats: KeyStats | None, tolerance: int) -> _SelectTable:
+    memo_key = ("select", id(alphabets), int(tolerance))
+    if stats is not None:
+        hit = stats._memo.get(memo_key)
+        # the very dict it was built for, unchanged in size (an index's alphabets never change)
+        if hit is not None and hit.alphabets is alphabets and len(hit.row) == len(alphabets):
+            return hit
+    keys = list(alphabets)
+    tols = [0 if alphabets[k].names is not None else int(tolerance) for k in keys]
+    sizes = [alphabets[k].size for k in keys]
+    if stats is None:
+        tables = singles = [np.ones(n) for n in sizes]
+    else:
+        tables = [stats.centre_surprisals(k, t, n) for k, t, n in zip(keys, tols, sizes)]
+        singles = [stats.centre_surprisals(k, t, n, one_by_one=True) for k, t, n in zip(keys, tols, sizes)]
+    offsets = np.zeros(len(keys) + 1, dtype=np.int64)
+    np.cumsum(sizes, out=offsets[1:])
+    rank = np.empty(len(keys), dtype=np.int64)
+    rank[sorted(range(len(keys)), key=keys.__getitem__)] = np.arange(len(keys))
+    table = _SelectTable(alphabets, {k: i for i, k in enumerate(keys)}, np.asarray(tols, dtype=np.int64),
+                         np.array([robustness(stats, k) for k in keys], dtype=np.float64), rank, offsets,
+                         np.concatenate(tables) if tables else np.zeros(0),
+                         np.concatenate(singles) if singles else np.zeros(0))
+    if stats is not None:
+        stats._memo[memo_key] = table
+    return table
+
+
+def _scores(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet], stats: KeyStats | None,
+            p: QueryParams, method: str, select_min_run: int, span: tuple[int, int],
+            packed: tuple[np.ndarray, np.ndarray]):
+    """:func:`score_keys` as arrays: ``(names, order, bits, segments)`` with ``names`` the
+    sequences' keys (dict order), ``bits``/``segments`` per name (0 for a key without an
+    alphabet), ``order`` the scored names' positions best first; None where only the plain
+    loop applies ("kl", no window, a symbol outside its alphabet)."""
+    if method not in ("rarest", "bits") or p.max_segments < 1:
+        return None
+    table = _select_table(alphabets, stats, p.tolerance)
+    names = list(sequences)
+    rows = np.array([table.row.get(k, -1) for k in names], dtype=np.int64)
+    single = stats is not None and p.min_segments > 1 and bool(np.isfinite(p.single_bits))
+    symbols, offsets = packed
+    bits, segments, ok = _score_packed(
+        symbols, offsets, rows, span[0], span[1], table.tolerance, table.robust, table.offsets, table.bits,
+        table.single_bits, int(p.min_segments), single, float(p.single_bits) if single else 0.0,
+        max(int(p.min_run), int(select_min_run)), int(p.max_segments), stats is not None,
+        method == "rarest")
+    if not ok:
+        return None
+    scored = np.flatnonzero(rows >= 0)
+    order = scored[np.lexsort((table.rank[rows[scored]], -bits[scored]))]
+    return names, order, bits, segments
+
+
+@njit(cache=True, nogil=True)
+def _score_packed(symbols, offsets, rows, first, last, tolerance, robust, bits_offsets, bits_table,
+                  single_table, min_segments, single, single_bits, min_run, max_segments, has_stats,
+                  rarest):  # pragma: no cover (compiled; tested against _score_keys_python)
+    """:func:`_score_keys_python`'s loop over packed symbols (``pack_symbols``), key ``p``
+    scored with table row ``rows[p]`` (-1: no alphabet, left 0): per key the runs over the
+    span, their bands (``run_segments``), ``drop_jitter``, then the single-band or window
+    score (``choose_window``) in the same floating-point operations in the same order.
+    Returns ``(bits, segments, ok)``; not ok when a segment's centre lies outside its table."""
+    n = len(rows)
+    out_bits = np.zeros(n)
+    out_segs = np.zeros(n, dtype=np.int64)
+    width = max(last + 1 - first, 1)
+    run_value = np.empty(width, dtype=np.int64)
+    run_start = np.empty(width, dtype=np.int64)
+    run_end = np.empty(width, dtype=np.int64)
+    low = np.empty(width, dtype=np.int64)
+    high = np.empty(width, dtype=np.int64)
+    start = np.empty(width, dtype=np.int64)
+    end = np.empty(width, dtype=np.int64)
+    seg_bits = np.empty(width)
+    cum = np.empty(width + 1)
+    for p in range(n):
+        r = rows[p]
+        if r < 0:
+            continue
+        base = offsets[p]
+        size = offsets[p + 1] - base
+        a = min(first, size)
+        m = max(min(last + 1, size) - a, 0)  # symbols[first:last + 1]
+        if m == 0:
+            continue
+        runs = _runs_into(symbols, base + a, m, run_value, run_start, run_end)
+        out_segs[p] = runs
+        if runs < min_segments and not single:
+            continue
+        rb = robust[r]
+        if rb <= 0.0:
+            continue
+        tol = tolerance[r]
+        segs = _bands_into(run_value, run_start, run_end, runs, tol, min_run, low, high, start, end)
+        out_segs[p] = segs
+        t0 = bits_offsets[r]
+        t_size = bits_offsets[r + 1] - t0
+        if segs < min_segments:
+            b = 0.0
+            if single and segs == 1 and end[0] - start[0] + 1 >= min_run:
+                c = (low[0] + high[0]) // 2
+                if c < 0 or c >= t_size:
+                    return out_bits, out_segs, False
+                b = single_table[t0 + c]
+                b = b * rb if b >= single_bits else 0.0
+            out_bits[p] = b
+            continue
+        for j in range(segs):
+            if has_stats:
+                c = (low[j] + high[j]) // 2
+                if c < 0 or c >= t_size:
+                    return out_bits, out_segs, False
+                seg_bits[j] = bits_table[t0 + c]
+            else:
+                seg_bits[j] = 1.0
+        w0, w1 = 0, segs
+        if segs > max_segments:  # choose_window: the largest sum, the earliest of equal ones
+            cum[0] = 0.0
+            for j in range(segs):
+                cum[j + 1] = cum[j] + seg_bits[j]
+            best = cum[max_segments] - cum[0]
+            for j in range(1, segs - max_segments + 1):
+                v = cum[j + max_segments] - cum[j]
+                if v > best:
+                    best, w0 = v, j
+            w1 = w0 + max_segments
+        info = 0.0
+        if rarest and has_stats:
+            info = seg_bits[w0]
+            for j in range(w0 + 1, w1):
+                if seg_bits[j] > info:
+                    info = seg_bits[j]
+        else:
+            for j in range(w0, w1):
+                info += seg_bits[j]
+        out_bits[p] = info * rb
+        out_segs[p] = w1 - w0
+    return out_bits, out_segs, True
+
+
+@njit(cache=True, nogil=True)
+def _pick_packed(symbols, offsets, candidates, first, last, n_keys,
+                 max_overlap):  # pragma: no cover (compiled; tested against _select_keys_python)
+    """Greedy choice over ``candidates`` (positions in packed order, best first): a candidate
+    joins unless its symbol changes over the span coincide with a chosen key's for more than
+    ``max_overlap`` of either's (Jaccard), until ``n_keys`` are chosen."""
+    chosen = np.empty(max(min(n_keys, len(candidates)), 0), dtype=np.int64)
+    count = 0
+    for c in candidates:
+        if count >= n_keys:
+            break
+        ca = offsets[c] + min(first, offsets[c + 1] - offsets[c])
+        cm = max(min(last + 1, offsets[c + 1] - offsets[c]) - min(first, offsets[c + 1] - offsets[c]), 0)
+        redundant = False
+        for j in range(count):
+            d = chosen[j]
+            da = offsets[d] + min(first, offsets[d + 1] - offsets[d])
+            dm = max(min(last + 1, offsets[d + 1] - offsets[d]) - min(first, offsets[d + 1] - offsets[d]), 0)
+            union = 0
+            both = 0
+            for i in range(1, min(cm, dm)):
+                x = symbols[ca + i] != symbols[ca + i - 1]
+                y = symbols[da + i] != symbols[da + i - 1]
+                union += x or y
+                both += x and y
+            if union > 0 and both / union > max_overlap:
+                redundant = True
+                break
+        if not redundant:
+            chosen[count] = c
+            count += 1
+    return chosen[:count]
+
+
 def _changes(seq: KeySequence, span: tuple[int, int]) -> np.ndarray:
     s = seq.symbols[span[0]:span[1] + 1]
     return (s[1:] != s[:-1]) if len(s) > 1 else np.zeros(0, dtype=bool)
@@ -304,7 +620,9 @@ MIN_SHARE = 0.7
 def select_keys(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet], *,
                 stats: KeyStats | None = None, params: QueryParams | None = None,
                 n_keys: int = 3, max_overlap: float = 0.8, method: str = "rarest",
-                select_min_run: int = SELECT_MIN_RUN, min_share: float = MIN_SHARE) -> list[str]:
+                select_min_run: int = SELECT_MIN_RUN, min_share: float = MIN_SHARE,
+                span: tuple[int, int] | None = None,
+                packed: tuple[np.ndarray, np.ndarray] | None = None) -> list[str]:
     """Up to ``n_keys`` keys that characterise this performance, best first.
 
     Greedy on :func:`score_keys`; a candidate whose symbol changes coincide with those of a
@@ -314,14 +632,57 @@ def select_keys(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet
     atom the fused search averages in with the same weight must not dilute the others).
     When no key varies over lasting segments (a very short performance), every segment
     counts. Never returns a zero-score key unless every key scores zero (a still
-    performance: then ``build_query`` reports it).
+    performance: then ``build_query`` reports it). ``span`` and ``packed``: the active span
+    and :func:`capture.querybuild.pack_symbols` of ``sequences`` when the caller has them.
+    Scoring and the redundancy test are compiled (:func:`_score_packed`, :func:`_pick_packed`:
+    a fused search's largest fixed cost was this, in Python); the plain version,
+    :func:`_select_keys_python`, is what the property tests hold them to.
     """
     p = params or QueryParams()
-    span = active_span(sequences, p.stillness)
-    scores = score_keys(sequences, alphabets, stats=stats, params=p, method=method, select_min_run=select_min_run,
+    if packed is None:
+        packed = pack_symbols(sequences)
+    if span is None:
+        span = active_span(sequences, p.stillness, packed=packed)
+    got = _scores(sequences, alphabets, stats, p, method, select_min_run, span, packed) if n_keys >= 1 else None
+    if got is not None and select_min_run > 1 and not (got[2] > 0).any():
+        got = _scores(sequences, alphabets, stats, p, method, 1, span, packed)
+    if got is None:
+        return _select_keys_python(sequences, alphabets, stats=stats, params=p, n_keys=n_keys, max_overlap=max_overlap,
+                                   method=method, select_min_run=select_min_run, min_share=min_share, span=span)
+    names, order, bits, _ = got
+    useful = order[bits[order] > 0]
+    if not len(useful):
+        useful = order[:n_keys]
+    symbols, offsets = packed
+    chosen = _pick_packed(symbols, offsets, useful, span[0], span[1], n_keys, float(max_overlap)).tolist()
+    for cand in useful.tolist():  # fill up when redundancy removed too many
+        if len(chosen) == n_keys:
+            break
+        if cand not in chosen:
+            chosen.append(cand)
+    if chosen:
+        best = bits[chosen[0]]
+        chosen = chosen[:2] + [c for c in chosen[2:] if bits[c] >= min_share * best]
+    if log.isEnabledFor(logging.DEBUG):
+        log.debug("selected keys %s from %s", [names[c] for c in chosen],
+                  [(names[i], round(float(bits[i]), 1)) for i in order[:8]])
+    return [names[c] for c in chosen]
+
+
+def _select_keys_python(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet], *,
+                        stats: KeyStats | None = None, params: QueryParams | None = None,
+                        n_keys: int = 3, max_overlap: float = 0.8, method: str = "rarest",
+                        select_min_run: int = SELECT_MIN_RUN, min_share: float = MIN_SHARE,
+                        span: tuple[int, int] | None = None) -> list[str]:
+    """:func:`select_keys` as plain loops over :func:`_score_keys_python` (the "kl" method, odd
+    input, and the oracle of the compiled path)."""
+    p = params or QueryParams()
+    if span is None:
+        span = active_span(sequences, p.stillness)
+    scores = _score_keys_python(sequences, alphabets, stats=stats, params=p, method=method, select_min_run=select_min_run,
                         span=span)
     if select_min_run > 1 and not any(s.bits > 0 for s in scores):
-        scores = score_keys(sequences, alphabets, stats=stats, params=p, method=method, select_min_run=1, span=span)
+        scores = _score_keys_python(sequences, alphabets, stats=stats, params=p, method=method, select_min_run=1, span=span)
     useful = [s for s in scores if s.bits > 0] or scores[:n_keys]
     chosen: list[KeyScore] = []
     for cand in useful:

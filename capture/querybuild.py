@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numba import njit
 
 from index import fuse as _fuse
 from index.fuse import LENGTH_ALPHA, fuse_results  # noqa: F401  (re-exported: the fusion lives in index.fuse)
@@ -125,6 +126,25 @@ def segment_symbols(symbols: np.ndarray, tolerance: int = 0) -> list[Segment]:
     return out
 
 
+def run_segments(symbols: np.ndarray, tolerance: int = 0) -> list[Segment]:
+    """:func:`segment_symbols` computed over runs of equal symbols instead of
+    keyframes (a repeated symbol never widens a band, so the greedy bands are the same): most
+    keys hold each value for many keyframes, and key selection segments every key of every
+    performance (this was a fifth of a fused search's time)."""
+    s = np.asarray(symbols, dtype=np.int64)
+    n = len(s)
+    if n == 0:
+        return []
+    change = np.flatnonzero(s[1:] != s[:-1]) + 1
+    if len(change) == 0:
+        return [Segment(int(s[0]), int(s[0]), 0, n - 1)]
+    starts = np.concatenate(([0], change))
+    ends = np.concatenate((change - 1, [n - 1]))
+    if tolerance <= 0:  # the runs are the segments
+        return [Segment(v, v, a, b) for v, a, b in zip(s[starts].tolist(), starts.tolist(), ends.tolist())]
+    return [Segment(g.low, g.high, int(starts[g.start]), int(ends[g.end])) for g in segment_symbols(s[starts], tolerance)]
+
+
 def drop_jitter(segments: list[Segment], min_run: int, tolerance: int) -> list[Segment]:
     """Remove segments shorter than ``min_run`` keyframes (unless that would leave nothing)
     and merge neighbours that then fit one band of width ``2 * tolerance``."""
@@ -142,26 +162,63 @@ def drop_jitter(segments: list[Segment], min_run: int, tolerance: int) -> list[S
     return merged
 
 
-def active_span(sequences: dict[str, KeySequence], stillness: float = 0.05) -> tuple[int, int]:
+def pack_symbols(sequences: dict[str, KeySequence]) -> tuple[np.ndarray, np.ndarray]:
+    """Every key's symbols end to end, in the dict's order: ``(symbols, offsets)``, int16 (the
+    sequences' own type) ``[total keyframes]`` and int64 ``[keys + 1]`` (key ``i`` is ``symbols[offsets[i]:offsets[i + 1]]``),
+    the layout the compiled span and key selection loops read."""
+    seqs = [q.symbols for q in sequences.values()]
+    offsets = np.zeros(len(seqs) + 1, dtype=np.int64)
+    if not seqs:
+        return np.zeros(0, dtype=np.int16), offsets
+    np.cumsum(np.fromiter(map(len, seqs), np.int64, len(seqs)), out=offsets[1:])
+    return np.concatenate(seqs), offsets
+
+
+@njit(cache=True, nogil=True)
+def _packed_span(symbols, offsets, stillness):  # pragma: no cover (compiled; tested through active_span)
+    keys = len(offsets) - 1
+    present, n = 0, -1
+    for k in range(keys):
+        size = offsets[k + 1] - offsets[k]
+        if size > 0:
+            present += 1
+            if n < 0 or size < n:
+                n = size
+    if present == 0:
+        return 0, -1
+    if n < 2:
+        return 0, n - 1
+    first, last = -1, -1
+    for i in range(1, n):
+        changed = 0
+        for k in range(keys):
+            a = offsets[k]
+            if offsets[k + 1] > a and symbols[a + i] != symbols[a + i - 1]:
+                changed += 1
+        # the share as numpy's mean of booleans computes it (an exact count over the key count)
+        if changed / present >= stillness:
+            if first < 0:
+                first = i - 1
+            last = i - 1
+    if first < 0:
+        return 0, n - 1
+    return first, last + 1
+
+
+def active_span(sequences: dict[str, KeySequence], stillness: float = 0.05, *,
+                packed: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[int, int]:
     """Keyframe span ``(first, last)`` (inclusive) of the performance once stillness at both
     ends is trimmed.
 
-    A keyframe is *moving* when at least ``stillness`` of all keys change symbol at it; the span
-    runs from the first moving keyframe minus one (the pose the motion starts from) to the
-    last moving one. Works for any key registry because it only looks at symbol changes.
-    """
-    seqs = [q.symbols for q in sequences.values() if len(q)]
-    if not seqs:
-        return 0, -1
-    n = min(len(s) for s in seqs)
-    if n < 2:
-        return 0, n - 1
-    sym = np.stack([s[:n] for s in seqs])  # [keys, n]
-    change = np.mean(sym[:, 1:] != sym[:, :-1], axis=0)  # [n-1], change at keyframe i+1
-    moving = np.flatnonzero(change >= stillness)
-    if len(moving) == 0:
-        return 0, n - 1
-    return int(moving[0]), int(moving[-1]) + 1
+    A keyframe is *moving* when at least ``stillness`` of all keys (those with keyframes)
+    change symbol at it, over the keyframes every key has; the span runs from the first
+    moving keyframe minus one (the pose the motion starts from) to the last moving one.
+    Works for any key registry because it only looks at symbol changes. ``packed``: the
+    sequences' :func:`pack_symbols` when the caller has it. Compiled (a fused search's
+    fixed cost); equal to the plain numpy version (property test)."""
+    symbols, offsets = packed if packed is not None else pack_symbols(sequences)
+    first, last = _packed_span(symbols, offsets, float(stillness))
+    return int(first), int(last)
 
 
 def _segment_rarity(key: str, seg: Segment, alphabet: Alphabet, tolerance: int,
@@ -173,6 +230,21 @@ def _segment_rarity(key: str, seg: Segment, alphabet: Alphabet, tolerance: int,
     lo = max(seg.centre - tolerance, 0)
     hi = min(seg.centre + tolerance, alphabet.size - 1)
     return stats.band_surprisal(key, lo, hi)
+
+
+def _segment_rarities(key: str, low: np.ndarray, high: np.ndarray, alphabet: Alphabet, tolerance: int,
+                      stats: "KeyStats | None") -> np.ndarray:
+    """:func:`_segment_rarity` of each segment (bands ``low..high``), float64 ``[segments]``,
+    read from the statistics' table per centre symbol (``KeyStats.centre_surprisals``, built
+    once) instead of one count per segment."""
+    if stats is None:
+        return np.ones(len(low))
+    table = stats.centre_surprisals(key, tolerance, alphabet.size, clamp=True, one_by_one=True)
+    centres = (low + high) // 2
+    if len(centres) and (centres.min() < 0 or centres.max() >= len(table)):  # symbols outside the alphabet
+        return np.array([_segment_rarity(key, Segment(int(a), int(b), 0, 0), alphabet, tolerance, stats)
+                         for a, b in zip(low, high)], dtype=np.float64)
+    return table[centres]
 
 
 def choose_window(scores: list[float], max_segments: int) -> tuple[int, int]:
@@ -201,6 +273,41 @@ def typical_window(segments: list[Segment], scores: list[float], max_segments: i
         count[g] = count.get(g, 0) + 1
     c = np.concatenate([[0.0], np.cumsum(scores)])
     best = max(range(len(grams)), key=lambda i: (count[grams[i]], c[i + max_segments] - c[i], -i))
+    return best, best + max_segments
+
+
+@njit(cache=True, nogil=True)
+def _typical_window(centres, scores, max_segments):  # pragma: no cover (compiled; tested against typical_window)
+    n = len(centres)
+    grams = n - max_segments + 1
+    cum = np.zeros(n + 1)
+    for i in range(n):
+        cum[i + 1] = cum[i] + scores[i]
+    best, best_count, best_sum = 0, -1, 0.0
+    for i in range(grams):
+        count = 0
+        for j in range(grams):
+            same = True
+            for t in range(max_segments):
+                if centres[i + t] != centres[j + t]:
+                    same = False
+                    break
+            count += same
+        total = cum[i + max_segments] - cum[i]
+        # the most frequent window, then the rarer one, then the earliest (typical_window's key)
+        if count > best_count or (count == best_count and total > best_sum):
+            best, best_count, best_sum = i, count, total
+    return best
+
+
+def typical_window_arrays(centres: np.ndarray, scores: np.ndarray, max_segments: int) -> tuple[int, int]:
+    """:func:`typical_window` over the segments' centres (int64 ``[n]``) and scores (float64
+    ``[n]``), compiled."""
+    n = len(centres)
+    if n <= max_segments:
+        return 0, n
+    best = int(_typical_window(np.asarray(centres, dtype=np.int64), np.asarray(scores, dtype=np.float64),
+                               int(max_segments)))
     return best, best + max_segments
 
 
@@ -267,16 +374,17 @@ def build_atom(key: str, sequence: KeySequence, alphabet: Alphabet, span: tuple[
     if len(symbols) == 0:
         return None
     tol = 0 if alphabet.names is not None else int(params.tolerance)
-    segments = drop_jitter(segment_symbols(symbols, tol), params.min_run, tol)
-    scores = [_segment_rarity(key, g, alphabet, tol, stats) for g in segments]
-    if len(segments) < params.min_segments and not (
-            len(segments) == 1 and single_is_rare(scores[0], params, stats)):
+    from capture.keyselect import segment_arrays  # local: keyselect imports this module
+
+    low, high, starts, ends = segment_arrays(symbols, tol, params.min_run)
+    scores = _segment_rarities(key, low, high, alphabet, tol, stats)
+    if len(low) < params.min_segments and not (len(low) == 1 and single_is_rare(scores[0], params, stats)):
         return None
     if params.window == "typical":
-        start, stop = typical_window(segments, scores, params.max_segments)
+        start, stop = typical_window_arrays((low + high) // 2, scores, params.max_segments)
     else:
         start, stop = choose_window(scores, params.max_segments)
-    segments = segments[start:stop]
+    segments = [Segment(int(low[i]), int(high[i]), int(starts[i]), int(ends[i])) for i in range(start, stop)]
     runs = [_format_segment(g, alphabet, tol) for g in segments]
     if still_mirror is not None:
         runs[len(runs) // 2] += f" ${label}"
@@ -328,10 +436,13 @@ def build_query(
 
 
 def build_atoms(sequences: dict[str, KeySequence], keys: list[str], alphabets: dict[str, Alphabet], *,
-                params: QueryParams | None = None, stats: "KeyStats | None" = None) -> list[str]:
-    """The atomic queries :func:`build_query` would combine, one per key that varies."""
+                params: QueryParams | None = None, stats: "KeyStats | None" = None,
+                span: tuple[int, int] | None = None) -> list[str]:
+    """The atomic queries :func:`build_query` would combine, one per key that varies
+    (``span``: the :func:`active_span` when the caller has it)."""
     p = params or QueryParams()
-    span = active_span(sequences, p.stillness)
+    if span is None:
+        span = active_span(sequences, p.stillness)
     atoms = []
     for i, k in enumerate(keys):
         if k in sequences and k in alphabets:
@@ -347,21 +458,24 @@ FUSED_MAX_SEGMENTS = 3
 
 
 def plan_performance(sequences: dict[str, KeySequence], keys: list[str] | None, alphabets: dict[str, Alphabet], *,
-                     params: QueryParams | None = None, stats: "KeyStats | None" = None) -> tuple[list[str], list[str]]:
-    """``(keys, atoms)`` of the fused search: the keys (``keys``, or chosen by
+                     params: QueryParams | None = None, stats: "KeyStats | None" = None,
+                     n_keys: int = 3) -> tuple[list[str], list[str]]:
+    """``(keys, atoms)`` of the fused search: the keys (``keys``, or up to ``n_keys`` chosen by
     ``capture.keyselect.select_keys`` when None) and one atomic query per key that varies.
-    Raises MotionkeysError when no key yields an atom (a still performance) or a key is missing."""
+    Raises MotionkeysError when no key yields an atom (a still performance) or a key is missing.
+    The active span is found once for key selection and every atom."""
     p = params or QueryParams(max_segments=FUSED_MAX_SEGMENTS)
+    packed = pack_symbols(sequences)
+    span = active_span(sequences, p.stillness, packed=packed)
     if keys is None:
         from capture.keyselect import select_keys  # local: keyselect imports this module
 
-        keys = select_keys(sequences, alphabets, stats=stats, params=p)
+        keys = select_keys(sequences, alphabets, stats=stats, params=p, n_keys=n_keys, span=span, packed=packed)
     missing = [k for k in keys if k not in sequences or k not in alphabets]
     if missing:
         raise MotionkeysError(f"performance has no key(s) {', '.join(missing)} (known: {len(sequences)} keys)")
-    atoms = build_atoms(sequences, keys, alphabets, params=p, stats=stats)
+    atoms = build_atoms(sequences, keys, alphabets, params=p, stats=stats, span=span)
     if not atoms:
-        span = active_span(sequences, p.stillness)
         raise MotionkeysError(f"the performance does not vary in any of the keys {', '.join(keys)}: nothing to "
                               f"query (keyframes {span[0]}..{span[1]})")
     return list(keys), atoms

@@ -152,7 +152,7 @@ def test_short_performance_falls_back_to_every_segment():
     assert select_keys(perf.sequences, al, params=P, n_keys=1) == ["k"]
 
 
-from hypothesis import given, strategies as hst  # noqa: E402
+from hypothesis import given, settings, strategies as hst  # noqa: E402
 
 
 @given(hst.lists(hst.integers(0, 9), max_size=60), hst.integers(0, 3))
@@ -199,3 +199,86 @@ def test_robustness_discounts_by_the_measured_noise_and_floors_at_zero():
     st = KeyStats({"a": np.ones(3, np.int64)}, 1, {"a": 0.1, "b": 1.0 / NOISE_WEIGHT + 0.01})
     assert robustness(st, "a") == pytest.approx(1 - NOISE_WEIGHT * 0.1)
     assert robustness(st, "b") == 0.0 and robustness(st, "unknown") == 1.0 and robustness(None, "a") == 1.0
+
+
+# ----------------------------------------------------------------------------- compiled == plain
+
+CATEGORICAL = Alphabet.categorical(["still", "moving", "left", "right"])
+
+
+@hst.composite
+def performances(draw, equal_lengths=True):
+    """(sequences, alphabets, stats or None): 1-6 keys, numeric or categorical, symbols mostly in
+    their alphabet (now and then past it: the plain loop's case), statistics with noise."""
+    n_keys = draw(hst.integers(1, 6))
+    n = draw(hst.integers(0, 30))
+    seqs, alphabets = {}, {}
+    for i in range(n_keys):
+        alphabet = draw(hst.sampled_from([NUMERIC, CATEGORICAL, Alphabet(0.0, 3.0, 1.0)]))
+        length = n if equal_lengths else draw(hst.integers(0, 30))
+        top = alphabet.size - 1 + (1 if draw(hst.integers(0, 9)) == 0 else 0)
+        runs = draw(hst.lists(hst.tuples(hst.integers(0, top), hst.integers(1, 4)), max_size=length))
+        sym = np.repeat([v for v, _ in runs], [r for _, r in runs])[:length].astype(np.int64) if runs else np.zeros(0, np.int64)
+        sym = np.concatenate([sym, np.full(length - len(sym), sym[-1] if len(sym) else 0, np.int64)])
+        name = f"k{i}" if draw(hst.booleans()) else f"z{n_keys - i}"  # dict order is not name order
+        f = np.arange(length)
+        seqs[name] = KeySequence(name, f, f / 30.0, sym)
+        if draw(hst.integers(0, 7)):  # now and then a key without an alphabet
+            alphabets[name] = alphabet
+    stats = None
+    if draw(hst.booleans()):
+        counts = {k: np.asarray(draw(hst.lists(hst.integers(0, 50), min_size=a.size, max_size=a.size)), np.int64)
+                  for k, a in alphabets.items() if draw(hst.integers(0, 5))}
+        noise = {k: draw(hst.floats(0.0, 0.4)) for k in alphabets if draw(hst.booleans())}
+        stats = KeyStats(counts, 3, noise)
+    return seqs, alphabets, stats
+
+
+query_params = hst.builds(
+    QueryParams, tolerance=hst.integers(0, 2), min_run=hst.integers(1, 3), max_segments=hst.integers(1, 5),
+    min_segments=hst.integers(1, 3), single_bits=hst.sampled_from([0.5, 2.0, 4.0, float("inf")]),
+    stillness=hst.sampled_from([0.0, 0.05, 0.3]))
+
+
+@given(performances(), query_params, hst.sampled_from(["rarest", "bits"]), hst.integers(1, 3), hst.integers(1, 4),
+       hst.sampled_from([0.0, 0.5, 0.8]))
+@settings(max_examples=400, deadline=None)
+def test_compiled_selection_equals_the_plain_loops(perf, params, method, select_min_run, n_keys, max_overlap):
+    from capture.keyselect import _score_keys_python, _select_keys_python
+
+    seqs, alphabets, stats = perf
+    kw = dict(stats=stats, params=params, method=method, select_min_run=select_min_run)
+    assert score_keys(seqs, alphabets, **kw) == _score_keys_python(seqs, alphabets, **kw)
+    kw.update(n_keys=n_keys, max_overlap=max_overlap)
+    assert select_keys(seqs, alphabets, **kw) == _select_keys_python(seqs, alphabets, **kw)
+    if stats is not None:  # again from the tables built by the first call
+        assert select_keys(seqs, alphabets, **kw) == _select_keys_python(seqs, alphabets, **kw)
+
+
+@given(performances(equal_lengths=False), query_params, hst.sampled_from(["rarest", "bits"]))
+@settings(max_examples=150, deadline=None)
+def test_compiled_scores_equal_the_plain_loop_for_sequences_of_any_length(perf, params, method):
+    from capture.keyselect import _score_keys_python
+
+    seqs, alphabets, stats = perf
+    kw = dict(stats=stats, params=params, method=method)
+    assert score_keys(seqs, alphabets, **kw) == _score_keys_python(seqs, alphabets, **kw)
+
+
+def test_selection_on_bandai_clips_equals_the_plain_loops(shared_data):
+    """Every 7th Bandai clip with the database's own statistics (the compiled scoring reads
+    per-key tables built once; the plain loop counts per segment)."""
+    from capture.keyselect import _select_keys_python
+    from keys.extract import extract
+    from keys.io import load_motion
+    from keys.registry import default_registry
+
+    registry = default_registry()
+    files = sorted((shared_data / "bandai1" / "bvh").glob("*.bvh"))[::7]
+    mks = [extract(load_motion(f), registry) for f in files]
+    alphabets = registry.alphabets()
+    st = KeyStats.from_motion_keys(mks, alphabets)
+    p = QueryParams(tolerance=1, max_segments=3)
+    for mk in mks:
+        assert select_keys(mk.sequences, alphabets, stats=st, params=p) == \
+            _select_keys_python(mk.sequences, alphabets, stats=st, params=p)

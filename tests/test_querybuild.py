@@ -336,3 +336,70 @@ def test_a_one_handed_wave_does_not_find_the_two_handed_one():
     (plain,) = build_atoms(query, ["closest.right_hand"], al, params=QueryParams(max_segments=3, one_sided=False))
     assert "AND" not in plain
     assert {db[r.motion_id].name for r in oracle.search(plain, limit=10).results} == {"one", "both"}
+
+
+# ----------------------------------------------------------------------------- compiled == plain
+
+def plain_active_span(sequences, stillness):
+    """active_span as plain numpy (its version before it was compiled): the oracle."""
+    seqs = [q.symbols for q in sequences.values() if len(q)]
+    if not seqs:
+        return 0, -1
+    n = min(len(s) for s in seqs)
+    if n < 2:
+        return 0, n - 1
+    sym = np.stack([s[:n] for s in seqs])
+    change = np.mean(sym[:, 1:] != sym[:, :-1], axis=0)
+    moving = np.flatnonzero(change >= stillness)
+    if len(moving) == 0:
+        return 0, n - 1
+    return int(moving[0]), int(moving[-1]) + 1
+
+
+@given(st.lists(st.lists(st.integers(0, 3), max_size=25), min_size=0, max_size=6),
+       st.sampled_from([0.0, 0.05, 0.2, 0.5, 1.0]))
+@settings(max_examples=300, deadline=None)
+def test_active_span_equals_the_plain_numpy_version(keys, stillness):
+    sequences = {f"k{i}": KeySequence(f"k{i}", np.arange(len(s)), np.arange(len(s)) / 30.0, np.asarray(s, dtype=np.int64))
+                 for i, s in enumerate(keys)}
+    assert active_span(sequences, stillness) == plain_active_span(sequences, stillness)
+
+
+@given(st.lists(st.tuples(st.integers(0, 9), st.integers(1, 4)), max_size=30), st.integers(0, 3), st.integers(1, 4))
+@settings(max_examples=300, deadline=None)
+def test_segment_arrays_equal_the_segment_lists(runs, tol, min_run):
+    from capture.keyselect import segment_arrays
+    from capture.querybuild import run_segments
+
+    s = np.repeat([v for v, _ in runs], [r for _, r in runs]).astype(np.int16) if runs else np.zeros(0, np.int16)
+    want = drop_jitter(run_segments(s, tol), min_run, tol)
+    low, high, start, end = segment_arrays(s, tol, min_run)
+    assert [Segment(*map(int, g)) for g in zip(low, high, start, end)] == want
+
+
+@given(st.lists(st.tuples(st.integers(0, 3), st.sampled_from([0.5, 1.0, 1.5, 2.25, 3.0])), max_size=25),
+       st.integers(1, 5))
+@settings(max_examples=300, deadline=None)
+def test_compiled_typical_window_equals_typical_window(segs, max_segments):
+    from capture.querybuild import typical_window_arrays
+
+    segments = [Segment(c, c, i, i) for i, (c, _) in enumerate(segs)]
+    scores = [b for _, b in segs]
+    assert typical_window_arrays(np.array([c for c, _ in segs], dtype=np.int64), np.array(scores),
+                                 max_segments) == typical_window(segments, scores, max_segments)
+
+
+@given(st.lists(st.integers(0, 40), min_size=10, max_size=10), st.lists(st.integers(-1, 11), max_size=12),
+       st.integers(0, 2))
+@settings(max_examples=200, deadline=None)
+def test_segment_rarities_from_the_table_equal_one_count_per_segment(counts, bounds, tol):
+    from capture.keyselect import KeyStats
+    from capture.querybuild import _segment_rarities, _segment_rarity
+
+    stats = KeyStats({"k": np.asarray(counts, dtype=np.int64)}, 1)
+    low = np.array(sorted(bounds)[: len(bounds) // 2], dtype=np.int64)
+    high = low + np.arange(len(low)) % 3
+    got = _segment_rarities("k", low, high, NUMERIC, tol, stats)
+    want = [_segment_rarity("k", Segment(int(a), int(b), 0, 0), NUMERIC, tol, stats) for a, b in zip(low, high)]
+    assert got.tolist() == want
+    assert _segment_rarities("k", low, high, NUMERIC, tol, None).tolist() == [1.0] * len(low)
