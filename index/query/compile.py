@@ -301,12 +301,20 @@ class CompiledAtomic:
         return tuple(out)
 
     def _collect_sets(self, p) -> None:
-        if isinstance(p, (ast.Value, ast.Range, ast.Tolerance, ast.Set, ast.Any)):
-            found = self._known.get((id(p), self.key))
-            self._sets[id(p)] = found if found is not None else symbol_set(p, self.alphabet, self.key)
-            return
-        for c in ast.children(p):
-            self._collect_sets(c)
+        """The symbol set of every single-keyframe node under ``p``, by id (``_sets``)."""
+        known, key, sets = self._known, self.key, self._sets
+        stack = [p]
+        while stack:
+            x = stack.pop()
+            if isinstance(x, _LEAVES):
+                found = known.get((id(x), key))
+                sets[id(x)] = found if found is not None else symbol_set(x, self.alphabet, key)
+            elif isinstance(x, ast.Seq):
+                stack.extend(x.items)
+            elif isinstance(x, ast.Alt):
+                stack.extend(x.options)
+            elif isinstance(x, (ast.Repeat, ast.Tagged)):
+                stack.append(x.item)
 
     def _top_items(self, core) -> list[tuple[str, object]]:
         """(path, node) of the core's top-level elements."""
@@ -652,11 +660,21 @@ def _check_fuzzy(p, key: str) -> None:
 
 
 def _labels_of(p) -> set:
+    """The labels (``$name``) defined anywhere in pattern ``p``."""
     out = set()
-    if isinstance(p, ast.Tagged) and p.label is not None:
-        out.add(p.label)
-    for c in ast.children(p):
-        out |= _labels_of(c)
+    stack = [p]
+    while stack:
+        x = stack.pop()
+        if isinstance(x, ast.Seq):
+            stack.extend(x.items)
+        elif isinstance(x, ast.Alt):
+            stack.extend(x.options)
+        elif isinstance(x, ast.Tagged):
+            if x.label is not None:
+                out.add(x.label)
+            stack.append(x.item)
+        elif isinstance(x, ast.Repeat):
+            stack.append(x.item)
     return out
 
 

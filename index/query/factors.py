@@ -17,7 +17,7 @@ factor of ``a`` or one of ``b``, so it contains their position-wise union).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 from index.query import ast
 
@@ -27,8 +27,10 @@ MAX_FACTORS = 4
 Factor = tuple  # tuple[frozenset[int], ...]
 
 
-@dataclass(frozen=True)
-class _Info:
+class _Info(NamedTuple):
+    """What is known of a node's matches (a tuple: a query makes dozens, and a frozen
+    dataclass takes several times as long to make)."""
+
     fixed: Factor | None  # exact per-position sets when every match has this length
     prefix: Factor
     suffix: Factor

@@ -96,13 +96,10 @@ class _Parser:
         self.text = text
         self.toks = tokenize(text)
         self.i = 0
+        self.tok: Token = self.toks[0]  # the current token, ``toks[i]`` (an attribute: read very often)
         self.depth = 0
 
     # -- helpers
-    @property
-    def tok(self) -> Token:
-        return self.toks[self.i]
-
     def peek(self, k: int = 1) -> Token:
         return self.toks[min(self.i + k, len(self.toks) - 1)]
 
@@ -113,6 +110,8 @@ class _Parser:
     def take(self) -> Token:
         t = self.tok
         self.i += 1
+        if self.i < len(self.toks):  # (past EOF only on the way to an error)
+            self.tok = self.toks[self.i]
         return t
 
     def expect(self, kind: str, text: str | None, what: str) -> Token:
