@@ -154,6 +154,45 @@ def test_chain_equals_the_plain_matcher(pieces, gaps, lead, trail, motions, anch
         chain_module.ANCHOR_FORWARD_MIN = saved
 
 
+_plain_el = st.builds(lambda x, q: x + q, _leaf, _quant)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(_plain_el, min_size=1, max_size=4).map(" ".join), st.sampled_from(["", "_* "]),
+       st.sampled_from(["", " _*"]), _motions, st.booleans())
+def test_a_plain_piece_in_one_pass_is_the_general_path(body, lead, trail, motions, anchors):
+    """A chain of one piece without tags or open-end minimums is matched in one compiled pass
+    (``walk.single_piece``): the same rows, spans and bit-identical scores as the general
+    array path (``_match_block``'s passes over all rows), from the motions' runs or anchors."""
+    query = f"k: {lead}{body}{trail}"
+    try:
+        ca = compile_query(query, SMALL).atoms[0]
+    except Exception:
+        return
+    spec = ca.chain
+    if spec is None:
+        return
+    piece = spec.pieces[0]
+    assert piece.plain and len(spec.pieces) == 1 and not spec.before and not spec.after
+    symbols, offsets, times = _db(motions)
+    kw = dict(zip(("anchors", "anchor_count"), _anchors(symbols, offsets))) if anchors else {}
+    ra = RunArrays.from_symbols(symbols, offsets, times, SIZE, **kw)
+    ids = np.arange(len(motions), dtype=np.int64)
+    fast = match_chain(spec, ra, ids, ca.key, ca._local_labels)
+    object.__setattr__(piece, "plain", False)  # the general path for the same chain
+    try:
+        slow = match_chain(spec, ra, ids, ca.key, ca._local_labels)
+    finally:
+        object.__setattr__(piece, "plain", True)
+    for a, b in ((fast.motion, slow.motion), (fast.start, slow.start), (fast.end, slow.end)):
+        assert np.array_equal(a, b), query
+    assert fast.score.tobytes() == slow.score.tobytes(), query  # the same floats, not close ones
+    assert [p for p, _, _ in fast.elements] == [p for p, _, _ in slow.elements]
+    for (_, s1, e1), (_, s2, e2) in zip(fast.elements, slow.elements):
+        assert np.array_equal(s1, s2) and np.array_equal(e1, e2), query
+    assert fast.labels == slow.labels == [] and fast.refs == slow.refs == []
+
+
 def test_blocks_of_starts_give_the_same_matches(monkeypatch):
     """Many starts are walked in blocks of whole motions: the same matches as in one."""
     from index.query import chain

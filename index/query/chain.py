@@ -39,7 +39,7 @@ import numpy as np
 from index.query import ast
 from index.query.regexgen import split_at_gaps
 from index.query.sets import sorted_unique
-from index.query.walk import anchor_walk, greedy_rows, motion_of, run_starts, walk_rows
+from index.query.walk import anchor_walk, greedy_rows, motion_of, run_starts, single_piece, walk_rows
 
 #: score weights: the same as compile.py's (imported there from here would be circular)
 GAP_WEIGHT = 0.5
@@ -83,6 +83,10 @@ class Piece:
     gap_path: str | None
     luts: np.ndarray | None = field(default=None, repr=False, compare=False)
     kernel: tuple = field(init=False, repr=False, compare=False)
+    #: float64 ``[E]`` each element's tolerance ``eps`` where it is measured, else 0
+    tol_eps: np.ndarray = field(init=False, repr=False, compare=False)
+    #: no element carries a label or an ``@`` constraint
+    plain: bool = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         els = self.elements
@@ -92,6 +96,9 @@ class Piece:
             np.array([e.min for e in els], dtype=np.int64),
             np.array([-1 if e.max is None else e.max for e in els], dtype=np.int64),
             np.array([e.tol[0] if e.tol is not None else -1 for e in els], dtype=np.int64)))
+        object.__setattr__(self, "tol_eps", np.array([e.tol[1] if e.tol is not None else 0 for e in els],
+                                                     dtype=np.float64))
+        object.__setattr__(self, "plain", all(e.label is None and not e.at for e in els))
 
 
 @dataclass(frozen=True)
@@ -487,8 +494,10 @@ def _match_block(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.ndarra
                  local_labels: frozenset) -> ChainMatches:
     """``match_chain`` for the first-piece starts ``lo`` in ``runs`` of ``motion`` (whole
     motions)."""
-    n_m = len(ra.offsets) - 1
     pieces = spec.pieces
+    if len(pieces) == 1 and not spec.before and not spec.after and pieces[0].plain:
+        return _match_plain(pieces[0], ra, lo, runs, motion)
+    n_m = len(ra.offsets) - 1
     pm = [_PieceMatches(pieces[0], ra, lo, runs, motion, spec.before)]
     first = pm[0]
     rows = np.arange(len(first.lo))
@@ -617,6 +626,19 @@ def _match_block(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.ndarra
                 refs.append((c.label, s[keep] - ms, e[keep] - 1 - ms))
     return ChainMatches(m_of, st - ms, en - 1 - ms, score, elements, labels, refs)
 
+
+
+def _match_plain(piece: Piece, ra: RunArrays, lo: np.ndarray, runs: np.ndarray, motion: np.ndarray) -> ChainMatches:
+    """``_match_block`` of a chain that is one piece with no labels, constraints or open-end
+    minimums: the walk, rule 1, the scores and the element spans in one compiled pass
+    (``walk.single_piece``; its rows, scores and spans are ``_match_block``'s)."""
+    luts, mins, maxs, centers = piece.kernel
+    m, st, en, score, es, ee = single_piece(ra.sym, ra.start, ra.symbols, ra.offsets, luts, mins, maxs, centers,
+                                            piece.tol_eps, np.asarray(lo, dtype=np.int64),
+                                            np.asarray(runs, dtype=np.int64), np.asarray(motion, dtype=np.int64),
+                                            GAP_WEIGHT, TOLERANCE_WEIGHT)
+    elements = [(el.path, es[k], ee[k]) for k, el in enumerate(piece.elements) if el.path is not None]
+    return ChainMatches(m, st, en, score, elements, [], [])
 
 
 def _impossible(spec: ChainSpec, ra: RunArrays) -> bool:

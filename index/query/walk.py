@@ -172,6 +172,105 @@ def greedy_rows(motion, start, end, hi):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def single_piece(sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol_eps, p0, r0, m0,
+                 gap_weight, tol_weight):  # pragma: no cover - compiled
+    """Every match of a chain that is one piece with no constraints, labels or open-end
+    minimums, from its sorted candidate starts ``p0`` (runs ``r0``, motions ``m0``): what
+    ``chain._match_block`` makes of such a chain with one pass per step over all rows, in one
+    compiled pass (``walk_rows``'s walk, ``greedy_rows``' rule 1, the score and the element
+    spans). tol_eps: float64 ``[E]`` each element's tolerance (0: none measured); the weights
+    are the score's (``chain.GAP_WEIGHT``, ``TOLERANCE_WEIGHT``).
+
+    Returns (motion ``[k]``, start and end keyframes within the motion (end inclusive)
+    ``[k]``, score ``[k]``, element starts and ends within the motion ``[E, k]``) of the
+    taken matches, in order. The score is computed in the same order of operations as
+    ``_match_block``'s arrays, so it is the same float."""
+    n = p0.shape[0]
+    E = mins.shape[0]
+    motion = np.empty(n, dtype=np.int64)
+    st = np.empty(n, dtype=np.int64)
+    en = np.empty(n, dtype=np.int64)
+    score = np.empty(n, dtype=np.float64)
+    es = np.empty((E, n), dtype=np.int64)
+    ee = np.empty((E, n), dtype=np.int64)
+    dev = np.empty(E, dtype=np.int64)
+    k = 0
+    prev_m = -1
+    prev_end = -1
+    unbounded0 = maxs[0] < 0
+    for i in range(n):
+        p = p0[i]
+        r = r0[i]
+        lo = p
+        good = True
+        for e in range(E):
+            es[e, k] = p
+            t = 0
+            d = 0
+            mx = maxs[e]
+            c = tol_center[e]
+            while luts[e, sym[r]]:
+                rend = start[r + 1]
+                take = rend - p
+                if mx >= 0 and take > mx - t:
+                    take = mx - t
+                if c >= 0:
+                    v = sym[r] - c
+                    d += take * (v if v >= 0 else -v)
+                t += take
+                p += take
+                if p == rend:
+                    r += 1
+                else:
+                    break
+                if mx >= 0 and t >= mx:
+                    break
+            ee[e, k] = es[e, k] + t
+            dev[e] = d
+            if t < mins[e]:
+                good = False
+                break
+        if not good:
+            continue
+        m = m0[i]
+        # rule 1: leftmost, non-overlapping; a match whose interval of starts [lo, hi]
+        # reaches past the previous match's end starts there (its first element shrinks)
+        hi = lo + (ee[0, k] - es[0, k]) - mins[0] if unbounded0 else lo
+        if m != prev_m:
+            prev_m = m
+            prev_end = -1
+        q = lo
+        if lo < prev_end:
+            if hi < prev_end:
+                continue
+            q = prev_end
+            es[0, k] = q
+            if tol_center[0] >= 0:
+                d = 0
+                for x in range(q, ee[0, k]):
+                    v = np.int64(symbols[x]) - tol_center[0]
+                    d += v if v >= 0 else -v
+                dev[0] = d
+        prev_end = p
+        tol = 0.0
+        for e in range(E):
+            if tol_eps[e] > 0:
+                tol = tol + dev[e] / tol_eps[e]
+        penalty = gap_weight * 0 + tol_weight * tol + 0.0
+        s = 1.0 - penalty / (p - q)
+        score[k] = s if s > 0.0 else 0.0
+        base = offsets[m]
+        motion[k] = m
+        st[k] = q - base
+        en[k] = p - 1 - base
+        for e in range(E):
+            es[e, k] -= base
+            ee[e, k] -= base + 1
+        k += 1
+    return motion[:k], st[:k], en[:k], score[:k], es[:, :k], ee[:, :k]
+
+
+@njit(cache=True, nogil=True)
 def run_starts(text, run_len, symbols, offsets, out, counts):  # pragma: no cover - compiled
     """Fill ``out`` (``[T + 1]``) with the first keyframe of every run position of a run
     text ``[T]`` (a separator: its motion's end, which is where the next motion's first run
@@ -281,6 +380,8 @@ def warm_up(kinds=None) -> None:
         for a in (sym, symbols, offsets, run_offsets):
             a.flags.writeable = writable
         walk_rows(sym, start, luts, one + 1, one - 1, one - 1, one, one)
+        single_piece(sym, start, symbols, offsets, luts, one + 1, one - 1, one - 1, np.zeros(1), one, one, one,
+                     0.5, 0.5)
         for cand in (one, np.zeros(1, dtype=np.int32), ro):  # anchors: int32 suffix-array slices or int64
             anchor_walk(cand, sym, start, luts, one + 1, one - 1, 0, True)
         run_len = np.array([1, 0], dtype=np.uint8)
