@@ -21,6 +21,7 @@ from dataclasses import replace
 from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import numpy as np
+from numba import njit
 
 from index.api import ElementMatch, Result, SearchPage, Searcher, make_element_match, make_result
 from keys.errors import MotionkeysError
@@ -61,6 +62,8 @@ def _atom_matches(atom: int, r: Result) -> list[ElementMatch]:
     top element (path ``"0"``) becomes ``"<atom>"``, ``"0.2"`` becomes ``"<atom>.2"``.
     Built with ``index.api.make_element_match`` (``dataclasses.replace`` per match was most
     of the fusion's time)."""
+    if atom == 0 and all(m.path == "0" or m.path.startswith("0.") for m in r.matches):
+        return list(r.matches)  # already under atom 0 (the frozen matches are shared, not copied)
     out = []
     mk, prefix = make_element_match, f"{atom}."
     for m in r.matches:
@@ -169,33 +172,148 @@ def _rank(per_atom: Sequence[dict[int, float]], covered: dict[int, int], limit: 
     return order, score, best
 
 
+@njit(cache=True, nogil=True)
+def _fuse_rows(motion, score, covered, atom, n_atoms, keyframes, alpha):  # pragma: no cover (compiled)
+    """:func:`_rank`'s arithmetic over every atom's per-motion rows (concatenated in atom
+    order): the rows sorted by motion (stable, so each motion's rows stay in atom order and
+    its scores add up in :func:`_rank`'s order), then per motion its summed score, discounted
+    by ``max(1, length / median) ** alpha`` (the median of ``keyframes`` as numpy computes it,
+    at least 1; ``keyframes`` empty: no discount) and divided by
+    ``n_atoms``, atoms matched, the first atom with its best score (``atom``: each row's atom), matched keyframes and
+    length (-1 unknown). ``rounded`` is that score rounded to 6 places, exactly as Python's
+    ``round`` where ``exact``; where the value lies within 1e-6 of a rounding midpoint (or
+    out of range) the caller rounds it with Python's own ``round``."""
+    order = np.argsort(motion, kind="mergesort")
+    n = len(motion)
+    median = max(np.median(keyframes.astype(np.float64)), 1.0) if len(keyframes) and n else 1.0
+    groups = 0
+    for i in range(n):
+        if i == 0 or motion[order[i]] != motion[order[i - 1]]:
+            groups += 1
+    ids = np.empty(groups, dtype=np.int64)
+    first = np.empty(groups, dtype=np.int64)
+    hits = np.zeros(groups, dtype=np.int64)
+    best_atom = np.empty(groups, dtype=np.int64)
+    matched = np.zeros(groups, dtype=np.int64)
+    length = np.full(groups, -1, dtype=np.int64)
+    value = np.zeros(groups)
+    rounded = np.zeros(groups)
+    exact = np.ones(groups, dtype=np.bool_)
+    g = -1
+    top = 0.0
+    for i in range(n):
+        row = order[i]
+        m = motion[row]
+        if i == 0 or m != motion[order[i - 1]]:
+            g += 1
+            ids[g] = m
+            first[g] = i
+            value[g] = 0.0
+            top = score[row]
+            best_atom[g] = atom[row]
+        elif score[row] > top:
+            top = score[row]
+            best_atom[g] = atom[row]
+        value[g] += score[row]
+        hits[g] += 1
+        matched[g] += covered[row]
+    for g in range(groups):
+        m = ids[g]
+        if len(keyframes) and 0 <= m < len(keyframes):
+            k = keyframes[m]
+            value[g] /= max(1.0, k / median) ** alpha
+            length[g] = k
+        v = value[g] / n_atoms
+        value[g] = v
+        y = v * 1e6
+        if not (0.0 <= y < 1e15):
+            exact[g] = False
+            continue
+        whole = np.floor(y)
+        frac = y - whole
+        if abs(frac - 0.5) < 1e-6:
+            exact[g] = False
+            continue
+        rounded[g] = (whole + 1.0 if frac > 0.5 else whole) / 1e6
+    return ids, first, order, hits, best_atom, matched, length, value, rounded, exact
+
+
+def rank_best(bests: Sequence["MotionBest | None"], *, keyframes: np.ndarray | None = None,
+              alpha: float = LENGTH_ALPHA) -> dict[str, np.ndarray]:
+    """The fusion's ranking (:func:`fuse_results`) of every motion any atom matched, from
+    each atom's per-motion best matches (``MotionBest``, one per atom; None = no results), as
+    arrays in rank order: ``motion`` (ids), ``score`` (fused, rounded to 6 places), ``hits``
+    (atoms matched), ``length`` (keyframes; -1 unknown), ``covered`` (keyframes the atoms'
+    matches span), ``best_atom`` (the first atom with the motion's best match, counting only
+    the atoms with results), and ``first``, ``rows`` (the motion's rows, in atom order, over
+    the atoms' rows end to end: ``rows[first[i]:first[i] + hits[i]]``).
+    Compiled (:func:`_fuse_rows`): the same scores and order as the per-motion dictionaries."""
+    present = [b for b in bests if b is not None and len(b.motion)]
+    n_atoms = max(len(bests), 1)
+    if present:
+        motion = np.concatenate([b.motion for b in present]).astype(np.int64, copy=False)
+        score = np.concatenate([b.score for b in present]).astype(np.float64, copy=False)
+        covered = np.concatenate([b.covered for b in present]).astype(np.int64, copy=False)
+        atom = np.repeat(np.arange(len(present)), [len(b.motion) for b in present])
+    else:
+        motion = covered = atom = np.zeros(0, dtype=np.int64)
+        score = np.zeros(0)
+    kf = np.zeros(0, dtype=np.int64) if keyframes is None else np.asarray(keyframes, dtype=np.int64)
+    ids, first, rows, hits, best_atom, matched, length, value, rounded, exact = _fuse_rows(
+        motion, score, covered, atom, n_atoms, kf, float(alpha))
+    if not exact.all():  # next to a rounding midpoint: Python's own round decides
+        for g in np.flatnonzero(~exact).tolist():
+            rounded[g] = round(float(value[g]), 6)
+    if (length >= 0).any():
+        unknown = np.where(length >= 0, length, _UNKNOWN_LENGTH)
+        order = np.lexsort((ids, -matched, unknown, -hits, -rounded))
+    else:  # lengths unknown: matched keyframes alone would favour long motions
+        order = np.lexsort((ids, -hits, -rounded))
+    return {"motion": ids[order], "score": rounded[order], "hits": hits[order], "length": length[order],
+            "covered": matched[order], "best_atom": best_atom[order], "first": first[order], "rows": rows}
+
+
 def fuse_best(bests: Sequence["MotionBest | None"], *, limit: int = 100, keyframes: np.ndarray | None = None,
-              alpha: float = LENGTH_ALPHA, rank_keys: list | None = None) -> list[Result]:
+              alpha: float = LENGTH_ALPHA, rank_keys: list | None = None,
+              ranking: dict | None = None) -> list[Result]:
     """:func:`fuse_results` from each atom's per-motion best matches
     (``index.query.evaluate.MotionBest``, one per atom; None = no results) instead of its
     result list: the same ranking, scores and fused results as ``fuse_results`` over the
-    atoms' whole ranked lists; ``Result``s are built only for the motions returned."""
-    per_atom: list[dict[int, float]] = []
-    row: list[dict[int, int]] = []
-    covered: dict[int, int] = {}
-    for b in bests:
-        if b is None:
-            per_atom.append({})
-            row.append({})
-            continue
-        ms, cov = b.motion.tolist(), b.covered.tolist()
-        per_atom.append(dict(zip(ms, b.score.tolist())))
-        row.append({m: i for i, m in enumerate(ms)})
-        for m, c in zip(ms, cov):
-            covered[m] = covered.get(m, 0) + c
-    order, score, best = _rank(per_atom, covered, limit, keyframes, alpha, rank_keys)
-    # the Results of the page's motions only: one gather per atom
-    chosen: list[dict[int, Result]] = []
-    for b, rows in zip(bests, row):
-        want = [m for m in order if m in rows]
-        got = b.results([rows[m] for m in want]) if want else []
-        chosen.append(dict(zip(want, got)))
-    return [_fused(chosen[best[m]][m], score[m], chosen, m) for m in order]
+    atoms' whole ranked lists; ``Result``s are built only for the motions returned.
+    ``ranking``, when a dict, receives :func:`rank_best`'s arrays: the whole ranking, of
+    which the results are the first ``limit``."""
+    ranked = rank_best(bests, keyframes=keyframes, alpha=alpha)
+    if ranking is not None:
+        ranking.update(ranked)
+    top = max(int(limit), 0)
+    motions = ranked["motion"][:top]
+    if rank_keys is not None:
+        lengths = [None if k < 0 else k for k in ranked["length"][:top].tolist()]
+        rank_keys.extend(zip(ranked["score"][:top].tolist(), ranked["hits"][:top].tolist(), lengths,
+                             ranked["covered"][:top].tolist()))
+    if not len(motions):
+        return []
+    # the Results of the page's motions only: one gather per atom, in page order
+    present = [(i, b) for i, b in enumerate(bests) if b is not None and len(b.motion)]
+    got: list[list] = [[] for _ in range(len(motions))]
+    for atom, b in present:
+        at = np.searchsorted(b.motion, motions)
+        at[at >= len(b.motion)] = 0
+        hit = np.flatnonzero(b.motion[at] == motions)
+        if len(hit):
+            for i, r in zip(hit.tolist(), b.results(at[hit])):
+                got[i].append((atom, r))
+    best_atom = [present[a][0] for a in ranked["best_atom"][:top].tolist()]
+    out = []
+    for pairs, score, best_at in zip(got, ranked["score"][:top].tolist(), best_atom):
+        matches: list[ElementMatch] = []
+        for atom, r in pairs:
+            matches += _atom_matches(atom, r)
+            if atom == best_at:
+                best = r
+        out.append(make_result(best.motion_id, best.motion_name, best.start_keyframe, best.end_keyframe,
+                               best.start_time, best.end_time, score, tuple(matches)))
+    return out
 
 
 def fuse_pages(pages: Sequence["SearchPage | None"], *, limit: int = 100, keyframes: np.ndarray | None = None,
@@ -247,7 +365,7 @@ def motion_best_fn(searcher) -> "Callable[[Any, float | None], MotionBest] | Non
 def fuse_search(searcher: Searcher, atoms: Sequence[Any], *, limit: int = 100,
                 atom_limit: int = DEFAULT_ATOM_LIMIT, keyframes: np.ndarray | None = None,
                 alpha: float = LENGTH_ALPHA, time_budget_s: float | None = None,
-                per_motion: bool = True) -> SearchPage:
+                per_motion: bool = True, ranking: bool = False) -> SearchPage:
     """The fused search of ``atoms`` (query texts or JSON trees) on ``searcher``, in process.
 
     This is what the server's ``fuse`` op runs. A searcher that holds the data
@@ -262,7 +380,10 @@ def fuse_search(searcher: Searcher, atoms: Sequence[Any], *, limit: int = 100,
     all atoms: each gets what the ones before it left. ``elapsed_ms`` is the wall time of the
     whole call, fusion included. An atom's error is raised as :class:`AtomError` naming it
     (its ``cause`` is the engine's error); a budget spent before an atom starts raises the
-    searcher's timeout through the atom's own search with a tiny budget.
+    searcher's timeout through the atom's own search with a tiny budget. ``ranking`` (per-motion
+    path only): ``stats["ranking"]`` holds :func:`rank_best`'s arrays, the whole ranking of
+    every motion matched, of which ``results`` are the first ``limit`` (what a benchmark
+    scores beyond the page without building a ``Result`` per motion).
     """
     t0 = time.perf_counter()
     deadline = None if time_budget_s is None else time.monotonic() + float(time_budget_s)
@@ -285,9 +406,11 @@ def fuse_search(searcher: Searcher, atoms: Sequence[Any], *, limit: int = 100,
         page = fuse_pages(pages, limit=limit, keyframes=keyframes, alpha=alpha)
     else:
         keys: list = []
-        fused = fuse_best(bests, limit=limit, keyframes=keyframes, alpha=alpha, rank_keys=keys)
-        motions = len(set().union(*(b.motion.tolist() for b in bests))) if bests else 0
-        page = SearchPage(tuple(fused), motions, 0, 0.0,
-                          {"atoms": len(atoms), "atom_totals": [b.total for b in bests], "atom_ms": times,
-                           "rank_keys": keys, "per_motion": True})
+        ranked: dict = {}
+        fused = fuse_best(bests, limit=limit, keyframes=keyframes, alpha=alpha, rank_keys=keys, ranking=ranked)
+        stats = {"atoms": len(atoms), "atom_totals": [b.total for b in bests], "atom_ms": times,
+                 "rank_keys": keys, "per_motion": True}
+        if ranking:
+            stats["ranking"] = ranked
+        page = SearchPage(tuple(fused), len(ranked["motion"]), 0, 0.0, stats)
     return replace(page, elapsed_ms=(time.perf_counter() - t0) * 1000.0)

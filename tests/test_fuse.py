@@ -226,3 +226,46 @@ def test_the_time_budget_is_shared_by_the_atoms():
     budgets.clear()
     fuse_search(Slow(), ["a", "b"])
     assert budgets == [None, None]
+
+
+# --- the compiled ranking --------------------------------------------------------------------
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.one_of(st.floats(-1.0, 2.0), st.integers(0, 10 ** 6).map(lambda k: (k + 0.5) / 1e6),
+                          st.sampled_from([1.25e-5, 0.1234565, 0.0000005, 2.5e9, 0.0, 1.0])),
+                min_size=1, max_size=20, unique=True))
+def test_ranked_scores_are_rounded_as_python_rounds(scores):
+    """A midpoint of the 6th decimal (and anything near one) goes to Python's own round."""
+    from index.fuse import rank_best
+
+    ms = np.arange(len(scores), dtype=np.int64)
+    b = MotionBest(ms, np.array(scores), ms, ms, np.ones(len(ms), dtype=np.int64), len(ms))
+    got = rank_best([b])
+    assert dict(zip(got["motion"].tolist(), got["score"].tolist())) == {i: round(s, 6) for i, s in enumerate(scores)}
+
+
+@settings(max_examples=150, deadline=None)
+@given(result_lists(), st.integers(0, 12), st.booleans())
+def test_the_whole_ranking_begins_with_the_page(lists, limit, discount):
+    keyframes = np.array([10, 20, 30, 40, 50, 60, 200, 80, 90, 10]) if discount else None
+    bests = [_motion_best(rs) for rs in lists]
+    ranking, keys, all_keys = {}, [], []
+    page = fuse_best(bests, limit=limit, keyframes=keyframes, rank_keys=keys, ranking=ranking)
+    every = fuse_results(lists, 100, keyframes, rank_keys=all_keys)
+    assert ranking["motion"].tolist() == [r.motion_id for r in every]
+    assert ranking["motion"][:limit].tolist() == [r.motion_id for r in page]
+    lengths = [None if k < 0 else k for k in ranking["length"].tolist()]
+    assert list(zip(ranking["score"].tolist(), ranking["hits"].tolist(), lengths,
+                    ranking["covered"].tolist())) == all_keys
+
+
+def test_fuse_search_reports_the_whole_ranking_when_asked(small):
+    idx, _ = small
+    kf = motion_keyframes(idx)
+    page = fuse_search(idx, ATOMS[:2], limit=3, keyframes=kf, ranking=True)
+    ranking = page.stats["ranking"]
+    assert len(ranking["motion"]) == page.total > 3
+    assert ranking["motion"][:3].tolist() == [r.motion_id for r in page.results]
+    whole = fuse_search(idx, ATOMS[:2], limit=1000, keyframes=kf)
+    assert ranking["motion"].tolist() == [r.motion_id for r in whole.results]
+    assert "ranking" not in whole.stats
