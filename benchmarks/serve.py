@@ -196,8 +196,9 @@ class ReplyChecker:
         return q, t_sent, right
 
 
-def start_server(index: Path, searcher: str, workers: int, budget_s: float) -> tuple[subprocess.Popen, str]:
-    cmd = [sys.executable, "-m", "server.cli", "serve", "--index", str(index), "--searcher", searcher,
+def start_server(index: Path, searcher: str, workers: int, budget_s: float,
+                 extra: tuple[str, ...] = ()) -> tuple[subprocess.Popen, str]:
+    cmd = [sys.executable, "-m", "server.cli", "serve", "--index", str(index), "--searcher", searcher, *extra,
            "--bind", "tcp://127.0.0.1:*", "--workers", str(workers), "--time-budget", str(budget_s),
            # deep enough that an open-loop catch-up burst (after the generator was descheduled)
            # shows as latency rather than as 'busy' refusals
@@ -356,6 +357,7 @@ def main() -> int:
     ap.add_argument("--clients", default="1,8,64")
     ap.add_argument("--rate", type=float, default=2000.0, help="open-loop rate (q/s in all) of the paced runs; 0: none")
     ap.add_argument("--backends", default="fake,index")
+    ap.add_argument("--pipeline", type=int, help="serve's --pipeline (default: serve's default)")
     ap.add_argument("--time-budget", type=float, default=2.0, help="the server's per-query budget (s)")
     ap.add_argument("--corpus", choices=("real", "synthetic"), default="real",
                     help="real: benchmarks/query.py's replicated real keys (falls back to synthetic without it)")
@@ -385,7 +387,8 @@ def main() -> int:
                       f"({'real keys' if real else 'synthetic'})", flush=True)
                 expected, baseline = expected_pages(index, mix)
                 searcher = "index.engine:open_index"
-            proc, endpoint = start_server(index, searcher, args.workers, args.time_budget)
+            extra = ("--pipeline", str(args.pipeline)) if args.pipeline else ()
+            proc, endpoint = start_server(index, searcher, args.workers, args.time_budget, extra)
             try:
                 for rate in modes:
                     for clients in levels:

@@ -57,7 +57,11 @@ _NOBLOCK, _SNDMORE_NOBLOCK = int(zmq.NOBLOCK), int(zmq.SNDMORE | zmq.NOBLOCK)
 class ServerConfig:
     """How to serve. ``searcher`` is the dependency-injection point: ``module:callable``
     called in each worker with ``index_path`` (default ``index.engine:open_index``; tests pass
-    ``server.fake:open_fake``). ``curve_dir``: serve with CURVE (see ``server.curve``)."""
+    ``server.fake:open_fake``). ``curve_dir``: serve with CURVE (see ``server.curve``).
+    ``pipeline``: jobs a worker holds at once (the one it runs and the next ones, so that it
+    never waits for the broker between two); ``steal_after_s``: how long a worker's job may
+    run before the jobs waiting behind it are taken back for another worker (and the worker
+    gets no new ones until it answers), so that a slow query holds up nobody else's."""
 
     index_path: str
     bind: str = "tcp://127.0.0.1:5555"
@@ -70,6 +74,8 @@ class ServerConfig:
     hard_grace_s: float = 1.0
     curve_dir: str | None = None
     allow_remote: bool = False
+    pipeline: int = 4
+    steal_after_s: float = 0.005
 
 
 @dataclass
@@ -79,7 +85,8 @@ class _Worker:
     proc: subprocess.Popen
     link: "channel.Channel | None"  # None once closed
     state: str = "starting"  # starting -> idle <-> busy -> stopping
-    job: "_Job | None" = None
+    jobs: "deque[_Job]" = field(default_factory=deque)  # sent, unanswered, in order: jobs[0] runs
+    head_since: float = 0.0  # when jobs[0] started, as the broker knows it (the reply before it)
     retiring: bool = False
     stop_sent: float = 0.0
 
@@ -90,7 +97,8 @@ class _Job:
     envelope: list[bytes]
     request: Request
     received: float
-    deadline: float = 0.0
+    deadline: float = 0.0  # kill the worker running it after this (its budget and a grace)
+    requeued: bool = False  # taken back once from a worker that died before it started
 
 
 @dataclass
@@ -150,8 +158,9 @@ class Server:
                 raise MotionkeysError(f"cannot bind {self.config.bind}: {exc}") from None
             self._poll_all = zmq.Poller()
             self._poll_backend = zmq.Poller()  # the same without the front end: while starting
+            self._poll_signals = zmq.Poller()  # signals only: the saturated broker's tick
             with _SignalPipe() as signals:
-                for poller in (self._poll_all, self._poll_backend):
+                for poller in (self._poll_all, self._poll_backend, self._poll_signals):
                     poller.register(signals.fileno, zmq.POLLIN)
                 self._poll_all.register(self._frontend, zmq.POLLIN)
                 if self._start(signals):
@@ -181,8 +190,8 @@ class Server:
         while not (self._draining and not self._in_flight and self._pending is None):
             self._poll(signals, frontend=True)
             if self._draining and time.monotonic() > self._drain_deadline:
-                for worker in list(self._in_flight.values()):
-                    self._fail_job(worker, "shutting_down", "server stopped before this query finished")
+                for worker in self._busy_workers():
+                    self._fail_jobs(worker, "shutting_down", "server stopped before this query finished")
                     self._kill(worker)
                 break
 
@@ -214,41 +223,43 @@ class Server:
     # --- the poll loop --------------------------------------------------------------------
 
     def _poll(self, signals: "_SignalPipe", frontend: bool) -> None:
-        # Saturated (queries queued and no worker idle), a new query could only join the
-        # queue: the broker then sleeps until a worker answers (or FRONTEND_EVERY_S passes) and
-        # reads the front end in a batch, instead of waking once more per request, whose CPU
-        # and preemptions the workers paid for (+6-8 % q/s, lower p99; benchmarks/serve.py).
-        saturated = frontend and self._queue and not self._has_idle_worker()
+        # Saturated (queries queued: every worker holds all the jobs it takes), nothing can be
+        # dispatched before a worker answers, and a worker has its next job already: the
+        # broker then sleeps a tick (SATURATED_TICK_S) and reads every worker's replies and the
+        # front end's requests in one batch, instead of waking once per reply and per request:
+        # each wake-up cost CPU and preempted a worker, whose query then ran on cold caches.
+        saturated = frontend and bool(self._queue)  # _dispatch left it so: no worker takes a job
         timeout = self._poll_timeout_ms()
         if saturated:
-            poller = self._poll_backend
-            timeout = min(timeout, max(0, int((self._frontend_due - time.monotonic()) * 1000) + 1))
-        else:
-            poller = self._poll_all if frontend else self._poll_backend
-        frontend_ready = False
-        for what, _ in poller.poll(timeout):
-            if what is self._frontend:
-                frontend_ready = frontend
-            elif what == signals.fileno:
+            for _ in self._poll_signals.poll(min(timeout, self.SATURATED_TICK_MS)):
                 for signum in signals.read():
                     self._on_signal(signum)
-            else:
-                worker = self._links.get(what)
-                if worker is not None:
+            for worker in list(self._links.values()):
+                if worker.link is not None:
                     self._read_worker(worker)
-        if saturated or frontend_ready:
-            self._frontend_due = time.monotonic() + self.FRONTEND_EVERY_S
             self._drain_frontend()
-        self._dispatch()
+        else:
+            poller = self._poll_all if frontend else self._poll_backend
+            frontend_ready = False
+            for what, _ in poller.poll(timeout):
+                if what is self._frontend:
+                    frontend_ready = frontend
+                elif what == signals.fileno:
+                    for signum in signals.read():
+                        self._on_signal(signum)
+                else:
+                    worker = self._links.get(what)
+                    if worker is not None:
+                        self._read_worker(worker)
+            if frontend_ready:
+                self._drain_frontend()
         self._check_deadlines()
+        self._dispatch()
 
-    #: the longest the front end goes unread while every worker is busy and queries wait: a
-    #: ping, an info or a refusal (busy, bad input) waits at most this long then
-    FRONTEND_EVERY_S = 0.002
-    _frontend_due = 0.0
-
-    def _has_idle_worker(self) -> bool:
-        return self._current is not None and any(w.state == "idle" for w in self._current.workers.values())
+    #: while saturated, how long the broker sleeps between two batches (ms): a reply waits
+    #: at most this long for the broker, and so do a ping, an info or a refusal (busy, bad
+    #: input); ``pipeline`` jobs per worker keep the workers busy meanwhile
+    SATURATED_TICK_MS = 1
 
     def _drain_frontend(self) -> None:
         """Read and handle the requests waiting on the front end: a bounded batch per turn, so
@@ -284,8 +295,10 @@ class Server:
     def _poll_timeout_ms(self) -> int:
         now = time.monotonic()
         wake = now + 0.25  # worker liveness checks
-        for worker in self._in_flight.values():
-            wake = min(wake, worker.job.deadline)
+        for worker in self._busy_workers():
+            wake = min(wake, worker.jobs[0].deadline)
+            if len(worker.jobs) > 1:
+                wake = min(wake, worker.head_since + self.config.steal_after_s)
         if self._draining:
             wake = min(wake, self._drain_deadline)
         return max(0, int((wake - now) * 1000) + 1)
@@ -376,37 +389,52 @@ class Server:
     # --- dispatch to workers --------------------------------------------------------------
 
     def _dispatch(self) -> None:
+        """Hand queued jobs to the current generation's workers: each to the worker holding the
+        fewest, up to ``pipeline`` each, none to a worker whose job has run longer than
+        ``steal_after_s``; what one worker gets at once goes in one write."""
         if self._current is None or not self._queue:
             return
-        idle = [w for w in self._current.workers.values() if w.state == "idle"]
         now = time.monotonic()
-        while self._queue and idle:
+        depth, stalled = self.config.pipeline, now - self.config.steal_after_s
+        open_ = [w for w in self._current.workers.values()
+                 if w.state in ("idle", "busy") and len(w.jobs) < depth and (not w.jobs or w.head_since > stalled)]
+        sends: dict[bytes, list[tuple[bytes, ...]]] = {}
+        while self._queue and open_:
             job = self._queue.popleft()
-            params = dict(job.request.params)
-            remaining = params["time_budget_s"] - (now - job.received)
+            request = job.request
+            budget = request.params["time_budget_s"]
+            remaining = budget - (now - job.received)
             if remaining <= 0:
                 self._reply(job.envelope, protocol.error_reply(
-                    job.request.id, "query_timeout", f"query waited {now - job.received:.3f} s in the queue, longer "
-                    f"than its time budget of {params['time_budget_s']:g} s", job.request.encoding))
+                    request.id, "query_timeout", f"query waited {now - job.received:.3f} s in the queue, longer "
+                    f"than its time budget of {budget:g} s", request.encoding))
                 continue
-            params["time_budget_s"] = remaining
-            try:
-                payload = protocol.dumps({"id": job.request.id, "op": job.request.op, "params": params,
-                                          "encoding": job.request.encoding})
+            try:  # the whole budget and when it started: the worker counts what it waits too
+                payload = protocol.dumps({"id": request.id, "op": request.op, "params": request.params,
+                                          "encoding": request.encoding, "t0": job.received})
             except (TypeError, ValueError) as exc:
                 self._reply(job.envelope, protocol.error_reply(
-                    job.request.id, "bad_request", f"query tree is not JSON data: {exc}", job.request.encoding))
+                    request.id, "bad_request", f"query tree is not JSON data: {exc}", request.encoding))
                 continue
-            worker = idle.pop()
+            worker = min(open_, key=lambda w: len(w.jobs))
+            if not worker.jobs:
+                worker.state, worker.head_since = "busy", now
             job.deadline = now + remaining + max(self.config.hard_grace_s, 0.5 * remaining)
-            worker.state, worker.job = "busy", job
+            worker.jobs.append(job)
             self._in_flight[job.token] = worker
+            sends.setdefault(worker.ident, []).append((b"J", job.token, payload))
+            if len(worker.jobs) >= depth:
+                open_.remove(worker)
+        for ident, messages in sends.items():
+            worker = self._current.workers[ident]
             try:
-                worker.link.send(b"J", job.token, payload)
-            except ChannelClosed as exc:  # it died since we last heard: the job goes to another
-                self._in_flight.pop(job.token, None)
-                worker.job = None
-                self._queue.appendleft(job)
+                worker.link.send_many(messages)
+            except ChannelClosed as exc:  # it died since we last heard: these jobs go to another
+                sent = len(messages)
+                unsent = [worker.jobs.pop() for _ in range(sent)][::-1]
+                for job in unsent:
+                    del self._in_flight[job.token]
+                self._queue.extendleft(reversed(unsent))
                 self._on_worker_lost(worker, f"worker unreachable ({exc})")
 
     def _on_backend(self, worker: "_Worker", message: bytes) -> None:
@@ -414,13 +442,18 @@ class Server:
             return
         kind = message[:1]
         if kind == b"D":
-            busy = self._in_flight.pop(message[1:9], None)
-            if busy is not worker:  # a reply we already gave up on
+            worker.head_since = time.monotonic()  # it starts its next job now
+            token = message[1:9]
+            if self._in_flight.get(token) is not worker:  # one we gave up on (timed out, taken back)
                 return
-            self._reply(worker.job.envelope, message[9:])
-            worker.state, worker.job = "idle", None
-            if worker.retiring:
-                self._stop(worker)
+            del self._in_flight[token]
+            jobs = worker.jobs
+            job = jobs.popleft() if jobs[0].token == token else _remove(jobs, token)
+            self._reply(job.envelope, message[9:])
+            if not jobs:
+                worker.state = "idle"
+                if worker.retiring:
+                    self._stop(worker)
         elif kind == b"R":
             doc = protocol.loads(message[1:], "json")
             worker.state = "idle"
@@ -528,12 +561,14 @@ class Server:
 
     def _check_deadlines(self) -> None:
         now = time.monotonic()
-        for worker in list(self._in_flight.values()):
-            if now > worker.job.deadline:
-                budget = worker.job.request.params["time_budget_s"]
-                self._fail_job(worker, "query_timeout", f"query ran past its time budget of {budget:g} s and was "
-                                                  "stopped")
+        for worker in self._busy_workers():
+            if now > worker.jobs[0].deadline:
+                budget = worker.jobs[0].request.params["time_budget_s"]
+                self._fail_jobs(worker, "query_timeout", f"query ran past its time budget of {budget:g} s and was "
+                                                   "stopped")
                 self._on_worker_lost(worker, "killed after overrunning its time budget", kill=True)
+            elif len(worker.jobs) > 1 and now - worker.head_since > self.config.steal_after_s:
+                self._take_back(worker)
         pending = self._pending
         if pending is not None and now - pending.started > self.config.start_timeout_s:
             self._abandon(pending, "reload_failed",
@@ -553,11 +588,41 @@ class Server:
             if len(self._current.workers) < self.config.workers:
                 self._spawn(self._current, next(self._slots))
 
-    def _fail_job(self, worker: _Worker, code: str, message: str) -> None:
-        job = worker.job
-        if job is not None and self._in_flight.pop(job.token, None) is worker:
-            self._reply(job.envelope, protocol.error_reply(job.request.id, code, message, job.request.encoding))
-        worker.job = None
+    def _busy_workers(self) -> list[_Worker]:
+        """Every worker holding jobs (each once)."""
+        return list({id(w): w for w in self._in_flight.values()}.values())
+
+    def _fail_jobs(self, worker: _Worker, code: str, message: str) -> None:
+        """Answer the job ``worker`` runs with an error; the ones waiting behind it (never
+        started) go back to the front of the queue, once (or get ``shutting_down`` while the
+        server stops). The worker holds none afterwards."""
+        jobs, worker.jobs = worker.jobs, deque()
+        again = []
+        for i, job in enumerate(jobs):
+            if self._in_flight.get(job.token) is not worker:
+                continue
+            del self._in_flight[job.token]
+            if i > 0 and self._draining:
+                self._reply(job.envelope, protocol.error_reply(job.request.id, "shutting_down",
+                                                               "server is stopping", job.request.encoding))
+            elif i > 0 and not job.requeued:
+                job.requeued = True
+                again.append(job)
+            else:
+                self._reply(job.envelope, protocol.error_reply(job.request.id, code, message, job.request.encoding))
+        self._queue.extendleft(reversed(again))
+
+    def _take_back(self, worker: _Worker) -> None:
+        """The jobs waiting behind ``worker``'s long-running one go back to the front of the
+        queue (for the other workers); the worker is told to drop them ("C")."""
+        waiting = [worker.jobs.pop() for _ in range(len(worker.jobs) - 1)][::-1]
+        for job in waiting:
+            del self._in_flight[job.token]
+        self._queue.extendleft(reversed(waiting))
+        try:
+            worker.link.send(b"C", *(job.token for job in waiting))
+        except ChannelClosed as exc:
+            self._on_worker_lost(worker, f"worker unreachable ({exc})")
 
     def _on_worker_lost(self, worker: _Worker, reason: str, kill: bool = False) -> None:
         """A worker failed to start, died, or was killed: answer its query, forget it, and
@@ -567,7 +632,7 @@ class Server:
         failed_start = worker.state in ("starting", "failed")
         if kill:
             self._kill(worker)
-        self._fail_job(worker, "internal", f"the worker answering this query died ({reason})")
+        self._fail_jobs(worker, "internal", f"the worker answering this query died ({reason})")
         worker.state = "gone"
         gen = self._generation_of(worker)
         if gen is None:
@@ -613,6 +678,15 @@ class Server:
         return workers
 
     _last_failure = "no worker started"
+
+
+def _remove(jobs: "deque[_Job]", token: bytes) -> _Job:
+    """Remove and return the job of ``token`` from ``jobs`` (it is there)."""
+    for job in jobs:
+        if job.token == token:
+            jobs.remove(job)
+            return job
+    raise KeyError(token)
 
 
 class _SignalPipe:

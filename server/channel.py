@@ -9,7 +9,8 @@ when the other has gone (end of file): a worker whose broker died exits, and the
 a dead worker without waiting for its next liveness check.
 
 The broker's end is non-blocking and read whenever its poller says so (``read_messages``);
-the worker's end blocks (``recv``), one job at a time.
+the worker's end blocks, and reads with ``read_messages(wait=...)``: without waiting while it
+has jobs queued (to pick up what else came meanwhile), waiting when it has none.
 """
 from __future__ import annotations
 
@@ -52,7 +53,18 @@ class Channel:
         """Write one message made of ``parts`` (joined; scatter-gather, no copy). On a
         non-blocking end whose peer has stopped reading, waits up to 2 s, then raises
         ``ChannelClosed``: a peer that reads nothing for that long is wedged."""
-        data = [_HEADER.pack(sum(map(len, parts))), *parts]
+        self._write([_HEADER.pack(sum(map(len, parts))), *parts])
+
+    def send_many(self, messages: list[tuple[bytes, ...]]) -> None:
+        """Write several messages (each a tuple of parts, as for ``send``) with one system
+        call: what the broker hands a worker at once costs one write, not one per job."""
+        data = []
+        for parts in messages:
+            data.append(_HEADER.pack(sum(map(len, parts))))
+            data.extend(parts)
+        self._write(data)
+
+    def _write(self, data: list[bytes]) -> None:
         total = sum(map(len, data))
         try:
             sent = self.sock.sendmsg(data)
@@ -71,28 +83,43 @@ class Channel:
             finally:
                 self.sock.settimeout(blocking)
 
-    def read_messages(self) -> list[bytes]:
-        """Every complete message readable now (non-blocking end); raises ``ChannelClosed``
-        at end of file. Reads into one reusable buffer (a fresh 256 kB ``recv`` per read would
-        be an mmap and page faults each time); an incomplete message waits in ``_partial``
-        until all its bytes are there, so a large one is joined once."""
-        try:
-            n = self.sock.recv_into(self._view)
-        except (BlockingIOError, InterruptedError):
-            return []
-        except OSError as exc:
-            raise ChannelClosed(str(exc)) from None
-        if not n:
-            raise ChannelClosed("end of file")
+    def read_messages(self, wait: bool = False) -> list[bytes]:
+        """Every complete message readable now; raises ``ChannelClosed`` at end of file (once
+        the messages before it have been returned). ``wait`` (a blocking end only): sleep until
+        some bytes come first; without it the read never blocks, and [] means nothing (or only
+        part of a message) has come. Reads into one reusable buffer (a fresh 256 kB ``recv``
+        per read would be an mmap and page faults each time), again while a read fills it, so
+        that everything queued is read at once (a broker that reads its workers once a tick
+        must not leave replies behind for the next); an incomplete message waits in
+        ``_partial`` until all its bytes are there, so a large one is joined once."""
+        messages: list[bytes] = []
+        flags = 0 if wait else socket.MSG_DONTWAIT
+        while True:
+            try:
+                n = self.sock.recv_into(self._view, 0, flags)
+            except (BlockingIOError, InterruptedError):
+                return messages
+            except OSError as exc:
+                raise ChannelClosed(str(exc)) from None
+            if not n:
+                if messages:
+                    return messages
+                raise ChannelClosed("end of file")
+            self._split(n, messages)
+            if n < len(self._view):
+                return messages
+            flags = socket.MSG_DONTWAIT
+
+    def _split(self, n: int, messages: list[bytes]) -> None:
+        """Append the messages completed by the ``n`` bytes just read into the buffer."""
         data: bytes | memoryview = self._view[:n]
         if self._partial:
             self._partial.append(bytes(data))
             self._have += n
             if self._have < self._need:
-                return []
+                return
             data = b"".join(self._partial)
             self._partial = []
-        messages = []
         start, end = 0, len(data)
         need = 4
         while end - start >= 4:
@@ -107,7 +134,6 @@ class Channel:
         if start < end:  # the beginning of the next message
             self._partial = [bytes(data[start:])]
             self._have, self._need = end - start, need
-        return messages
 
     def recv(self) -> bytes:
         """The next message (blocking end); raises ``ChannelClosed`` at end of file."""

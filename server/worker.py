@@ -8,11 +8,20 @@ a time (``server.channel``):
     worker -> broker   "R" + json{generation, pid, info}      index opened (ready)
                        "F" + json{code, message}              index refused; the worker exits
                        "D" + token + reply-frame              one job done
-    broker -> worker   "J" + token + json{id, op, params, encoding}   one job (token: 8 bytes;
-                                                              op "query" or "fuse")
+    broker -> worker   "J" + token + json{id, op, params, encoding, t0}   one job (token: 8
+                                                              bytes; op "query" or "fuse")
+                       "C" + token...                         take these jobs back (not started)
                        "S"                                    finish and exit (stop)
 
-One message each way: a query costs the broker and the worker one write and one read each.
+The broker may hand a worker its next job(s) while it still runs one (``ServerConfig.
+pipeline``): the worker then goes from one job to the next without sleeping in between (a
+query that starts on a core whose caches the broker and the load have just used costs ~40 %
+more), and a reply and the next job cost one read and one write. Jobs run in the order they
+came; before each, the worker reads whatever else has come without waiting, so a "C" (the
+broker gave a job that waited behind a slow query to another worker) removes it before it
+starts. A job's time budget counts from ``t0``, when the broker received the request
+(``time.monotonic()``, one clock for every process of the machine): time spent waiting here
+is part of it, and a job whose budget is gone before it starts gets ``query_timeout``.
 
 Workers ignore SIGINT/SIGTERM/SIGHUP: the broker decides when they stop (a Ctrl-C reaches
 the whole process group, and in-flight queries must still be answered), and a worker whose
@@ -28,6 +37,8 @@ import os
 import signal
 import socket
 import sys
+import time
+from collections import deque
 from typing import Any, Callable
 
 import numpy as np
@@ -81,6 +92,22 @@ def answer(searcher: Any, job: dict, keyframes: Any = None) -> bytes:
         return protocol.error_reply(request_id, code, message, encoding)
 
 
+def run_job(searcher: Any, payload: bytes, keyframes: Any = None) -> bytes:
+    """The reply frame of one job as the broker sends it (``J``'s JSON: the request's ``id``,
+    ``op``, ``encoding``, its ``params`` with the whole ``time_budget_s``, and ``t0``): its budget
+    counts from ``t0``; a job that has used it all waiting gets ``query_timeout`` unrun."""
+    job = protocol.loads(payload, "json")
+    params = job["params"]
+    budget = params["time_budget_s"]
+    waited = time.monotonic() - job.get("t0", time.monotonic())
+    if waited >= budget:
+        return protocol.error_reply(job.get("id"), "query_timeout", f"query waited {waited:.3f} s in the queue, "
+                                    f"longer than its time budget of {budget:g} s", job.get("encoding", "json"))
+    if waited > 0:
+        params["time_budget_s"] = budget - waited
+    return answer(searcher, job, keyframes)
+
+
 def serve(fd: int, identity: str, searcher_spec: str, index_path: str, generation: int) -> int:
     """Open the index, report READY (or FAILED), then answer jobs until STOP (or until the
     broker has gone)."""
@@ -101,13 +128,20 @@ def serve(fd: int, identity: str, searcher_spec: str, index_path: str, generatio
             link.send(b"F", protocol.dumps({"code": code, "message": message}))
             return 1
         link.send(b"R", ready)
+        jobs: deque[bytes] = deque()  # "J" messages not started yet, in order
         while True:
-            message = link.recv()
-            if message[:1] == b"S":
-                return 0
-            if message[:1] == b"J":
-                reply = answer(searcher, protocol.loads(message[9:], "json"), keyframes)
-                link.send(b"D", message[1:9], reply)
+            for message in link.read_messages(wait=not jobs):
+                kind = message[:1]
+                if kind == b"J":
+                    jobs.append(message)
+                elif kind == b"C":
+                    taken = {message[i:i + 8] for i in range(1, len(message), 8)}
+                    jobs = deque(m for m in jobs if m[1:9] not in taken)
+                elif kind == b"S":
+                    return 0
+            if jobs:
+                message = jobs.popleft()
+                link.send(b"D", message[1:9], run_job(searcher, message[9:], keyframes))
     except ChannelClosed:  # the broker died without telling us
         log.warning("broker gone; worker %s exits", identity)
         return 0

@@ -752,7 +752,7 @@ class _ChunkedSocket:
     def __init__(self, chunks: list[bytes]):
         self.chunks = list(chunks)
 
-    def recv_into(self, view: memoryview) -> int:
+    def recv_into(self, view: memoryview, nbytes: int = 0, flags: int = 0) -> int:
         if not self.chunks:
             return 0
         chunk = self.chunks.pop(0)
@@ -812,3 +812,104 @@ def test_ping_and_refusals_do_not_wait_while_every_worker_is_busy(fakes):
         assert took["queued"][1].ok and took["queued2"][1].ok and took["queued"][0] > 0.4
     finally:
         served.stop()
+
+
+# --- pipelined workers: each holds its next jobs (--pipeline) ------------------------------
+
+def _burst(endpoint: str, requests: list[tuple[str, str]], timeout_s: float = 5.0) -> dict:
+    """Send ``(id, query text)`` requests back to back on one socket; {id: (seconds, Reply)}."""
+    sock = _connect(endpoint)
+    t0 = time.monotonic()
+    for rid, q in requests:
+        sock.send_multipart([b"", protocol.encode_request(rid, "query", {"q": q})])
+    got = {}
+    while len(got) < len(requests) and sock.poll(int(timeout_s * 1000)):
+        reply = protocol.decode_reply(sock.recv_multipart()[-1])
+        got[reply.id] = (time.monotonic() - t0, reply)
+    sock.close()
+    return got
+
+
+def test_queries_queued_behind_a_slow_one_in_a_worker_go_to_another(fakes):
+    served = Served(fakes["a"], "--pipeline", "4", workers=2)
+    try:
+        quick = [(f"q{i}", f"quick {i}") for i in range(9)]
+        got = _burst(served.endpoint, [("slow", "sleep 1.0"), *quick])
+        assert got["slow"][1].ok and got["slow"][0] > 0.9
+        for rid, q in quick:  # some were handed to the slow query's worker and taken back
+            seconds, reply = got[rid]
+            assert reply.ok and reply.result["total"] == results_for("A", q).total and seconds < 0.5, (rid, seconds)
+    finally:
+        served.stop()
+
+
+def test_jobs_a_crashed_worker_had_not_started_are_answered_by_another(fakes):
+    served = Served(fakes["a"], "--pipeline", "4", workers=2)
+    try:
+        quick = [(f"q{i}", f"quick {i}") for i in range(7)]
+        got = _burst(served.endpoint, [("crash", "crash"), *quick])
+        assert got["crash"][1].code == "internal" and "died" in got["crash"][1].message
+        for rid, q in quick:
+            assert got[rid][1].ok and got[rid][1].result["total"] == results_for("A", q).total, got[rid]
+    finally:
+        served.stop()
+
+
+def _job(request_id: str, q: str, budget_s: float = 1.0, **extra) -> bytes:
+    return protocol.dumps({"id": request_id, "op": "query", "params": {"q": q, "limit": 3, "offset": 0,
+                                                                      "time_budget_s": budget_s}, **extra})
+
+
+def test_a_job_s_budget_counts_from_when_the_broker_received_it(fakes):
+    from server.fake import open_fake
+    from server.worker import run_job
+
+    fake = open_fake(fakes["a"])
+    ok = protocol.decode_reply(run_job(fake, _job("a", "hello", 1.0, t0=time.monotonic())))
+    assert ok.ok and ok.result["total"] == results_for("A", "hello", 3).total
+    waited = protocol.decode_reply(run_job(fake, _job("b", "hello", 1.0, t0=time.monotonic() - 1.5)))
+    assert waited.code == "query_timeout" and "waited 1.5" in waited.message and waited.id == "b"
+    t0 = time.monotonic()  # 0.8 s of its 1 s gone: a 0.5 s query now overruns what is left
+    late = protocol.decode_reply(run_job(fake, _job("c", "sleep 0.5", 1.0, t0=time.monotonic() - 0.8)))
+    assert late.code == "query_timeout" and time.monotonic() - t0 < 0.45
+
+
+def test_a_worker_runs_its_jobs_in_order_and_drops_the_ones_taken_back(fakes):
+    link, theirs = channel.pair()
+    cmd = [sys.executable, "-m", "server.worker", "--fd", str(theirs.fileno()), "--identity", "t2",
+           "--searcher", "server.fake:open_fake", "--index", str(fakes["a"]), "--generation", "1"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, pass_fds=(theirs.fileno(),))
+    theirs.close()
+    try:
+        assert read_all(link, 1, timeout=20)[0][:1] == b"R"
+        link.send_many([(b"J", b"token001", _job("s", "sleep 0.4")), (b"J", b"token002", _job("a", "a")),
+                        (b"J", b"token003", _job("b", "b")), (b"J", b"token004", _job("c", "c"))])
+        link.send(b"C", b"token002", b"token004")  # arrives while the first one runs
+        done = read_all(link, 2) + read_all(link, 1, timeout=0.5)
+        assert [m[:9] for m in done] == [b"Dtoken001", b"Dtoken003"]
+        assert [protocol.decode_reply(m[9:]).id for m in done] == ["s", "b"]
+        link.send(b"S")
+        assert proc.wait(5) == 0
+    finally:
+        link.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_channel_reads_everything_queued_in_one_call_and_can_wait():
+    link, theirs = channel.pair()
+    peer = channel.Channel(theirs)
+    messages = [bytes([i]) * 30_000 for i in range(6)]  # more than the read buffer holds
+    peer.send_many([(m[:5], m[5:]) for m in messages])
+    time.sleep(0.05)
+    assert link.read_messages() == messages
+    assert link.read_messages() == []  # nothing more, and the non-blocking read does not wait
+    threading.Timer(0.2, lambda: link.send(b"late")).start()
+    t0 = time.monotonic()
+    assert peer.read_messages(wait=True) == [b"late"] and time.monotonic() - t0 > 0.15
+    assert peer.read_messages() == []  # a blocking end read without waiting returns at once
+    link.close()
+    with pytest.raises(channel.ChannelClosed):
+        peer.read_messages(wait=True)
+    peer.close()
