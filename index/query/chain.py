@@ -39,7 +39,7 @@ import numpy as np
 from index.query import ast
 from index.query.regexgen import split_at_gaps
 from index.query.sets import sorted_unique
-from index.query.walk import anchor_walk, greedy_rows, motion_of, run_starts, single_piece, walk_rows
+from index.query.walk import anchor_walk, greedy_rows, motion_of, run_starts, set_runs, single_piece, walk_rows
 
 #: score weights: the same as compile.py's (imported there from here would be circular)
 GAP_WEIGHT = 0.5
@@ -294,16 +294,6 @@ def _walk_piece(piece: Piece, ra: RunArrays, p, r):
     return alive, end, end_r, [(starts[k], taken[k], dev[k]) for k in range(len(mins))]
 
 
-def _motion_runs(ra: RunArrays, motions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Every run position of ``motions`` (sorted int64; separators left out) and its motion."""
-    a, b = ra.run_offsets[motions], ra.run_offsets[motions + 1] - 1
-    n = b - a
-    tot = int(n.sum())
-    if not tot:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    return np.repeat(a - np.cumsum(n) + n, n) + np.arange(tot, dtype=np.int64), np.repeat(motions, n)
-
-
 def _anchored_starts(piece: Piece, ra: RunArrays, mask: np.ndarray, nruns: int) -> np.ndarray | None:
     """The stretch starts of ``piece``'s unbounded first element from which the piece can
     match, found from the suffix index: None when the candidate motions have fewer runs than
@@ -367,16 +357,14 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray, mask: np.ndar
         if runs is not None:
             mo = ra.motion_of(runs)
     if runs is None:
-        rr, mo = _motion_runs(ra, motions)
-        inset = e0.lut[ra.sym[rr]]
-        if e0.unbounded:
-            prev_in = np.zeros(len(rr), dtype=bool)
-            if len(rr):
-                prev_in[1:] = inset[:-1] & (rr[1:] == rr[:-1] + 1)
-            sel = inset & ~prev_in
-        else:
-            sel = inset
-        runs, mo = rr[sel], mo[sel]
+        # the candidate motions' runs of the set, in one compiled pass (``walk.set_runs``):
+        # stretch starts, or every keyframe of the set's runs when the first element is bounded
+        pos, runs, mo = set_runs(ra.run_offsets, ra.sym, ra.start, e0.lut, np.ascontiguousarray(motions, dtype=np.int64),
+                                 e0.unbounded)
+        if first and before and not e0.unbounded:
+            keep = pos - ra.offsets[mo] >= before
+            pos, runs, mo = pos[keep], runs[keep], mo[keep]
+        return pos, runs, mo
     lo = ra.run_start(runs)
     if e0.unbounded:
         return lo, runs, mo  # the walk finds where the interval ends (``_PieceMatches``)

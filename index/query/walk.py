@@ -271,6 +271,43 @@ def single_piece(sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol
 
 
 @njit(cache=True, nogil=True)
+def set_runs(run_offsets, sym, start, lut, motions, unbounded):  # pragma: no cover - compiled
+    """The places where a piece whose first element has the set ``lut`` can start, in the
+    runs of ``motions`` (sorted int64): with ``unbounded`` the first run of every stretch of
+    the set (a run of it whose previous run in the motion is not), else every keyframe of
+    every run of it. Returns (keyframes, their runs, their motions), int64, in order: one
+    pass over the motions' runs (``chain.piece_starts``), counted first, then filled."""
+    n = 0
+    for i in range(motions.shape[0]):
+        m = motions[i]
+        prev = False
+        for r in range(run_offsets[m], run_offsets[m + 1] - 1):
+            inn = lut[sym[r]]
+            if inn and not (unbounded and prev):
+                n += 1 if unbounded else start[r + 1] - start[r]
+            prev = inn
+    pos = np.empty(n, dtype=np.int64)
+    runs = np.empty(n, dtype=np.int64)
+    mo = np.empty(n, dtype=np.int64)
+    k = 0
+    for i in range(motions.shape[0]):
+        m = motions[i]
+        prev = False
+        for r in range(run_offsets[m], run_offsets[m + 1] - 1):
+            inn = lut[sym[r]]
+            if inn and not (unbounded and prev):
+                a = np.int64(start[r])
+                b = a + 1 if unbounded else np.int64(start[r + 1])
+                for x in range(a, b):
+                    pos[k] = x
+                    runs[k] = r
+                    mo[k] = m
+                    k += 1
+            prev = inn
+    return pos, runs, mo
+
+
+@njit(cache=True, nogil=True)
 def run_starts(text, run_len, symbols, offsets, out, counts):  # pragma: no cover - compiled
     """Fill ``out`` (``[T + 1]``) with the first keyframe of every run position of a run
     text ``[T]`` (a separator: its motion's end, which is where the next motion's first run
@@ -388,4 +425,6 @@ def warm_up(kinds=None) -> None:
         run_len.flags.writeable = writable
         run_starts(sym, run_len, symbols, offsets, np.zeros(3, dtype=np.int32), np.zeros(1, dtype=np.int64))
         motion_of(run_offsets, one)
+        for unbounded in (True, False):
+            set_runs(run_offsets, sym, start, luts[0], one, unbounded)
         symbol_counts(symbols, 1)
