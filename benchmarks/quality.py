@@ -314,25 +314,38 @@ def normalised_features(positions: np.ndarray, fps: float, step: int, with_veloc
     return np.ascontiguousarray(feats[::step])
 
 
-def run_dtw(name, features: list[np.ndarray], spans: list[tuple[int, int]], queries: list[int]) -> Run:
+def dtw_span(sequences, stillness: float, step: int) -> tuple[int, int]:
+    """The query clip's DTW frames (every ``step``-th) over its active span: the stillness at
+    both ends trimmed as the motion-key query trims it (``capture.querybuild.active_span``)."""
+    a, b = active_span(sequences, stillness)
+    frames = next(iter(sequences.values())).frames
+    return (int(frames[a]) // step, int(frames[b]) // step) if b >= a else (0, 10**9)
+
+
+def run_dtw(name, features: list[np.ndarray], sequences: list, queries: list[int], *, stillness: float,
+            step: int) -> Run:
     """Subsequence DTW of each (trimmed) query clip against every other whole clip; rank by
-    the best matching-function value (DTW distance per query frame)."""
+    the best matching-function value (DTW distance per query frame). Timed as the fused
+    search is, from the clip's per-frame data (its features here, its key sequences there;
+    both computed as frames arrive on the live path) to the ranked list: the trimming to the
+    active span (:func:`dtw_span`), every alignment, and the ranking."""
     from dtaidistance.subsequence.dtw import subsequence_alignment
 
     ranked, seconds = [], []
     for q in queries:
-        a, b = spans[q]
-        query = features[q][a:b + 1]
         t0 = time.perf_counter()
+        a, b = dtw_span(sequences[q], stillness, step)
+        query = features[q][a:b + 1]
         dist = np.full(len(features), np.inf)
         for m, series in enumerate(features):
             if m == q:
                 continue
             sa = subsequence_alignment(query, series, use_c=True)
             dist[m] = float(np.min(sa.matching_function()))
-        seconds.append(time.perf_counter() - t0)
         order = np.argsort(dist, kind="stable")
-        ranked.append([int(m) for m in order if m != q and np.isfinite(dist[m])])
+        ids = [int(m) for m in order if m != q and np.isfinite(dist[m])]
+        seconds.append(time.perf_counter() - t0)
+        ranked.append(ids)
     return Run(name, ranked, seconds)
 
 
@@ -377,16 +390,18 @@ def run_perform_live(name, searcher, alphabets, clips, queries, *, limit, tolera
                 return None
 
         def fuse_fn(atoms, *, limit, atom_limit, length_alpha):
-            # in process as the server's ``fuse`` op runs it (index.fuse.fuse_search)
+            # in process as the server's ``fuse`` op runs it (index.fuse.fuse_search), with the
+            # whole ranking beside perform's page (scored as run_fused scores it)
             try:
                 return fuse_search(searcher, atoms, limit=limit, atom_limit=atom_limit,
-                                   keyframes=None if length_alpha is None else stats.keyframes)
+                                   keyframes=None if length_alpha is None else stats.keyframes, ranking=True)
             except MotionkeysError as exc:
                 log.debug("live query %d failed: %s", q, exc)
                 return None
 
-        performer = Performer(alphabets, query_fn, tolerance=tolerance, edits=edits, stats=stats, limit=limit,
-                              fuse_fn=None if page_fusion else fuse_fn)
+        forget_queries(searcher)  # cold, as run_fused
+        performer = Performer(alphabets, query_fn, tolerance=tolerance, edits=edits, stats=stats,
+                              limit=limit if page_fusion else PERFORM_PAGE, fuse_fn=None if page_fusion else fuse_fn)
         done = [r for r in performer.run(frames) if r.page is not None]
         splits += len(done) > 1
         if not done:
@@ -396,7 +411,7 @@ def run_perform_live(name, searcher, alphabets, clips, queries, *, limit, tolera
             seconds.append(0.0)
             continue
         best = max(range(len(done)), key=lambda i: done[i].frames)
-        ids, sc = ranked_scored(done[best].page.results, q, page_rank_keys(done[best].page))
+        ids, sc = ranked_from_page(done[best].page, q, limit)
         ranked.append(ids)
         scores.append(sc)
         seconds.append(done[best].timings.get("query_ms", 0.0) / 1000)
@@ -423,39 +438,85 @@ def live_sequences(motion: Motion, registry, alphabets, seed: int, denoise=DEFAU
     return ex.sequences()
 
 
+#: the results ``motionkeys perform`` prints per performance (its ``--limit``): the fused
+#: search builds this page of ``Result``s; the ranking beyond it is scored as arrays
+PERFORM_PAGE = 10
+
+
+def forget_queries(searcher) -> None:
+    """Empty the engine's per-process memo of compiled queries and factor lookups
+    (``index.engine.Index._compiled`` and ``IndexSource._cache``; the oracle has none), so
+    that a timed query compiles and looks up its atoms as a new performance's would: the
+    171 queries' 398 atoms are only 143 different texts, and DTW keeps nothing between
+    queries. Reaches into the engine's private attributes: measurement only."""
+    compiled = getattr(searcher, "_compiled", None)
+    source = getattr(searcher, "source", None)
+    if compiled is None and type(searcher).__name__ == "Index":
+        log.warning("index.engine.Index has no _compiled memo any more: cold timings are not cold")
+    if compiled is not None:
+        compiled.clear()
+    cache = getattr(source, "_cache", None)
+    if cache is not None:
+        cache.clear()
+        source._cache_bytes = 0
+
+
+def ranked_from_page(page, self_id: int, limit: int) -> tuple[list[int], list]:
+    """A fused page's ranked motion ids without ``self_id`` (at most ``limit``) and their rank
+    keys: from its whole ranking (``stats["ranking"]``, ``index.fuse.fuse_search(ranking=True)``)
+    when it has one, else from its results."""
+    ranking = page.stats.get("ranking") if page is not None else None
+    if ranking is None:
+        return ranked_scored(page.results if page is not None else (), self_id,
+                             page_rank_keys(page) if page is not None else None)
+    n = limit + 1  # one more: the query itself may be among them
+    lengths = [None if k < 0 else k for k in ranking["length"][:n].tolist()]
+    keys = list(zip(ranking["score"][:n].tolist(), ranking["hits"][:n].tolist(), lengths,
+                    ranking["covered"][:n].tolist()))
+    ids, scores = [], []
+    for m, k in zip(ranking["motion"][:n].tolist(), keys):
+        if m != self_id and len(ids) < limit:
+            ids.append(m)
+            scores.append(k)
+    return ids, scores
+
+
 def run_fused(name, searcher, sequences_per_query, alphabets, queries, *, n_keys, params, stats, limit,
-              keys=None, page_fusion=False) -> Run:
-    """The fused search ``motionkeys perform`` runs: the selected keys' atoms
-    (``capture.querybuild.plan_performance``) fused per motion by ``index.fuse.fuse_search``
-    in process, as the server's ``fuse`` op runs it (each atom's per-motion best matches as
-    arrays; ``page_fusion``: each atom's page of up to 10000 results, the path before), timed
-    with key selection included. The run's ``split`` holds per query (plan, engine, rest) in
-    seconds: key selection and atom texts, the searcher's own time over the atoms, and the
-    fusion with its results."""
+              keys=None, page_fusion=False, page=PERFORM_PAGE, cold=True) -> Run:
+    """The fused search ``motionkeys perform`` runs, timed from the query clip's key sequences
+    to the ranked list: ``capture.querybuild.plan_performance`` (perform's own call: key
+    selection when ``keys`` is None, the atoms) and ``index.fuse.fuse_search`` in process as
+    the server's ``fuse`` op runs it, with perform's page of ``page`` ``Result``s and the
+    whole ranking as arrays (``ranking=True``), of which the first ``limit`` motions are
+    scored. ``cold``: the engine's memo of compiled queries is emptied before each query
+    (:func:`forget_queries`, outside the timing). ``page_fusion``: each atom's page of up to
+    10000 results fused, and ``limit`` results built (the path before per-motion best
+    matches). The run's ``split`` holds per query (plan, engine, rest) in seconds: key
+    selection and atom texts, the searcher's own time over the atoms, and the fusion with
+    its page."""
     from capture.querybuild import plan_performance
     from index.fuse import fuse_search
 
     keyframes = None if stats is None else stats.keyframes
     ranked, seconds, scores, split = [], [], [], []
     for q, seqs in zip(queries, sequences_per_query):
+        if cold:
+            forget_queries(searcher)
         t0 = time.perf_counter()
-        rank_keys = None
+        got = None
         engine_s, t1 = 0.0, t0
         try:
-            chosen = keys if keys is not None else select_keys(seqs, alphabets, stats=stats, params=params, n_keys=n_keys)
-            _, atoms = plan_performance(seqs, chosen, alphabets, params=params, stats=stats)
+            _, atoms = plan_performance(seqs, keys, alphabets, params=params, stats=stats, n_keys=n_keys)
             t1 = time.perf_counter()
-            page = fuse_search(searcher, atoms, limit=limit, atom_limit=10_000, keyframes=keyframes,
-                               per_motion=not page_fusion)
-            results, rank_keys = page.results, page_rank_keys(page)
-            engine_s = sum(page.stats.get("atom_ms", ())) / 1000
+            got = fuse_search(searcher, atoms, limit=limit if page_fusion else page, atom_limit=10_000,
+                              keyframes=keyframes, per_motion=not page_fusion, ranking=not page_fusion)
+            engine_s = sum(got.stats.get("atom_ms", ())) / 1000
         except MotionkeysError as exc:
             log.debug("fused query %d failed: %s", q, exc)
-            results = ()
         t2 = time.perf_counter()
         seconds.append(t2 - t0)
         split.append((t1 - t0, engine_s, max(t2 - t1 - engine_s, 0.0)))
-        ids, sc = ranked_scored(results, q, rank_keys)
+        ids, sc = ranked_from_page(got, q, limit)
         ranked.append(ids)
         scores.append(sc)
     run = Run(name, ranked, seconds, scores)
@@ -499,8 +560,8 @@ def replicate_keys(mks, alphabets, reps: int, seed: int = 0, relabel: bool = Tru
 
 def speed_at_scale(reps: int, mks, alphabets, clips, queries, *, n_queries: int, limit: int, dtw_step: int,
                    stillness: float, page_fusion: bool = False) -> None:
-    """Median ms per query of the fused search (key selection included) and of subsequence
-    DTW over a database ``reps`` times bandai1 (:func:`replicate_keys`; DTW's series are the
+    """Median ms per query of the fused search (key selection included, timed as
+    :func:`run_fused` times it, cold) and of subsequence DTW (as :func:`run_dtw`) over a database ``reps`` times bandai1 (:func:`replicate_keys`; DTW's series are the
     replicated clips' features, time-stretched alike), on ``n_queries`` evenly spread queries."""
     from capture.querybuild import plan_performance
     from dtaidistance.subsequence.dtw import subsequence_alignment
@@ -515,11 +576,12 @@ def speed_at_scale(reps: int, mks, alphabets, clips, queries, *, n_queries: int,
     sample = [queries[i] for i in np.linspace(0, len(queries) - 1, n_queries).round().astype(int)]
     fused = []
     for q in sample:
+        forget_queries(searcher)  # cold, as run_fused times bandai1
         t0 = time.perf_counter()
         try:
             _, atoms = plan_performance(mks[q].sequences, None, alphabets, params=params, stats=stats)
-            fuse_search(searcher, atoms, limit=limit, atom_limit=10_000, keyframes=stats.keyframes,
-                        per_motion=not page_fusion)
+            fuse_search(searcher, atoms, limit=limit if page_fusion else PERFORM_PAGE, atom_limit=10_000,
+                        keyframes=stats.keyframes, per_motion=not page_fusion, ranking=not page_fusion)
         except MotionkeysError:
             continue
         fused.append(time.perf_counter() - t0)
@@ -534,13 +596,14 @@ def speed_at_scale(reps: int, mks, alphabets, clips, queries, *, n_queries: int,
             series.append(np.ascontiguousarray(np.repeat(f, count, axis=0)))
     dtw = []
     for q in sample[: max(3, n_queries // 3)]:  # DTW grows with the database: fewer queries
-        a, b = active_span(mks[q].sequences, stillness)
-        frames = next(iter(mks[q].sequences.values())).frames
-        query = feats[q][int(frames[a]) // dtw_step:int(frames[b]) // dtw_step + 1]
         t0 = time.perf_counter()
+        a, b = dtw_span(mks[q].sequences, stillness, dtw_step)
+        query = feats[q][a:b + 1]
+        dist = np.full(len(series), np.inf)
         for m, x in enumerate(series):
             if m != q:
-                subsequence_alignment(query, x, use_c=True).matching_function()
+                dist[m] = float(np.min(subsequence_alignment(query, x, use_c=True).matching_function()))
+        np.argsort(dist, kind="stable")
         dtw.append(time.perf_counter() - t0)
     if hasattr(searcher, "close"):
         searcher.close()
@@ -586,7 +649,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, default=DATA)
     ap.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "motionkeys-quality-cache")
-    ap.add_argument("--limit", type=int, default=200, help="results per query")
+    ap.add_argument("--limit", type=int, default=200, help="ranked motions scored per query")
+    ap.add_argument("--page", type=int, default=PERFORM_PAGE,
+                    help="Results the fused search builds per query (perform's page; the ranking beyond it is "
+                         "scored as arrays); --page 200 builds every scored motion's Result, as before")
     ap.add_argument("--tolerance", type=int, default=QueryParams.tolerance)
     ap.add_argument("--edits", type=float, default=QueryParams.edits)
     ap.add_argument("--max-segments", type=int, default=QueryParams.max_segments)
@@ -705,23 +771,28 @@ def main(argv: list[str] | None = None) -> int:
         run = perform_like("soft AND + statistics", seqs, True, soft)
         runs.append((run.name, summarise(run, labels, queries), run))
     fused_params = QueryParams(tolerance=args.tolerance, max_segments=3, single_bits=args.single_bits)
-    run = run_fused("fused search + statistics", searcher, seqs, alphabets, queries, n_keys=args.n_keys,
-                    params=fused_params, stats=stats, limit=args.limit, page_fusion=args.page_fusion)
+    fused_kw = dict(n_keys=args.n_keys, params=fused_params, stats=stats, limit=args.limit,
+                    page_fusion=args.page_fusion, page=args.page)
+    # first in the queries' order with the engine's memo of compiled queries kept from one
+    # query to the next (as a server keeps it), then the scored run, cold
+    forget_queries(searcher)
+    warm = run_fused("fused search, compiled queries kept", searcher, seqs, alphabets, queries, cold=False, **fused_kw)
+    run = run_fused("fused search + statistics", searcher, seqs, alphabets, queries, **fused_kw)
     runs.append((run.name, summarise(run, labels, queries), run))
-    plan, engine_s, rest = np.median(np.array(run.split), axis=0) * 1000
-    print(f"fused search per query ({'pages' if args.page_fusion else 'per-motion best matches'}), medians: "
-          f"{1000 * np.median(run.seconds):.2f} ms = plan {plan:.2f} + engine {engine_s:.2f} + fusion {rest:.2f}")
+    what = "pages" if args.page_fusion else f"per-motion best matches, a page of {args.page} + the whole ranking"
+    for r, how in ((run, "cold: every query's atoms compiled anew"), (warm, "compiled queries kept between queries")):
+        plan, engine_s, rest = np.median(np.array(r.split), axis=0) * 1000
+        print(f"fused search per query ({what}; {how}), medians: {1000 * np.median(r.seconds):.3f} ms = "
+              f"plan {plan:.3f} + engine {engine_s:.3f} + fusion {rest:.3f}")
+    if warm.ranked != run.ranked:
+        log.warning("the fused rankings differ between the cold and the warm run")
 
     if not args.no_dtw:
-        spans = []
-        for mk in mks:
-            a, b = active_span(mk.sequences, perform_params.stillness)
-            frames = next(iter(mk.sequences.values())).frames
-            spans.append((int(frames[a]) // args.dtw_step, int(frames[b]) // args.dtw_step) if b >= a else (0, 10**9))
         for with_vel in (False, True):
             feats = [normalised_features(c.motion.positions, c.motion.fps, args.dtw_step, with_vel) for c in clips]
             name = "subsequence DTW" + (" +root velocity" if with_vel else "")
-            run = run_dtw(name, feats, spans, queries)
+            run = run_dtw(name, feats, [mk.sequences for mk in mks], queries, stillness=perform_params.stillness,
+                          step=args.dtw_step)
             runs.append((name, summarise(run, labels, queries), run))
 
     if not args.no_live:
@@ -766,16 +837,18 @@ def main(argv: list[str] | None = None) -> int:
             best_map, key = max(trials)
             best_set.append(key)
         _, run = fixed_map(best_set)
-        runs.append((f"best fixed set (tuned on labels)", summarise(run, labels, queries), run))
+        runs.append(("best fixed set (tuned on labels)", summarise(run, labels, queries), run))
         print(f"best fixed key set (greedy on these labels, fused search): {','.join(best_set)}")
 
     print("\n" + HEADER)
     for name, s, _ in runs:
         print(fmt_row(name, s))
     fused_ms = next(s["ms/query"] for name, s, _ in runs if name == "fused search + statistics")
+    warm_ms = 1000 * float(np.median(warm.seconds))
     for name, s, _ in runs:
         if name.startswith("subsequence DTW") and fused_ms > 0:
-            print(f"time ratio {name} / fused search: {s['ms/query'] / fused_ms:.1f}x (median per query)")
+            print(f"time ratio {name} / fused search: {s['ms/query'] / fused_ms:.1f}x (median per query, cold; "
+                  f"{s['ms/query'] / warm_ms:.1f}x with compiled queries kept)")
     print(f"failed or empty-built queries (motion keys): {getattr(main_run, 'failures', 0)}")
 
     print_per_content([(n, s) for n, s, _ in runs], names, labels, queries)

@@ -57,25 +57,32 @@ class AtomError(MotionkeysError):
         super().__init__(f"atom {atom + 1} of {atoms} ({text[:80]!r}): {cause}")
 
 
-def _atom_matches(atom: int, r: Result) -> list[ElementMatch]:
+def _atom_path(atom: int, p: str) -> str:
+    """Element path ``p`` of an atom's own result moved under atom ``atom`` of a fusion."""
+    if p == "0":
+        return str(atom)
+    return f"{atom}.{p[2:]}" if p.startswith("0.") else f"{atom}.{p}"
+
+
+def _atom_matches(atom: int, r: Result, paths: dict | None = None) -> list[ElementMatch]:
     """``r``'s element matches with their paths moved under atom ``atom``: the atom's own
     top element (path ``"0"``) becomes ``"<atom>"``, ``"0.2"`` becomes ``"<atom>.2"``.
     Built with ``index.api.make_element_match`` (``dataclasses.replace`` per match was most
-    of the fusion's time)."""
-    if atom == 0 and all(m.path == "0" or m.path.startswith("0.") for m in r.matches):
-        return list(r.matches)  # already under atom 0 (the frozen matches are shared, not copied)
-    out = []
-    mk, prefix = make_element_match, f"{atom}."
+    of the fusion's time); where no path changes (atom 0) the frozen matches are shared, not
+    copied. ``paths``: a memo ``{(atom, path): new path}`` shared by one fusion's calls."""
+    if paths is None:
+        paths = {}
+    new = []
     for m in r.matches:
-        p = m.path
-        if p == "0":
-            path = str(atom)
-        elif p.startswith("0."):
-            path = prefix + p[2:]
-        else:
-            path = prefix + p
-        out.append(mk(m.key, path, m.start_keyframe, m.end_keyframe, m.start_time, m.end_time))
-    return out
+        k = (atom, m.path)
+        p = paths.get(k)
+        if p is None:
+            p = paths[k] = _atom_path(atom, m.path)
+        new.append(p)
+    if all(p is m.path or p == m.path for p, m in zip(new, r.matches)):
+        return list(r.matches)
+    mk = make_element_match
+    return [mk(m.key, p, m.start_keyframe, m.end_keyframe, m.start_time, m.end_time) for p, m in zip(new, r.matches)]
 
 
 #: rank key of a motion whose length is unknown (no ``keyframes``, or its id beyond them)
@@ -182,7 +189,8 @@ def _fuse_rows(motion, score, covered, atom, n_atoms, keyframes, alpha):  # prag
     ``n_atoms``, atoms matched, the first atom with its best score (``atom``: each row's atom), matched keyframes and
     length (-1 unknown). ``rounded`` is that score rounded to 6 places, exactly as Python's
     ``round`` where ``exact``; where the value lies within 1e-6 of a rounding midpoint (or
-    out of range) the caller rounds it with Python's own ``round``."""
+    out of range) the caller rounds it with Python's own ``round``. Motions come out in
+    ascending id order."""
     order = np.argsort(motion, kind="mergesort")
     n = len(motion)
     median = max(np.median(keyframes.astype(np.float64)), 1.0) if len(keyframes) and n else 1.0
@@ -191,7 +199,6 @@ def _fuse_rows(motion, score, covered, atom, n_atoms, keyframes, alpha):  # prag
         if i == 0 or motion[order[i]] != motion[order[i - 1]]:
             groups += 1
     ids = np.empty(groups, dtype=np.int64)
-    first = np.empty(groups, dtype=np.int64)
     hits = np.zeros(groups, dtype=np.int64)
     best_atom = np.empty(groups, dtype=np.int64)
     matched = np.zeros(groups, dtype=np.int64)
@@ -207,7 +214,6 @@ def _fuse_rows(motion, score, covered, atom, n_atoms, keyframes, alpha):  # prag
         if i == 0 or m != motion[order[i - 1]]:
             g += 1
             ids[g] = m
-            first[g] = i
             value[g] = 0.0
             top = score[row]
             best_atom[g] = atom[row]
@@ -235,7 +241,22 @@ def _fuse_rows(motion, score, covered, atom, n_atoms, keyframes, alpha):  # prag
             exact[g] = False
             continue
         rounded[g] = (whole + 1.0 if frac > 0.5 else whole) / 1e6
-    return ids, first, order, hits, best_atom, matched, length, value, rounded, exact
+    return ids, hits, best_atom, matched, length, value, rounded, exact
+
+
+@njit(cache=True, nogil=True)
+def _rank_order(hits, length, matched, rounded):  # pragma: no cover (compiled)
+    """The fusion's rank order of motions given in ascending id order: by score (descending),
+    atoms matched (descending), then, where any length is known, length (unknown last) and
+    matched keyframes (descending); the id last (stable sorts from the least significant key)."""
+    order = np.arange(len(hits))
+    if (length >= 0).any():
+        key = np.where(length >= 0, length, 2 ** 62)
+        order = order[np.argsort(-matched[order], kind="mergesort")]
+        order = order[np.argsort(key[order], kind="mergesort")]
+    order = order[np.argsort(-hits[order], kind="mergesort")]
+    order = order[np.argsort(-rounded[order], kind="mergesort")]
+    return order
 
 
 def rank_best(bests: Sequence["MotionBest | None"], *, keyframes: np.ndarray | None = None,
@@ -244,9 +265,8 @@ def rank_best(bests: Sequence["MotionBest | None"], *, keyframes: np.ndarray | N
     each atom's per-motion best matches (``MotionBest``, one per atom; None = no results), as
     arrays in rank order: ``motion`` (ids), ``score`` (fused, rounded to 6 places), ``hits``
     (atoms matched), ``length`` (keyframes; -1 unknown), ``covered`` (keyframes the atoms'
-    matches span), ``best_atom`` (the first atom with the motion's best match, counting only
-    the atoms with results), and ``first``, ``rows`` (the motion's rows, in atom order, over
-    the atoms' rows end to end: ``rows[first[i]:first[i] + hits[i]]``).
+    matches span) and ``best_atom`` (the first atom with the motion's best match, counting
+    only the atoms with results).
     Compiled (:func:`_fuse_rows`): the same scores and order as the per-motion dictionaries."""
     present = [b for b in bests if b is not None and len(b.motion)]
     n_atoms = max(len(bests), 1)
@@ -259,18 +279,15 @@ def rank_best(bests: Sequence["MotionBest | None"], *, keyframes: np.ndarray | N
         motion = covered = atom = np.zeros(0, dtype=np.int64)
         score = np.zeros(0)
     kf = np.zeros(0, dtype=np.int64) if keyframes is None else np.asarray(keyframes, dtype=np.int64)
-    ids, first, rows, hits, best_atom, matched, length, value, rounded, exact = _fuse_rows(
+    ids, hits, best_atom, matched, length, value, rounded, exact = _fuse_rows(
         motion, score, covered, atom, n_atoms, kf, float(alpha))
     if not exact.all():  # next to a rounding midpoint: Python's own round decides
         for g in np.flatnonzero(~exact).tolist():
             rounded[g] = round(float(value[g]), 6)
-    if (length >= 0).any():
-        unknown = np.where(length >= 0, length, _UNKNOWN_LENGTH)
-        order = np.lexsort((ids, -matched, unknown, -hits, -rounded))
-    else:  # lengths unknown: matched keyframes alone would favour long motions
-        order = np.lexsort((ids, -hits, -rounded))
+    # lengths unknown: matched keyframes alone would favour long motions (_rank_order)
+    order = _rank_order(hits, length, matched, rounded)
     return {"motion": ids[order], "score": rounded[order], "hits": hits[order], "length": length[order],
-            "covered": matched[order], "best_atom": best_atom[order], "first": first[order], "rows": rows}
+            "covered": matched[order], "best_atom": best_atom[order]}
 
 
 def fuse_best(bests: Sequence["MotionBest | None"], *, limit: int = 100, keyframes: np.ndarray | None = None,
@@ -304,11 +321,11 @@ def fuse_best(bests: Sequence["MotionBest | None"], *, limit: int = 100, keyfram
             for i, r in zip(hit.tolist(), b.results(at[hit])):
                 got[i].append((atom, r))
     best_atom = [present[a][0] for a in ranked["best_atom"][:top].tolist()]
-    out = []
+    out, paths = [], {}
     for pairs, score, best_at in zip(got, ranked["score"][:top].tolist(), best_atom):
         matches: list[ElementMatch] = []
         for atom, r in pairs:
-            matches += _atom_matches(atom, r)
+            matches += _atom_matches(atom, r, paths)
             if atom == best_at:
                 best = r
         out.append(make_result(best.motion_id, best.motion_name, best.start_keyframe, best.end_keyframe,
