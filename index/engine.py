@@ -45,6 +45,11 @@ def run_factors(atom) -> list[tuple[frozenset[int], ...]]:
     ``KeySuffixIndex.ranges`` walks. Anything else (gaps, optional parts, alternation, a
     repeated set of several values) ends a chunk. Chunks of one element filter little and
     are left out. Approximate atoms (``~k``) have none.
+
+    After an unbounded repetition of a set S (possessive, docs/query-language.md rule 2) the
+    next element starts in a run whose value is outside S, so its set loses S there:
+    ``(3~1)+ (4~1)+`` needs the runs ``{2 3 4} {5}`` one after the other, not ``{2 3 4} {3 4 5}``
+    (a tolerance query's factors hit a fraction of the motions they did).
     """
     from .query import ast
     from .query.validate import symbol_set
@@ -65,10 +70,10 @@ def run_factors(atom) -> list[tuple[frozenset[int], ...]]:
         found = known.get(id(p))
         return found if found is not None else symbol_set(p, atom.alphabet, atom.key)
 
-    def walk(p) -> list:
+    def walk(p) -> list:  # (set, tail) per element, BREAK between chunks
         p = unwrap(p)
         if isinstance(p, single):
-            return [sset(p)]
+            return [(sset(p), False)]
         if isinstance(p, ast.Seq):
             return [x for it in p.items for x in walk(it)]
         if isinstance(p, ast.Repeat) and p.min >= 1:
@@ -76,20 +81,28 @@ def run_factors(atom) -> list[tuple[frozenset[int], ...]]:
             if isinstance(item, single):
                 s = sset(item)
                 # one value: the whole stretch is inside one run; several: the stretch may
-                # span runs, so only its first and last run join their neighbours
-                return [s] if len(s) == 1 else [s, BREAK, s]
+                # span runs, so only its first and last run join their neighbours. tail: an
+                # unbounded repetition is possessive (rule 2), so the run after its stretch
+                # holds a value outside its set
+                tail = p.max is None
+                return [(s, tail)] if len(s) == 1 else [(s, False), BREAK, (s, tail)]
             inner = walk(item)
             return inner + [BREAK] + inner
         return [BREAK]
 
     chunks, cur = [], []
+    after = None  # the set of the possessive stretch just before, if any
     for x in walk(atom.atom.pattern) + [BREAK]:
         if x is BREAK:
             if len(cur) >= 2:
                 chunks.append(tuple(cur))
-            cur = []
+            cur, after = [], None
         else:
-            cur.append(x)
+            s, tail = x
+            # the next element starts in the run after a possessive stretch: outside its set
+            # (an empty set then: the atom cannot match, and the factor occurs nowhere)
+            cur.append(s - after if after is not None else s)
+            after = s if tail else None
     return chunks
 
 

@@ -284,6 +284,59 @@ def test_every_match_contains_every_factor(pattern, seq, runs):
             assert _contains(symbols, m.start, m.end, f), (pattern, symbols.tolist(), m, f)
 
 
+def _holds_runs(vals: list, r: int, factor) -> bool:
+    """The runs from ``r`` on hold ``factor`` as ``KeySuffixIndex.ranges`` reads it: each run
+    takes one or more consecutive elements whose sets all hold its value."""
+    def fits(r, j):
+        if j == len(factor):
+            return True
+        if r >= len(vals):
+            return False
+        t = j
+        while t < len(factor) and vals[r] in factor[t]:
+            t += 1
+            if fits(r + 1, t):
+                return True
+        return False
+    return fits(r, 0)
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(_pat, st.lists(st.integers(0, 3), min_size=0, max_size=40), st.integers(0, 1))
+def test_every_match_holds_every_run_factor(pattern, seq, runs):
+    """``index.engine.run_factors`` (sets over runs, narrowed after possessive stretches) are
+    necessary: the runs a match overlaps hold each of them."""
+    from index.engine import run_factors
+
+    try:
+        atom = compile_query(f"k: {pattern}", SMALL).atoms[0]
+    except QueryValueError:
+        return
+    symbols = np.array(seq, dtype=np.int16)
+    if runs:
+        symbols = np.repeat(symbols, 3)
+    factors = run_factors(atom)
+    starts = [i for i in range(len(symbols)) if i == 0 or symbols[i] != symbols[i - 1]]
+    vals = [int(symbols[i]) for i in starts]
+    for m in atom.find(symbols, np.arange(len(symbols)) * 0.1):
+        first = max(i for i, s in enumerate(starts) if s <= m.start)
+        last = max(i for i, s in enumerate(starts) if s <= m.end)
+        for f in factors:
+            assert any(_holds_runs(vals[:last + 1], r, f) for r in range(first, last + 1)), (pattern, seq, m, f)
+
+
+def test_run_factors_narrow_after_a_possessive_stretch():
+    from index.engine import run_factors
+
+    def rf(q):
+        return [tuple(sorted(s) for s in f) for f in run_factors(compile_query(q, SMALL).atoms[0])]
+
+    assert rf("k: (1~1)+ (2~1)+") == [([0, 1, 2], [3])]  # after 0..2 the next run is 3
+    assert rf("k: 1+ 2+ 3") == [([1], [2], [3])]
+    assert rf("k: 1{1,2} [1 2]") == [([1], [1, 2])]  # bounded: the stretch may go on
+    assert rf("k: [1 2]+ 1") == [([1, 2], [])]  # impossible: the factor occurs nowhere
+
+
 # ~k takes values, runs, gaps, sequences and alternation (no repeated groups)
 _fseq = st.lists(st.builds(lambda x, q: x + q, _leaf, _quant), min_size=1, max_size=5).map(" ".join)
 _fpat = st.one_of(_fseq, st.lists(_fseq, min_size=2, max_size=3).map(lambda xs: "(" + ") | (".join(xs) + ")"))
