@@ -61,7 +61,11 @@ class ServerConfig:
     ``pipeline``: jobs a worker holds at once (the one it runs and the next ones, so that it
     never waits for the broker between two); ``steal_after_s``: how long a worker's job may
     run before the jobs waiting behind it are taken back for another worker (and the worker
-    gets no new ones until it answers), so that a slow query holds up nobody else's."""
+    gets no new ones until it answers), so that a slow query holds up nobody else's.
+    ``active_workers``: how many workers take jobs while none is held up by a slow query (0:
+    one per CPU); the others wait as spares for when some are: on a saturated server, a worker
+    per CPU runs its jobs back to back, where more would preempt each other (and pay for it in
+    cold caches), and a slow query still does not leave a CPU without a worker."""
 
     index_path: str
     bind: str = "tcp://127.0.0.1:5555"
@@ -76,6 +80,7 @@ class ServerConfig:
     allow_remote: bool = False
     pipeline: int = 4
     steal_after_s: float = 0.005
+    active_workers: int = 0
 
 
 @dataclass
@@ -87,6 +92,7 @@ class _Worker:
     state: str = "starting"  # starting -> idle <-> busy -> stopping
     jobs: "deque[_Job]" = field(default_factory=deque)  # sent, unanswered, in order: jobs[0] runs
     head_since: float = 0.0  # when jobs[0] started, as the broker knows it (the reply before it)
+    done: int = 0  # jobs answered
     retiring: bool = False
     stop_sent: float = 0.0
 
@@ -135,6 +141,7 @@ class Server:
         self._next_liveness = 0.0
         self._slots = itertools.count()
         self._links: dict[int, _Worker] = {}  # worker socket fd -> worker
+        self._active = config.active_workers or _cpus()
 
     # --- lifecycle ------------------------------------------------------------------------
 
@@ -375,6 +382,9 @@ class Server:
                 "generation": gen.number,
                 "index_path": gen.index_path,
                 "workers": self.config.workers,
+                "active_workers": self._active,
+                "pipeline": self.config.pipeline,
+                "jobs_done": [w.done for w in gen.workers.values()],  # per worker of this generation
                 "pid": os.getpid(),
                 "uptime_s": round(time.time() - self._started, 3),
                 "served": self._served,
@@ -396,8 +406,12 @@ class Server:
             return
         now = time.monotonic()
         depth, stalled = self.config.pipeline, now - self.config.steal_after_s
-        open_ = [w for w in self._current.workers.values()
-                 if w.state in ("idle", "busy") and len(w.jobs) < depth and (not w.jobs or w.head_since > stalled)]
+        ready = [w for w in self._current.workers.values()
+                 if w.state in ("idle", "busy") and (not w.jobs or w.head_since > stalled)]
+        if len(ready) > self._active:  # the ones holding jobs first: they are running, caches warm
+            ready.sort(key=lambda w: not w.jobs)
+            del ready[self._active:]
+        open_ = [w for w in ready if len(w.jobs) < depth]
         sends: dict[bytes, list[tuple[bytes, ...]]] = {}
         while self._queue and open_:
             job = self._queue.popleft()
@@ -447,6 +461,7 @@ class Server:
             if self._in_flight.get(token) is not worker:  # one we gave up on (timed out, taken back)
                 return
             del self._in_flight[token]
+            worker.done += 1
             jobs = worker.jobs
             job = jobs.popleft() if jobs[0].token == token else _remove(jobs, token)
             self._reply(job.envelope, message[9:])
@@ -678,6 +693,14 @@ class Server:
         return workers
 
     _last_failure = "no worker started"
+
+
+def _cpus() -> int:
+    """The CPUs this process may run on (its affinity, else the machine's)."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
 
 
 def _remove(jobs: "deque[_Job]", token: bytes) -> _Job:

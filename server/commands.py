@@ -30,6 +30,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--pipeline", type=int, default=4, metavar="N",
                    help="queries a worker holds at once: the one it runs and the next ones, so that it never "
                         "waits for the broker in between (default 4; 1: one at a time)")
+    p.add_argument("--active-workers", type=int, default=0, metavar="N",
+                   help="workers that take queries while none is held up by a slow one; the others are spares "
+                        "for when some are (default 0: one per CPU)")
     p.add_argument("--drain", type=float, default=5.0, metavar="S",
                    help="on SIGINT/SIGTERM, how long queries in flight may still finish (default 5)")
     p.add_argument("--allow-remote", action="store_true",
@@ -71,15 +74,15 @@ def _serve(args: argparse.Namespace) -> int:
 
     # "not x > 0" also refuses NaN, which "x <= 0" would let through
     if (not args.time_budget > 0 or not args.drain >= 0 or args.max_results < 1 or args.max_request_bytes < 256
-            or args.max_queue < 1 or args.pipeline < 1):
+            or args.max_queue < 1 or args.pipeline < 1 or args.active_workers < 0):
         raise MotionkeysError("--time-budget must be > 0, --drain >= 0, --max-results, --max-queue and --pipeline "
-                              ">= 1, --max-request-bytes >= 256")
+                              ">= 1, --active-workers >= 0, --max-request-bytes >= 256")
     limits = Limits(max_request_bytes=args.max_request_bytes, max_limit=args.max_results,
                     default_limit=min(100, args.max_results), default_time_budget_s=args.time_budget,
                     max_time_budget_s=args.time_budget)
     config = ServerConfig(index_path=args.index, bind=args.bind, workers=args.workers, limits=limits,
                           searcher=args.searcher, max_queue=args.max_queue, drain_s=args.drain,
-                          curve_dir=args.curve, allow_remote=args.allow_remote, pipeline=args.pipeline)
+                          curve_dir=args.curve, allow_remote=args.allow_remote, pipeline=args.pipeline, active_workers=args.active_workers)
 
     def ready(endpoint: str) -> None:
         print(f"motionkeys: serving {args.index} on {endpoint} with {args.workers} workers", flush=True)

@@ -913,3 +913,26 @@ def test_channel_reads_everything_queued_in_one_call_and_can_wait():
     with pytest.raises(channel.ChannelClosed):
         peer.read_messages(wait=True)
     peer.close()
+
+
+def test_spare_workers_take_jobs_only_while_an_active_one_is_held_up(fakes):
+    served = Served(fakes["a"], "--active-workers", "1", workers=3)
+    try:
+        with served.client() as c:
+            for i in range(12):
+                assert c.query(f"quick {i}").total == results_for("A", f"quick {i}").total
+            server = c.info()["server"]
+            assert server["active_workers"] == 1 and server["pipeline"] == 4
+            assert sorted(server["jobs_done"]) == [0, 0, 12]  # one worker ran them all
+        slow = threading.Thread(target=lambda: served.client().query("sleep 1.0"))
+        slow.start()
+        time.sleep(0.2)  # the active worker is held up now: a spare takes the next ones
+        with served.client() as c:
+            t0 = time.monotonic()
+            for i in range(5):
+                assert c.query(f"more {i}").total == results_for("A", f"more {i}").total
+            assert time.monotonic() - t0 < 0.6 and slow.is_alive()
+            slow.join(5)
+            assert sorted(c.info()["server"]["jobs_done"])[1:] == [5, 13]
+    finally:
+        served.stop()
