@@ -157,13 +157,20 @@ def test_chain_equals_the_plain_matcher(pieces, gaps, lead, trail, motions, anch
 _plain_el = st.builds(lambda x, q: x + q, _leaf, _quant)
 
 
-@settings(max_examples=200, deadline=None)
-@given(st.lists(_plain_el, min_size=1, max_size=4).map(" ".join), st.sampled_from(["", "_* "]),
-       st.sampled_from(["", " _*"]), _motions, st.booleans())
-def test_a_plain_piece_in_one_pass_is_the_general_path(body, lead, trail, motions, anchors):
-    """A chain of one piece without tags or open-end minimums is matched in one compiled pass
-    (``walk.single_piece``): the same rows, spans and bit-identical scores as the general
-    array path (``_match_block``'s passes over all rows), from the motions' runs or anchors."""
+_plain_piece = st.lists(_plain_el, min_size=1, max_size=3).map(" ".join)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(_plain_piece, min_size=1, max_size=3), st.lists(_gap, min_size=2, max_size=2),
+       st.sampled_from(["", "_* "]), st.sampled_from(["", " _*"]), _motions, st.booleans())
+def test_a_plain_chain_in_one_pass_is_the_general_path(pieces, gaps, lead, trail, motions, anchors):
+    """A chain without tags or open-end minimums is matched in one compiled pass
+    (``walk.single_piece`` for one piece, ``walk.plain_chain`` for several): the same rows,
+    spans and bit-identical scores as the general array path (``_match_block``'s passes over
+    all rows), from the motions' runs or anchors."""
+    body = pieces[0]
+    for i, p in enumerate(pieces[1:]):
+        body += gaps[i % len(gaps)] + p
     query = f"k: {lead}{body}{trail}"
     try:
         ca = compile_query(query, SMALL).atoms[0]
@@ -173,7 +180,7 @@ def test_a_plain_piece_in_one_pass_is_the_general_path(body, lead, trail, motion
     if spec is None:
         return
     piece = spec.pieces[0]
-    assert piece.plain and len(spec.pieces) == 1 and not spec.before and not spec.after
+    assert spec.plain
     symbols, offsets, times = _db(motions)
     kw = dict(zip(("anchors", "anchor_count"), _anchors(symbols, offsets))) if anchors else {}
     ra = RunArrays.from_symbols(symbols, offsets, times, SIZE, **kw)

@@ -39,7 +39,8 @@ import numpy as np
 from index.query import ast
 from index.query.regexgen import split_at_gaps
 from index.query.sets import sorted_unique
-from index.query.walk import anchor_walk, greedy_rows, motion_of, run_starts, set_runs, single_piece, walk_rows
+from index.query.walk import (anchor_walk, greedy_rows, motion_of, plain_chain, run_starts, set_runs, single_piece,
+                              walk_rows)
 
 #: score weights: the same as compile.py's (imported there from here would be circular)
 GAP_WEIGHT = 0.5
@@ -113,6 +114,23 @@ class ChainSpec:
     @property
     def elements(self) -> list[Element]:
         return [e for p in self.pieces for e in p.elements]
+
+    @property
+    def plain(self) -> bool:
+        """No labels, ``@`` constraints or open-end minimums: ``walk.single_piece`` (one piece)
+        or ``walk.plain_chain`` (several) match it in one compiled pass."""
+        return not self.before and not self.after and all(p.plain for p in self.pieces)
+
+    @functools.cached_property
+    def chain_kernel(self) -> tuple:
+        """Every piece's ``kernel`` and ``tol_eps`` concatenated, the pieces' element bounds and
+        gap minimums: ``walk.plain_chain``'s arguments (made on first use)."""
+        ks = [p.kernel for p in self.pieces]
+        bounds = np.r_[0, np.cumsum([len(p.elements) for p in self.pieces])].astype(np.int64)
+        return (np.ascontiguousarray(np.concatenate([k[0] for k in ks])),
+                *(np.concatenate([k[i] for k in ks]) for i in (1, 2, 3)),
+                np.concatenate([p.tol_eps for p in self.pieces]), bounds,
+                np.array([p.gap_min for p in self.pieces], dtype=np.int64))
 
 
 _LEAF = (ast.Value, ast.Range, ast.Tolerance, ast.Set)
@@ -483,8 +501,10 @@ def _match_block(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.ndarra
     """``match_chain`` for the first-piece starts ``lo`` in ``runs`` of ``motion`` (whole
     motions)."""
     pieces = spec.pieces
-    if len(pieces) == 1 and not spec.before and not spec.after and pieces[0].plain:
-        return _match_plain(pieces[0], ra, lo, runs, motion)
+    if spec.plain:
+        if len(pieces) == 1:
+            return _match_plain(pieces[0], ra, lo, runs, motion)
+        return _match_plain_chain(spec, ra, lo, runs, motion)
     n_m = len(ra.offsets) - 1
     pm = [_PieceMatches(pieces[0], ra, lo, runs, motion, spec.before)]
     first = pm[0]
@@ -626,6 +646,28 @@ def _match_plain(piece: Piece, ra: RunArrays, lo: np.ndarray, runs: np.ndarray, 
                                             np.asarray(runs, dtype=np.int64), np.asarray(motion, dtype=np.int64),
                                             GAP_WEIGHT, TOLERANCE_WEIGHT)
     elements = [(el.path, es[k], ee[k]) for k, el in enumerate(piece.elements) if el.path is not None]
+    return ChainMatches(m, st, en, score, elements, [], [])
+
+
+def _match_plain_chain(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.ndarray,
+                       motion: np.ndarray) -> ChainMatches:
+    """``_match_block`` of a plain chain of several pieces (``ChainSpec.plain``): the pieces
+    placed, rule 1, the scores and the element and gap spans in one compiled pass
+    (``walk.plain_chain``; the same rows, scores and spans as ``_match_block``'s passes)."""
+    luts, mins, maxs, centers, eps, bounds, gap_min = spec.chain_kernel
+    m, st, en, score, es, ee, gs, ge = plain_chain(
+        ra.sym, ra.start, ra.symbols, ra.offsets, luts, mins, maxs, centers, eps, bounds, gap_min,
+        np.asarray(lo, dtype=np.int64), np.asarray(runs, dtype=np.int64), np.asarray(motion, dtype=np.int64),
+        GAP_WEIGHT, TOLERANCE_WEIGHT)
+    elements = []
+    k = 0
+    for i, piece in enumerate(spec.pieces):
+        if i and piece.gap_path is not None:
+            elements.append((piece.gap_path, gs[i - 1], ge[i - 1]))
+        for el in piece.elements:
+            if el.path is not None:
+                elements.append((el.path, es[k], ee[k]))
+            k += 1
     return ChainMatches(m, st, en, score, elements, [], [])
 
 

@@ -270,6 +270,187 @@ def single_piece(sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol
     return motion[:k], st[:k], en[:k], score[:k], es[:, :k], ee[:, :k]
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _walk_into(sym, start, luts, mins, maxs, tol_center, e0, e1, p, r, es, ee, dev, k):  # pragma: no cover - compiled
+    """Walk elements ``e0..e1-1`` from keyframe ``p`` in run ``r`` (``walk_rows``' walk of one
+    row), writing each element's span into column ``k`` of ``es``/``ee`` and its deviation
+    into ``dev``; returns (matched, end keyframe, end run)."""
+    for e in range(e0, e1):
+        es[e, k] = p
+        t = 0
+        d = 0
+        mx = maxs[e]
+        c = tol_center[e]
+        while luts[e, sym[r]]:
+            rend = start[r + 1]
+            take = rend - p
+            if mx >= 0 and take > mx - t:
+                take = mx - t
+            if c >= 0:
+                v = sym[r] - c
+                d += take * (v if v >= 0 else -v)
+            t += take
+            p += take
+            if p == rend:
+                r += 1
+            else:
+                break
+            if mx >= 0 and t >= mx:
+                break
+        ee[e, k] = es[e, k] + t
+        dev[e] = d
+        if t < mins[e]:
+            return False, p, r
+    return True, p, r
+
+
+@njit(cache=True, nogil=True)
+def plain_chain(sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol_eps, bounds, gap_min, p0, r0, m0,
+                gap_weight, tol_weight):  # pragma: no cover - compiled
+    """Every match of a chain of pieces with no constraints, labels or open-end minimums
+    (``single_piece`` for several pieces): from each of the first piece's sorted candidate
+    starts ``p0`` (runs ``r0``, motions ``m0``) the first piece is walked, then each later
+    piece is placed at its first match at or after the previous piece's end plus its gap's
+    minimum (rule 3; a search that failed from a place fails from every later place in the
+    motion, and one that found a match answers every search from before it: the scans stay
+    near-linear, as ``CompiledAtomic._chains``), then rule 1 and the score as ``_match_block``.
+
+    The pieces' elements are concatenated: piece ``i`` is elements ``bounds[i]..bounds[i + 1]``
+    of ``luts``/``mins``/``maxs``/``tol_center``/``tol_eps``; ``gap_min[i]``: the gap before
+    piece ``i`` (0 for the first). Returns (motion, start, end (inclusive) ``[k]``, score
+    ``[k]``, element starts and ends ``[E, k]``, gap starts and ends ``[P - 1, k]`` (-1 where
+    a gap is empty)), positions within the motion."""
+    n = p0.shape[0]
+    E = mins.shape[0]
+    P = bounds.shape[0] - 1
+    motion = np.empty(n, dtype=np.int64)
+    st = np.empty(n, dtype=np.int64)
+    en = np.empty(n, dtype=np.int64)
+    score = np.empty(n, dtype=np.float64)
+    es = np.empty((E, n + 1), dtype=np.int64)
+    ee = np.empty((E, n + 1), dtype=np.int64)
+    gs = np.empty((max(P - 1, 0), n), dtype=np.int64)
+    ge = np.empty((max(P - 1, 0), n), dtype=np.int64)
+    dev = np.empty(E, dtype=np.int64)
+    # per later piece, within the current motion: where a search failed, and the last search
+    # (from, found at, its end and end run, its elements' spans and deviations)
+    fail = np.empty(P, dtype=np.int64)
+    c_from = np.empty(P, dtype=np.int64)
+    c_q = np.empty(P, dtype=np.int64)
+    c_end = np.empty(P, dtype=np.int64)
+    c_r = np.empty(P, dtype=np.int64)
+    c_es = np.empty(E, dtype=np.int64)
+    c_ee = np.empty(E, dtype=np.int64)
+    c_dev = np.empty(E, dtype=np.int64)
+    k = 0
+    cur_m = -1
+    prev_end = -1
+    unbounded0 = maxs[0] < 0
+    for i in range(n):
+        m = m0[i]
+        mend = offsets[m + 1]
+        if m != cur_m:
+            cur_m = m
+            prev_end = -1
+            for j in range(P):
+                fail[j] = mend + 1
+                c_from[j] = -1
+        lo = p0[i]
+        ok, p, r = _walk_into(sym, start, luts, mins, maxs, tol_center, 0, bounds[1], lo, r0[i], es, ee, dev, k)
+        if not ok:
+            continue
+        gaps = 0
+        for j in range(1, P):
+            b0, b1 = bounds[j], bounds[j + 1]
+            x = p + gap_min[j]
+            if x >= fail[j] or x >= mend:
+                ok = False
+                break
+            if c_from[j] >= 0 and c_from[j] <= x and x <= c_q[j]:
+                q = c_q[j]
+                for e in range(b0, b1):
+                    es[e, k] = c_es[e]
+                    ee[e, k] = c_ee[e]
+                    dev[e] = c_dev[e]
+                pe, pr = c_end[j], c_r[j]
+            else:
+                while start[r + 1] <= x:  # the run holding x (a separator starts at mend > x)
+                    r += 1
+                q = x
+                found = False
+                while q < mend:
+                    if luts[b0, sym[r]]:
+                        good, pe, pr = _walk_into(sym, start, luts, mins, maxs, tol_center, b0, b1, q, r, es, ee,
+                                                  dev, k)
+                        if good:
+                            found = True
+                            break
+                        if maxs[b0] >= 0:  # a bounded first element: every keyframe is a start
+                            q += 1
+                            if q == start[r + 1]:
+                                r += 1
+                            continue
+                        while luts[b0, sym[r]]:  # past this stretch of the set
+                            r += 1
+                    while start[r] < mend and not luts[b0, sym[r]]:
+                        r += 1
+                    q = start[r] if start[r] < mend else mend
+                if not found:
+                    fail[j] = x
+                    ok = False
+                    break
+                c_from[j], c_q[j], c_end[j], c_r[j] = x, q, pe, pr
+                for e in range(b0, b1):
+                    c_es[e] = es[e, k]
+                    c_ee[e] = ee[e, k]
+                    c_dev[e] = dev[e]
+            if q > p:
+                gs[j - 1, k] = p
+                ge[j - 1, k] = q
+            else:
+                gs[j - 1, k] = -1
+                ge[j - 1, k] = -1
+            gaps += q - p
+            p, r = pe, pr
+        if not ok:
+            continue
+        # rule 1, as ``single_piece``
+        hi = lo + (ee[0, k] - es[0, k]) - mins[0] if unbounded0 else lo
+        q0 = lo
+        if lo < prev_end:
+            if hi < prev_end:
+                continue
+            q0 = prev_end
+            es[0, k] = q0
+            if tol_center[0] >= 0:
+                d = 0
+                for x in range(q0, ee[0, k]):
+                    v = np.int64(symbols[x]) - tol_center[0]
+                    d += v if v >= 0 else -v
+                dev[0] = d
+        prev_end = p
+        tol = 0.0
+        for e in range(E):
+            if tol_eps[e] > 0:
+                tol = tol + dev[e] / tol_eps[e]
+        penalty = gap_weight * gaps + tol_weight * tol + 0.0
+        sc = 1.0 - penalty / (p - q0)
+        score[k] = sc if sc > 0.0 else 0.0
+        base = offsets[m]
+        motion[k] = m
+        st[k] = q0 - base
+        en[k] = p - 1 - base
+        for e in range(E):
+            es[e, k] -= base
+            ee[e, k] -= base + 1
+        for j in range(P - 1):
+            if gs[j, k] >= 0:
+                gs[j, k] -= base
+                ge[j, k] -= base + 1
+        k += 1
+    return motion[:k], st[:k], en[:k], score[:k], es[:, :k], ee[:, :k], gs[:, :k], ge[:, :k]
+
+
 @njit(cache=True, nogil=True)
 def set_runs(run_offsets, sym, start, lut, motions, unbounded):  # pragma: no cover - compiled
     """The places where a piece whose first element has the set ``lut`` can start, in the
@@ -425,6 +606,9 @@ def warm_up(kinds=None) -> None:
         run_len.flags.writeable = writable
         run_starts(sym, run_len, symbols, offsets, np.zeros(3, dtype=np.int32), np.zeros(1, dtype=np.int64))
         motion_of(run_offsets, one)
+        bounds = np.array([0, 1], dtype=np.int64)
+        plain_chain(sym, start, symbols, offsets, luts, one + 1, one - 1, one - 1, np.zeros(1), bounds, one, one,
+                    one, one, 0.5, 0.5)
         for unbounded in (True, False):
             set_runs(run_offsets, sym, start, luts[0], one, unbounded)
         symbol_counts(symbols, 1)
