@@ -250,6 +250,13 @@ def load(endpoint: str, clients: int, seconds: float, expected: dict[str, dict],
     errors: dict[str, int] = {}
     sent = 0
 
+    # each request's frame is its query's frame with the id spliced in (the generator shares
+    # the server's cores: no encoder per request); checked against encode_request once
+    head = b'{"v":1,"id":"'
+    tails = {q: protocol.encode_request("", "query", {"q": q, "limit": LIMIT})[len(head) + 1:] for q in mix}
+    assert all(head + b'7.9"' + tails[q] == protocol.encode_request("7.9", "query", {"q": q, "limit": LIMIT})
+               for q in mix)
+
     def send(i: int, t_sched: float) -> None:
         nonlocal sent
         q = mix[sent % len(mix)]
@@ -257,7 +264,7 @@ def load(endpoint: str, clients: int, seconds: float, expected: dict[str, dict],
         sent += 1
         outstanding[rid] = (q, t_sched)
         _send(socks[i], b"", _SNDMORE)
-        _send(socks[i], protocol.encode_request(rid, "query", {"q": q, "limit": LIMIT}), 0)
+        _send(socks[i], head + rid.encode() + b'"' + tails[q], 0)
         look.add(i)  # a send may have read the socket's commands (and reset its FD)
 
     t_start = time.perf_counter()

@@ -230,12 +230,13 @@ class Server:
     # --- the poll loop --------------------------------------------------------------------
 
     def _poll(self, signals: "_SignalPipe", frontend: bool) -> None:
-        # Saturated (queries queued: every worker holds all the jobs it takes), nothing can be
-        # dispatched before a worker answers, and a worker has its next job already: the
-        # broker then sleeps a tick (SATURATED_TICK_S) and reads every worker's replies and the
-        # front end's requests in one batch, instead of waking once per reply and per request:
-        # each wake-up cost CPU and preempted a worker, whose query then ran on cold caches.
-        saturated = frontend and bool(self._queue)  # _dispatch left it so: no worker takes a job
+        # Saturated (queries queued, so every worker holds all the jobs it takes; or every
+        # active worker holds a job after the one it runs), no worker runs out of work within
+        # a tick: the broker then sleeps a tick (SATURATED_TICK_MS) and reads every worker's
+        # replies and the front end's requests in one batch, instead of waking once per reply
+        # and per request: each wake-up cost CPU and preempted a worker, whose query then ran
+        # on cold caches.
+        saturated = frontend and (bool(self._queue) or self._pipelines_deep())
         timeout = self._poll_timeout_ms()
         if saturated:
             for _ in self._poll_signals.poll(min(timeout, self.SATURATED_TICK_MS)):
@@ -262,6 +263,14 @@ class Server:
                 self._drain_frontend()
         self._check_deadlines()
         self._dispatch()
+
+    def _pipelines_deep(self) -> bool:
+        """Every worker that takes jobs (as many as ``active_workers``) holds two or more."""
+        gen = self._current
+        if gen is None:
+            return False
+        deep = sum(len(w.jobs) >= 2 for w in gen.workers.values())
+        return deep >= min(self._active, len(gen.workers))
 
     #: while saturated, how long the broker sleeps between two batches (ms): a reply waits
     #: at most this long for the broker, and so do a ping, an info or a refusal (busy, bad
