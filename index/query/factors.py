@@ -43,10 +43,12 @@ def _leaf(s: frozenset) -> _Info:
 
 
 def _mk(fixed, prefix, suffix, factors, min_len) -> _Info:
+    """An ``_Info`` with its parts cut to ``MAX_FACTOR_LEN``; ``factors`` holds no empty
+    factor (callers add only non-empty ones: the factors of an ``_Info`` never are)."""
     if fixed is not None and len(fixed) > MAX_FACTOR_LEN:
         fixed = None
     return _Info(fixed, tuple(prefix[:MAX_FACTOR_LEN]), tuple(suffix[-MAX_FACTOR_LEN:]) if suffix else (),
-                 tuple(f for f in factors if f), min_len)
+                 factors, min_len)
 
 
 _EMPTY = _Info((), (), (), (), 0)
@@ -60,7 +62,7 @@ def _concat(a: _Info, b: _Info) -> _Info:
     junction = (a.suffix + b.prefix)
     if len(junction) > MAX_FACTOR_LEN:
         junction = junction[max(0, len(a.suffix) - MAX_FACTOR_LEN // 2):][:MAX_FACTOR_LEN]
-    return _mk(fixed, prefix, suffix, a.factors + b.factors + (junction,), a.min_len + b.min_len)
+    return _mk(fixed, prefix, suffix, a.factors + b.factors + ((junction,) if junction else ()), a.min_len + b.min_len)
 
 
 def _union(fs: list) -> Factor:
@@ -84,7 +86,7 @@ def _alt(infos: list, size: int) -> _Info:
     cands = [_ranked([*i.factors, i.prefix, i.suffix] + ([i.fixed] if i.fixed else []), size) for i in infos]
     factors: tuple = ()
     if all(cands):
-        factors = tuple(_union([c[j] for c in cands]) for j in range(min(len(c) for c in cands)))
+        factors = tuple(f for f in (_union([c[j] for c in cands]) for j in range(min(len(c) for c in cands))) if f)
     return _mk(fixed, prefix, suffix, factors, min(i.min_len for i in infos))
 
 
@@ -94,13 +96,15 @@ def _repeat(x: _Info, lo: int, hi: int | None) -> _Info:
     if lo == 0:
         return _NOTHING
     if x.fixed is not None and hi == lo:
+        junction = x.suffix + x.prefix
         return _mk(x.fixed * lo if len(x.fixed) * lo <= MAX_FACTOR_LEN else None,
                    (x.fixed * min(lo, MAX_FACTOR_LEN))[:MAX_FACTOR_LEN],
                    (x.fixed * min(lo, MAX_FACTOR_LEN))[-MAX_FACTOR_LEN:],
-                   x.factors + ((x.suffix + x.prefix),) if lo >= 2 else x.factors, x.min_len * lo)
+                   x.factors + (junction,) if lo >= 2 and junction else x.factors, x.min_len * lo)
     prefix = (x.fixed * min(lo, MAX_FACTOR_LEN)) if x.fixed is not None else x.prefix
     suffix = (x.fixed * min(lo, MAX_FACTOR_LEN)) if x.fixed is not None else x.suffix
-    extra = ((x.suffix + x.prefix)[:MAX_FACTOR_LEN],) if lo >= 2 else ()
+    junction = (x.suffix + x.prefix)[:MAX_FACTOR_LEN]
+    extra = (junction,) if lo >= 2 and junction else ()
     return _mk(None, prefix, suffix[-MAX_FACTOR_LEN:], x.factors + extra, x.min_len * lo)
 
 
