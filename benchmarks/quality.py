@@ -323,28 +323,32 @@ def dtw_span(sequences, stillness: float, step: int) -> tuple[int, int]:
 
 
 def run_dtw(name, features: list[np.ndarray], sequences: list, queries: list[int], *, stillness: float,
-            step: int) -> Run:
+            step: int, repeats: int = 1) -> Run:
     """Subsequence DTW of each (trimmed) query clip against every other whole clip; rank by
     the best matching-function value (DTW distance per query frame). Timed as the fused
     search is, from the clip's per-frame data (its features here, its key sequences there;
     both computed as frames arrive on the live path) to the ranked list: the trimming to the
-    active span (:func:`dtw_span`), every alignment, and the ranking."""
+    active span (:func:`dtw_span`), every alignment, and the ranking; the fastest of
+    ``repeats`` runs per query counts (as for the fused search)."""
     from dtaidistance.subsequence.dtw import subsequence_alignment
 
     ranked, seconds = [], []
     for q in queries:
-        t0 = time.perf_counter()
-        a, b = dtw_span(sequences[q], stillness, step)
-        query = features[q][a:b + 1]
-        dist = np.full(len(features), np.inf)
-        for m, series in enumerate(features):
-            if m == q:
-                continue
-            sa = subsequence_alignment(query, series, use_c=True)
-            dist[m] = float(np.min(sa.matching_function()))
-        order = np.argsort(dist, kind="stable")
-        ids = [int(m) for m in order if m != q and np.isfinite(dist[m])]
-        seconds.append(time.perf_counter() - t0)
+        best = float("inf")
+        for _ in range(max(repeats, 1)):
+            t0 = time.perf_counter()
+            a, b = dtw_span(sequences[q], stillness, step)
+            query = features[q][a:b + 1]
+            dist = np.full(len(features), np.inf)
+            for m, series in enumerate(features):
+                if m == q:
+                    continue
+                sa = subsequence_alignment(query, series, use_c=True)
+                dist[m] = float(np.min(sa.matching_function()))
+            order = np.argsort(dist, kind="stable")
+            ids = [int(m) for m in order if m != q and np.isfinite(dist[m])]
+            best = min(best, time.perf_counter() - t0)
+        seconds.append(best)
         ranked.append(ids)
     return Run(name, ranked, seconds)
 
@@ -482,7 +486,7 @@ def ranked_from_page(page, self_id: int, limit: int) -> tuple[list[int], list]:
 
 
 def run_fused(name, searcher, sequences_per_query, alphabets, queries, *, n_keys, params, stats, limit,
-              keys=None, page_fusion=False, page=PERFORM_PAGE, cold=True) -> Run:
+              keys=None, page_fusion=False, page=PERFORM_PAGE, cold=True, repeats=1) -> Run:
     """The fused search ``motionkeys perform`` runs, timed from the query clip's key sequences
     to the ranked list: ``capture.querybuild.plan_performance`` (perform's own call: key
     selection when ``keys`` is None, the atoms) and ``index.fuse.fuse_search`` in process as
@@ -491,31 +495,36 @@ def run_fused(name, searcher, sequences_per_query, alphabets, queries, *, n_keys
     scored. ``cold``: the engine's memo of compiled queries is emptied before each query
     (:func:`forget_queries`, outside the timing). ``page_fusion``: each atom's page of up to
     10000 results fused, and ``limit`` results built (the path before per-motion best
-    matches). The run's ``split`` holds per query (plan, engine, rest) in seconds: key
-    selection and atom texts, the searcher's own time over the atoms, and the fusion with
-    its page."""
+    matches). The fastest of ``repeats`` runs per query counts (each cold when ``cold``: the
+    machine is shared, and the fastest run is the one the others disturbed least). The run's
+    ``split`` holds per query (plan, engine, rest) of that run in seconds: key selection and
+    atom texts, the searcher's own time over the atoms, and the fusion with its page."""
     from capture.querybuild import plan_performance
     from index.fuse import fuse_search
 
     keyframes = None if stats is None else stats.keyframes
     ranked, seconds, scores, split = [], [], [], []
     for q, seqs in zip(queries, sequences_per_query):
-        if cold:
-            forget_queries(searcher)
-        t0 = time.perf_counter()
-        got = None
-        engine_s, t1 = 0.0, t0
-        try:
-            _, atoms = plan_performance(seqs, keys, alphabets, params=params, stats=stats, n_keys=n_keys)
-            t1 = time.perf_counter()
-            got = fuse_search(searcher, atoms, limit=limit if page_fusion else page, atom_limit=10_000,
-                              keyframes=keyframes, per_motion=not page_fusion, ranking=not page_fusion)
-            engine_s = sum(got.stats.get("atom_ms", ())) / 1000
-        except MotionkeysError as exc:
-            log.debug("fused query %d failed: %s", q, exc)
-        t2 = time.perf_counter()
-        seconds.append(t2 - t0)
-        split.append((t1 - t0, engine_s, max(t2 - t1 - engine_s, 0.0)))
+        fastest = None
+        for _ in range(max(repeats, 1)):
+            if cold:
+                forget_queries(searcher)
+            t0 = time.perf_counter()
+            got = None
+            engine_s, t1 = 0.0, t0
+            try:
+                _, atoms = plan_performance(seqs, keys, alphabets, params=params, stats=stats, n_keys=n_keys)
+                t1 = time.perf_counter()
+                got = fuse_search(searcher, atoms, limit=limit if page_fusion else page, atom_limit=10_000,
+                                  keyframes=keyframes, per_motion=not page_fusion, ranking=not page_fusion)
+                engine_s = sum(got.stats.get("atom_ms", ())) / 1000
+            except MotionkeysError as exc:
+                log.debug("fused query %d failed: %s", q, exc)
+            t2 = time.perf_counter()
+            if fastest is None or t2 - t0 < fastest[0]:
+                fastest = (t2 - t0, (t1 - t0, engine_s, max(t2 - t1 - engine_s, 0.0)))
+        seconds.append(fastest[0])
+        split.append(fastest[1])
         ids, sc = ranked_from_page(got, q, limit)
         ranked.append(ids)
         scores.append(sc)
@@ -664,6 +673,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n-keys", type=int, default=3)
     ap.add_argument("--keys", help="a fixed key set K1,K2 instead of automatic selection")
     ap.add_argument("--dtw-step", type=int, default=3, help="DTW frame step (3 = 10 Hz)")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="timed runs per query of the fused search and of DTW; the fastest counts (default 3)")
     ap.add_argument("--no-dtw", action="store_true")
     ap.add_argument("--no-live", action="store_true")
     ap.add_argument("--no-fixed", action="store_true")
@@ -772,15 +783,17 @@ def main(argv: list[str] | None = None) -> int:
         runs.append((run.name, summarise(run, labels, queries), run))
     fused_params = QueryParams(tolerance=args.tolerance, max_segments=3, single_bits=args.single_bits)
     fused_kw = dict(n_keys=args.n_keys, params=fused_params, stats=stats, limit=args.limit,
-                    page_fusion=args.page_fusion, page=args.page)
+                    page_fusion=args.page_fusion, page=args.page, repeats=args.repeats)
     # first in the queries' order with the engine's memo of compiled queries kept from one
     # query to the next (as a server keeps it), then the scored run, cold
     forget_queries(searcher)
-    warm = run_fused("fused search, compiled queries kept", searcher, seqs, alphabets, queries, cold=False, **fused_kw)
+    warm = run_fused("fused search, compiled queries kept", searcher, seqs, alphabets, queries, cold=False,
+                     **{**fused_kw, "repeats": 1})  # a repeat would find its own atoms compiled
     run = run_fused("fused search + statistics", searcher, seqs, alphabets, queries, **fused_kw)
     runs.append((run.name, summarise(run, labels, queries), run))
     what = "pages" if args.page_fusion else f"per-motion best matches, a page of {args.page} + the whole ranking"
-    for r, how in ((run, "cold: every query's atoms compiled anew"), (warm, "compiled queries kept between queries")):
+    for r, how in ((run, f"cold: every query's atoms compiled anew; fastest of {args.repeats}"),
+                   (warm, "compiled queries kept between queries, as a server keeps them; one run each")):
         plan, engine_s, rest = np.median(np.array(r.split), axis=0) * 1000
         print(f"fused search per query ({what}; {how}), medians: {1000 * np.median(r.seconds):.3f} ms = "
               f"plan {plan:.3f} + engine {engine_s:.3f} + fusion {rest:.3f}")
@@ -792,7 +805,7 @@ def main(argv: list[str] | None = None) -> int:
             feats = [normalised_features(c.motion.positions, c.motion.fps, args.dtw_step, with_vel) for c in clips]
             name = "subsequence DTW" + (" +root velocity" if with_vel else "")
             run = run_dtw(name, feats, [mk.sequences for mk in mks], queries, stillness=perform_params.stillness,
-                          step=args.dtw_step)
+                          step=args.dtw_step, repeats=args.repeats)
             runs.append((name, summarise(run, labels, queries), run))
 
     if not args.no_live:

@@ -431,6 +431,18 @@ class _SelectTable:
     offsets: np.ndarray
     bits: np.ndarray
     single_bits: np.ndarray
+    rows_of: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def rows(self, names: tuple[str, ...]) -> np.ndarray:
+        """int64 ``[len(names)]``: each name's row, -1 for a key without an alphabet; kept per
+        sequence of names (a performer's extractor gives the same keys in the same order)."""
+        got = self.rows_of.get(names)
+        if got is None:
+            got = self.rows_of[names] = np.array([self.row.get(k, -1) for k in names], dtype=np.int64)
+            got.flags.writeable = False
+            if len(self.rows_of) > 64:  # a few key orders at most; never grows without bound
+                self.rows_of.pop(next(iter(self.rows_of)))
+        return got
 
 
 def _select_table(alphabets: dict[str, Alphabet], stats: KeyStats | None, tolerance: int) -> _SelectTable:
@@ -471,8 +483,8 @@ def _scores(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet], s
     if method not in ("rarest", "bits") or p.max_segments < 1:
         return None
     table = _select_table(alphabets, stats, p.tolerance)
-    names = list(sequences)
-    rows = np.array([table.row.get(k, -1) for k in names], dtype=np.int64)
+    names = tuple(sequences)
+    rows = table.rows(names)
     single = stats is not None and p.min_segments > 1 and bool(np.isfinite(p.single_bits))
     symbols, offsets = packed
     bits, segments, ok = _score_packed(
