@@ -348,9 +348,36 @@ class _Parser:
         return ast.Value(v)
 
 
+#: the commonest atom, ``KEY: e1 e2 ...`` with each element a value (a name or a whole
+#: number) or a tolerance ``(c~e)``, each optionally ``+``: read by ``_plain_atom`` with one
+#: regex match instead of the tokenizer and the recursive descent (a third of a short query's
+#: compile). Anything else, errors included, goes through the parser.
+_ELEMENT = r"(?:(?!(?:AND|OR|NOT|WITHIN)(?![A-Za-z0-9_.\-]))[A-Za-z][A-Za-z0-9_.\-]*|\d+|\(\s*\d+\s*~\s*\d+\s*\))\+?"
+_PLAIN_ATOM = re.compile(
+    rf"\s*([A-Za-z][A-Za-z0-9_.\-]*)\s*:(?!:)\s*((?:{_ELEMENT}(?=[\s(]|$)\s*)+)")
+_PLAIN_ELEMENT = re.compile(r"(?:([A-Za-z][A-Za-z0-9_.\-]*)|(\d+)|\(\s*(\d+)\s*~\s*(\d+)\s*\))(\+?)\s*")
+
+
+def _plain_atom(text: str) -> ast.Query | None:
+    """The tree of ``text`` when it is one plain atom (see ``_PLAIN_ATOM``), the same as the
+    parser's (tests/test_query_match.py holds the two equal); None otherwise."""
+    m = _PLAIN_ATOM.fullmatch(text)
+    if m is None or m.group(1) in KEYWORDS:
+        return None
+    items = []
+    for name, num, center, eps, plus in _PLAIN_ELEMENT.findall(m.group(2)):
+        node = (ast.Value(name) if name else ast.Value(int(num)) if num else ast.Tolerance(int(center), int(eps)))
+        items.append(ast.Repeat(node, 1, None) if plus else node)
+    return ast.Query(ast.Atom(m.group(1), items[0] if len(items) == 1 else ast.Seq(tuple(items)), 0), None)
+
+
 def parse(text: str) -> ast.Query:
     """Parse query text into an ``ast.Query``. Raises ``QuerySyntaxError`` (with a caret line)
     or ``QueryLimitError``."""
     if not isinstance(text, str):
         raise QuerySyntaxError(f"a query must be text, got {type(text).__name__}", "", 0)
+    if len(text) <= 200:  # (long texts: the parser, which checks the length limit first)
+        tree = _plain_atom(text)
+        if tree is not None:
+            return tree
     return _Parser(text).query()
