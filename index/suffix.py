@@ -260,6 +260,14 @@ class KeySuffixIndex:
         return np.asarray(self.sa).view(np.ndarray)
 
     @cached_property
+    def _run_len_view(self) -> np.ndarray:
+        return np.asarray(self.run_len).view(np.ndarray)
+
+    @cached_property
+    def _sa_motion_view(self) -> np.ndarray:
+        return np.asarray(self.sa_motion).view(np.ndarray)
+
+    @cached_property
     def _counts_view(self) -> np.ndarray:
         return np.asarray(self.counts, dtype=np.int64).view(np.ndarray)
 
@@ -282,19 +290,12 @@ class KeySuffixIndex:
             # (such a factor filters little), and the run-level answer is a superset
             return self.motion_hits(merged, max_fraction)
         done = self._counts_of(*nodes) if len(factor) else [(0, len(self.sa), ())]
-        run_len = np.asarray(self.run_len).view(np.ndarray)
-        parts = []
-        for lo, hi, counts in done:
-            pos = np.asarray(self.sa[lo:hi]).astype(np.int64)
-            ok = np.ones(len(pos), dtype=bool)
-            k = len(counts)
-            for i, c in enumerate(counts):
-                length = run_len[pos + i]
-                if 0 < i < k - 1:  # a middle run: exactly c keyframes (255 means >= 255)
-                    ok &= (length == c) | ((length == LEN_CAP) & (c >= LEN_CAP))
-                else:
-                    ok &= (length >= c) | (length == LEN_CAP)
-            parts.append(np.asarray(self.sa_motion[lo:hi])[ok])
+        run_len = self._run_len_view
+        sa_motion = self._sa_motion_view
+        # one compiled pass per node (``_length_checked``): a middle run holds exactly its
+        # count of keyframes (255 means >= 255), the first and last at least theirs
+        parts = [_length_checked(self._sa_view, run_len, sa_motion, lo, hi, np.array(counts, dtype=np.int64), LEN_CAP)
+                 for lo, hi, counts in done]
         if not parts:
             return np.zeros(0, dtype=self.sa_motion.dtype)
         return parts[0] if len(parts) == 1 else np.concatenate(parts)
@@ -420,6 +421,34 @@ def _trie_walk(text, sa, counts, syms, ptr, max_states):  # pragma: no cover - c
     return node[:n, 0].copy(), node[:n, 1].copy(), node[:n, 2].copy(), node[:n, 3].copy(), fin[:nf]
 
 
+@njit(cache=True, nogil=True)
+def _length_checked(sa, run_len, sa_motion, lo, hi, counts, cap):  # pragma: no cover - compiled
+    """The motions (``sa_motion``'s dtype) of the suffixes ``sa[lo:hi]`` whose runs have the
+    keyframes ``counts`` asks for (``KeySuffixIndex.keyframe_hits``): the middle runs exactly
+    ``counts[i]`` (a stored ``cap`` stands for ``cap`` or more), the first and last at least
+    that many."""
+    out = np.empty(hi - lo, dtype=sa_motion.dtype)
+    k = counts.shape[0]
+    n = 0
+    for x in range(lo, hi):
+        p = np.int64(sa[x])
+        good = True
+        for i in range(k):
+            length = np.int64(run_len[p + i])
+            c = counts[i]
+            if 0 < i < k - 1:
+                if not (length == c or (length == cap and c >= cap)):
+                    good = False
+                    break
+            elif not (length >= c or length == cap):
+                good = False
+                break
+        if good:
+            out[n] = sa_motion[x]
+            n += 1
+    return out[:n]
+
+
 def warm_up(kinds=None) -> None:
     """Compile (or load the cached compilation of) the trie walk for the text types asked
     for: ``kinds`` holds ``(text dtype, writable)`` pairs (default: uint8 and uint16, writable
@@ -434,6 +463,12 @@ def warm_up(kinds=None) -> None:
         for a in (text, sa, counts):
             a.flags.writeable = writable
         _trie_walk(text, sa, counts, np.zeros(2, dtype=np.int64), np.array([0, 1, 2], dtype=np.int64), 64)
+        run_len = np.zeros(2, dtype=np.uint8)
+        run_len.flags.writeable = writable
+        for mdt in (np.uint16, np.uint32):  # motions per suffix: uint16 below 65,536 motions
+            sa_motion = np.zeros(1, dtype=mdt)
+            sa_motion.flags.writeable = writable
+            _length_checked(sa, run_len, sa_motion, 0, 1, np.ones(1, dtype=np.int64), LEN_CAP)
 
 
 def _merge(ranges: list[tuple[int, int]]) -> list[tuple[int, int]]:

@@ -275,3 +275,29 @@ def test_compiled_trie_walk_equals_the_python_walk(seed, m, sigma, max_states, w
     factor = [frozenset(rng.choice(sigma + 1, size=min(width, sigma + 1), replace=False).tolist())
               for _ in range(m)]
     assert ix._walk(factor, max_states) == _reference_walk(ix, factor, max_states)
+
+
+@settings(max_examples=80, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), k=st.integers(0, 5), cap_p=st.sampled_from([0.0, 0.3]))
+def test_compiled_length_check_equals_numpy(seed, k, cap_p):
+    """``_length_checked`` (keyframe_hits' run-length check, compiled) keeps exactly the
+    suffixes the array formula keeps, stored lengths of 255 (255 or more) included."""
+    from index.suffix import LEN_CAP, _length_checked
+
+    rng = np.random.default_rng(seed)
+    n = 200
+    run_len = np.where(rng.random(n + 8) < cap_p, LEN_CAP, rng.integers(0, 5, n + 8)).astype(np.uint8)
+    sa = rng.integers(0, n, 60).astype(np.int32)
+    sa_motion = rng.integers(0, 70_000, 60).astype(np.uint32)
+    counts = rng.choice([1, 2, 3, 4, 255, 300], size=k).astype(np.int64)
+    lo, hi = sorted(rng.integers(0, 61, 2).tolist())
+    pos = sa[lo:hi].astype(np.int64)
+    ok = np.ones(len(pos), dtype=bool)
+    for i, c in enumerate(counts):
+        length = run_len[pos + i]
+        if 0 < i < k - 1:
+            ok &= (length == c) | ((length == LEN_CAP) & (c >= LEN_CAP))
+        else:
+            ok &= (length >= c) | (length == LEN_CAP)
+    got = _length_checked(sa, run_len, sa_motion, lo, hi, counts, LEN_CAP)
+    assert got.dtype == sa_motion.dtype and got.tolist() == sa_motion[lo:hi][ok].tolist()
