@@ -107,14 +107,19 @@ def extract_all(motions: list[Motion]):
 
 def open_searcher(motion_keys, alphabets, workdir: Path, key_noise=None):
     """The engine when it is there (built into ``workdir``, with the build-time noise
-    sensitivity ``key_noise`` in its manifest when given), else the brute-force oracle."""
+    sensitivity ``key_noise`` in its manifest when given, and warmed as a server warms it),
+    else the brute-force oracle."""
     try:
         from index.build import build_index
         from index.engine import open_index
 
         path = workdir / "bandai.idx"
         build_index(motion_keys, alphabets, path, key_noise=key_noise)
-        return open_index(path), "index.engine"
+        index = open_index(path)
+        # as a server does at load (per key: its arrays' bounds check, run starts, page reads;
+        # the compiled loops' first load), so that no timed query pays a once-per-process cost
+        index.warm()
+        return index, "index.engine"
     except ImportError as exc:
         log.warning("index.engine not available (%s): using index.oracle.Oracle", exc)
     from index.oracle import Oracle

@@ -69,20 +69,21 @@ def _atom_matches(atom: int, r: Result, paths: dict | None = None) -> list[Eleme
     top element (path ``"0"``) becomes ``"<atom>"``, ``"0.2"`` becomes ``"<atom>.2"``.
     Built with ``index.api.make_element_match`` (``dataclasses.replace`` per match was most
     of the fusion's time); where no path changes (atom 0) the frozen matches are shared, not
-    copied. ``paths``: a memo ``{(atom, path): new path}`` shared by one fusion's calls."""
-    if paths is None:
-        paths = {}
-    new = []
-    for m in r.matches:
-        k = (atom, m.path)
-        p = paths.get(k)
-        if p is None:
-            p = paths[k] = _atom_path(atom, m.path)
-        new.append(p)
-    if all(p is m.path or p == m.path for p, m in zip(new, r.matches)):
-        return list(r.matches)
+    copied. ``paths``: a memo ``{(atom, old paths): new paths or None (unchanged)}`` shared
+    by one fusion's calls (an atom's results repeat the same few path lists)."""
+    ms = r.matches
+    sig = (atom, tuple([m.path for m in ms]))
+    if paths is not None and sig in paths:
+        new = paths[sig]
+    else:
+        new = tuple([_atom_path(atom, p) for p in sig[1]])
+        new = None if new == sig[1] else new
+        if paths is not None:
+            paths[sig] = new
+    if new is None:
+        return list(ms)
     mk = make_element_match
-    return [mk(m.key, p, m.start_keyframe, m.end_keyframe, m.start_time, m.end_time) for p, m in zip(new, r.matches)]
+    return [mk(m.key, p, m.start_keyframe, m.end_keyframe, m.start_time, m.end_time) for p, m in zip(new, ms)]
 
 
 #: rank key of a motion whose length is unknown (no ``keyframes``, or its id beyond them)
@@ -322,14 +323,19 @@ def fuse_best(bests: Sequence["MotionBest | None"], *, limit: int = 100, keyfram
                 got[i].append((atom, r))
     best_atom = [present[a][0] for a in ranked["best_atom"][:top].tolist()]
     out, paths = [], {}
+    mk = make_result
     for pairs, score, best_at in zip(got, ranked["score"][:top].tolist(), best_atom):
-        matches: list[ElementMatch] = []
-        for atom, r in pairs:
-            matches += _atom_matches(atom, r, paths)
-            if atom == best_at:
-                best = r
-        out.append(make_result(best.motion_id, best.motion_name, best.start_keyframe, best.end_keyframe,
-                               best.start_time, best.end_time, score, tuple(matches)))
+        if len(pairs) == 1:  # most page motions: one atom matched
+            atom, best = pairs[0]
+            matches = _atom_matches(atom, best, paths)
+        else:
+            matches = []
+            for atom, r in pairs:
+                matches += _atom_matches(atom, r, paths)
+                if atom == best_at:
+                    best = r
+        out.append(mk(best.motion_id, best.motion_name, best.start_keyframe, best.end_keyframe,
+                      best.start_time, best.end_time, score, tuple(matches)))
     return out
 
 
@@ -429,5 +435,6 @@ def fuse_search(searcher: Searcher, atoms: Sequence[Any], *, limit: int = 100,
                  "rank_keys": keys, "per_motion": True}
         if ranking:
             stats["ranking"] = ranked
-        page = SearchPage(tuple(fused), len(ranked["motion"]), 0, 0.0, stats)
+        # made once, with its time (dataclasses.replace afterwards cost a tenth of the fusion)
+        return SearchPage(tuple(fused), len(ranked["motion"]), 0, (time.perf_counter() - t0) * 1000.0, stats)
     return replace(page, elapsed_ms=(time.perf_counter() - t0) * 1000.0)
