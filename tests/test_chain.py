@@ -16,6 +16,15 @@ SMALL = {"k": Alphabet(0.0, 3.0, 1.0)}  # symbols 0..3
 SIZE = SMALL["k"].size
 
 
+@pytest.fixture(autouse=True)
+def anchors_from_any_size(monkeypatch):
+    """Suffix-index anchors whenever the test gives them (the engine looks them up only from
+    ``ANCHOR_MIN_RUNS`` runs of candidate motions, more than these databases hold)."""
+    import index.query.chain as chain_module
+
+    monkeypatch.setattr(chain_module, "ANCHOR_MIN_RUNS", 0)
+
+
 def _db(motions: list[list[int]], fps: float = 10.0):
     symbols = np.array([x for m in motions for x in m], dtype=np.int16)
     offsets = np.r_[0, np.cumsum([len(m) for m in motions])].astype(np.int64)
@@ -87,6 +96,29 @@ def check(query: str, motions: list[list[int]], anchors: bool = False):
 def test_examples(query, motions, spans, anchors):
     got = check(query, motions, anchors)
     assert [g[:3] for g in got] == spans
+
+
+def test_few_candidate_runs_are_walked_without_looking_up_anchors(monkeypatch):
+    """Below ``ANCHOR_MIN_RUNS`` runs of candidate motions neither the anchors nor their
+    counts are asked for (each is a trie walk); the matches are the same."""
+    import index.query.chain as chain_module
+
+    monkeypatch.setattr(chain_module, "ANCHOR_MIN_RUNS", 4096)
+    motions = [[1, 1, 2, 2, 0, 1, 2], [2, 1], [1, 2, 3, 1, 2]]
+    symbols, offsets, times = _db(motions)
+    asked = []
+    runs, count = _anchors(symbols, offsets)
+    ra = RunArrays.from_symbols(symbols, offsets, times, SIZE, anchors=lambda f, m: asked.append(f) or runs(f, m),
+                                anchor_count=lambda f: asked.append(f) or count(f))
+    for q in ("k: 1+ 2+", "k: 1+ _* 2+ 3", "k: [1 2]+ 1"):
+        ca = compile_query(q, SMALL).atoms[0]
+        cm = match_chain(ca.chain, ra, np.arange(3), ca.key, ca._local_labels)
+        want = _plain(ca, symbols, offsets, times, range(3))
+        assert [(int(m), int(a), int(b)) for m, a, b in zip(cm.motion, cm.start, cm.end)] == [w[:3] for w in want]
+    assert asked == []
+    monkeypatch.setattr(chain_module, "ANCHOR_MIN_RUNS", 0)
+    match_chain(ca.chain, ra, np.arange(3), ca.key, ca._local_labels)
+    assert asked  # (from any size they are)
 
 
 def test_a_match_starting_inside_the_previous_one():

@@ -104,9 +104,12 @@ def chain_mode(request, monkeypatch):
     number of candidates, and never (one regular expression per motion)."""
     from index.query import evaluate
 
+    from index.query import chain
+
     least = 0 if request.param == "arrays" else 10 ** 9
     monkeypatch.setattr(evaluate, "CHAIN_MIN_MOTIONS", least)
     monkeypatch.setattr(evaluate, "CHAIN_MIN_MOTIONS_ALONE", least)
+    monkeypatch.setattr(chain, "ANCHOR_MIN_RUNS", 0)  # suffix-index anchors at any size
     return request.param
 
 

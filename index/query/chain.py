@@ -358,18 +358,37 @@ def _anchored_starts(piece: Piece, ra: RunArrays, mask: np.ndarray, nruns: int) 
     return sorted_unique(cur, last + 1)
 
 
-def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray, mask: np.ndarray, first: bool,
+#: candidate motions' runs from which a piece's starts are found from suffix-index anchors;
+#: below, one compiled pass over the runs (``walk.set_runs``) costs less than the trie walks
+#: that count the anchors (a few of them per piece, each reading the suffix array at random)
+ANCHOR_MIN_RUNS = 4096
+
+
+def _motion_mask(ra: RunArrays, motions: np.ndarray) -> np.ndarray:
+    """bool ``[M]``: True at ``motions``."""
+    mask = np.zeros(len(ra.offsets) - 1, dtype=bool)
+    mask[motions] = True
+    return mask
+
+
+def _candidate_runs(ra: RunArrays, motions: np.ndarray) -> int:
+    """Run positions of ``motions`` (separators left out)."""
+    return int((ra.run_offsets[motions + 1] - ra.run_offsets[motions]).sum()) - len(motions)
+
+
+def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray, mask: np.ndarray | None, first: bool,
                  before: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Candidate starts of ``piece`` in ``motions`` (``mask``: bool ``[M]`` of the same),
+    """Candidate starts of ``piece`` in ``motions`` (``mask``: bool ``[M]`` of the same, or
+    None: made here if the anchors need it),
     sorted: (keyframes, their runs, their motions). For an unbounded first element these are
     the starts of its set's stretches (the piece matches alike from every later place of the
     stretch), else every keyframe of the set. (The motions come with the candidate motions'
     runs for the price of a repeat; only anchors' are searched, ``RunArrays.motion_of``.)"""
     e0 = piece.elements[0]
-    nruns = int((ra.run_offsets[motions + 1] - ra.run_offsets[motions]).sum()) - len(motions)
+    nruns = _candidate_runs(ra, motions)
     runs = None
-    if ra.anchors is not None and e0.unbounded:
-        runs = _anchored_starts(piece, ra, mask, nruns)
+    if ra.anchors is not None and e0.unbounded and nruns > ANCHOR_MIN_RUNS:
+        runs = _anchored_starts(piece, ra, _motion_mask(ra, motions) if mask is None else mask, nruns)
         if runs is not None and not len(runs):
             return runs, runs, runs
         if runs is not None:
@@ -454,19 +473,17 @@ def match_chain(spec: ChainSpec, ra: RunArrays, motions: np.ndarray, key: str = 
     from index.query.errors import QueryLimitError, QueryTimeout
 
     motions = np.asarray(motions, dtype=np.int64)
-    n_m = len(ra.offsets) - 1
-    mask = np.zeros(n_m, dtype=bool)
-    mask[motions] = True
 
     def check_time():
         if deadline is not None and time.monotonic() > deadline:
             raise QueryTimeout(f"query ran past its time budget matching key {key!r}")
 
     check_time()
-    if ra.anchor_count is not None and _impossible(spec, ra):
+    # (with few runs to walk, an impossible chain is found as fast by walking them)
+    if ra.anchor_count is not None and _candidate_runs(ra, motions) > ANCHOR_MIN_RUNS and _impossible(spec, ra):
         lo = runs = m_of = np.zeros(0, dtype=np.int64)
     else:
-        lo, runs, m_of = piece_starts(spec.pieces[0], ra, motions, mask, True, spec.before)
+        lo, runs, m_of = piece_starts(spec.pieces[0], ra, motions, None, True, spec.before)
     if len(lo) <= BLOCK_STARTS:
         out = _match_block(spec, ra, lo, runs, m_of, local_labels)
         check_time()
