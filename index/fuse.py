@@ -181,20 +181,18 @@ def _rank(per_atom: Sequence[dict[int, float]], covered: dict[int, int], limit: 
 
 
 @njit(cache=True, nogil=True)
-def _fuse_rows(motion, score, covered, atom, n_atoms, keyframes, alpha):  # pragma: no cover (compiled)
+def _fuse_rows(motion, score, covered, atom, order, n_atoms, keyframes, median, alpha):  # pragma: no cover
     """:func:`_rank`'s arithmetic over every atom's per-motion rows (concatenated in atom
-    order): the rows sorted by motion (stable, so each motion's rows stay in atom order and
-    its scores add up in :func:`_rank`'s order), then per motion its summed score, discounted
-    by ``max(1, length / median) ** alpha`` (the median of ``keyframes`` as numpy computes it,
-    at least 1; ``keyframes`` empty: no discount) and divided by
-    ``n_atoms``, atoms matched, the first atom with its best score (``atom``: each row's atom), matched keyframes and
-    length (-1 unknown). ``rounded`` is that score rounded to 6 places, exactly as Python's
-    ``round`` where ``exact``; where the value lies within 1e-6 of a rounding midpoint (or
-    out of range) the caller rounds it with Python's own ``round``. Motions come out in
-    ascending id order."""
-    order = np.argsort(motion, kind="mergesort")
-    n = len(motion)
-    median = max(np.median(keyframes.astype(np.float64)), 1.0) if len(keyframes) and n else 1.0
+    order), visited in ``order`` (by motion, each motion's rows in atom order, so that its
+    scores add up in :func:`_rank`'s order): per motion its summed score, discounted by
+    ``max(1, length / median) ** alpha`` (``keyframes`` empty: no discount) and divided by
+    ``n_atoms``, atoms matched, the first atom with its best score (``atom``: each row's
+    atom), matched keyframes and length (-1 unknown). ``rounded`` is that score rounded to 6
+    places, exactly as Python's ``round`` where ``exact``; where the value lies within 1e-6 of
+    a rounding midpoint (or out of range) the caller rounds it with Python's own ``round``.
+    Motions come out in ascending id order. Plain loops only: numba compiles this in about a
+    second (its sorts took ten)."""
+    n = len(order)
     groups = 0
     for i in range(n):
         if i == 0 or motion[order[i]] != motion[order[i - 1]]:
@@ -236,28 +234,13 @@ def _fuse_rows(motion, score, covered, atom, n_atoms, keyframes, alpha):  # prag
         if not (0.0 <= y < 1e15):
             exact[g] = False
             continue
-        whole = np.floor(y)
+        whole = float(int(y))  # y >= 0: its floor
         frac = y - whole
         if abs(frac - 0.5) < 1e-6:
             exact[g] = False
             continue
         rounded[g] = (whole + 1.0 if frac > 0.5 else whole) / 1e6
     return ids, hits, best_atom, matched, length, value, rounded, exact
-
-
-@njit(cache=True, nogil=True)
-def _rank_order(hits, length, matched, rounded):  # pragma: no cover (compiled)
-    """The fusion's rank order of motions given in ascending id order: by score (descending),
-    atoms matched (descending), then, where any length is known, length (unknown last) and
-    matched keyframes (descending); the id last (stable sorts from the least significant key)."""
-    order = np.arange(len(hits))
-    if (length >= 0).any():
-        key = np.where(length >= 0, length, 2 ** 62)
-        order = order[np.argsort(-matched[order], kind="mergesort")]
-        order = order[np.argsort(key[order], kind="mergesort")]
-    order = order[np.argsort(-hits[order], kind="mergesort")]
-    order = order[np.argsort(-rounded[order], kind="mergesort")]
-    return order
 
 
 def rank_best(bests: Sequence["MotionBest | None"], *, keyframes: np.ndarray | None = None,
@@ -267,8 +250,8 @@ def rank_best(bests: Sequence["MotionBest | None"], *, keyframes: np.ndarray | N
     arrays in rank order: ``motion`` (ids), ``score`` (fused, rounded to 6 places), ``hits``
     (atoms matched), ``length`` (keyframes; -1 unknown), ``covered`` (keyframes the atoms'
     matches span) and ``best_atom`` (the first atom with the motion's best match, counting
-    only the atoms with results).
-    Compiled (:func:`_fuse_rows`): the same scores and order as the per-motion dictionaries."""
+    only the atoms with results). Compiled (:func:`_fuse_rows`): the same scores and order as
+    the per-motion dictionaries."""
     present = [b for b in bests if b is not None and len(b.motion)]
     n_atoms = max(len(bests), 1)
     if present:
@@ -279,16 +262,23 @@ def rank_best(bests: Sequence["MotionBest | None"], *, keyframes: np.ndarray | N
     else:
         motion = covered = atom = np.zeros(0, dtype=np.int64)
         score = np.zeros(0)
+    # each atom's motions are ascending and unique: (motion, atom) orders the rows by motion,
+    # each motion's rows in atom order
+    order = np.argsort(motion * len(present) + atom) if len(present) > 1 else np.arange(len(motion))
     kf = np.zeros(0, dtype=np.int64) if keyframes is None else np.asarray(keyframes, dtype=np.int64)
+    median = max(float(np.median(kf)), 1.0) if len(kf) and len(motion) else 1.0
     ids, hits, best_atom, matched, length, value, rounded, exact = _fuse_rows(
-        motion, score, covered, atom, n_atoms, kf, float(alpha))
+        motion, score, covered, atom, order, n_atoms, kf, median, float(alpha))
     if not exact.all():  # next to a rounding midpoint: Python's own round decides
         for g in np.flatnonzero(~exact).tolist():
             rounded[g] = round(float(value[g]), 6)
-    # lengths unknown: matched keyframes alone would favour long motions (_rank_order)
-    order = _rank_order(hits, length, matched, rounded)
-    return {"motion": ids[order], "score": rounded[order], "hits": hits[order], "length": length[order],
-            "covered": matched[order], "best_atom": best_atom[order]}
+    if (length >= 0).any():
+        unknown = np.where(length >= 0, length, _UNKNOWN_LENGTH)
+        rank = np.lexsort((ids, -matched, unknown, -hits, -rounded))
+    else:  # lengths unknown: matched keyframes alone would favour long motions
+        rank = np.lexsort((ids, -hits, -rounded))
+    return {"motion": ids[rank], "score": rounded[rank], "hits": hits[rank], "length": length[rank],
+            "covered": matched[rank], "best_atom": best_atom[rank]}
 
 
 def fuse_best(bests: Sequence["MotionBest | None"], *, limit: int = 100, keyframes: np.ndarray | None = None,
