@@ -59,7 +59,9 @@ class ServerConfig:
     called in each worker with ``index_path`` (default ``index.engine:open_index``; tests pass
     ``server.fake:open_fake``). ``curve_dir``: serve with CURVE (see ``server.curve``).
     ``pipeline``: jobs a worker holds at once (the one it runs and the next ones, so that it
-    never waits for the broker between two); ``steal_after_s``: how long a worker's job may
+    never waits for the broker between two), at least: a worker that runs out of jobs within
+    one of the saturated broker's ticks may hold twice as many (up to 8x, cheap queries),
+    one fewer again when it answers less than half of them in a tick; ``steal_after_s``: how long a worker's job may
     run before the jobs waiting behind it are taken back for another worker (and the worker
     gets no new ones until it answers), so that a slow query holds up nobody else's.
     ``active_workers``: how many workers take jobs while none is held up by a slow query (0:
@@ -93,6 +95,7 @@ class _Worker:
     jobs: "deque[_Job]" = field(default_factory=deque)  # sent, unanswered, in order: jobs[0] runs
     head_since: float = 0.0  # when jobs[0] started, as the broker knows it (the reply before it)
     done: int = 0  # jobs answered
+    depth: int = 1  # jobs it may hold (ServerConfig.pipeline and up, see Server._adapt_depths)
     retiring: bool = False
     stop_sent: float = 0.0
 
@@ -230,13 +233,13 @@ class Server:
     # --- the poll loop --------------------------------------------------------------------
 
     def _poll(self, signals: "_SignalPipe", frontend: bool) -> None:
-        # Saturated (queries queued, so every worker holds all the jobs it takes; or every
-        # active worker holds a job after the one it runs), no worker runs out of work within
-        # a tick: the broker then sleeps a tick (SATURATED_TICK_MS) and reads every worker's
-        # replies and the front end's requests in one batch, instead of waking once per reply
-        # and per request: each wake-up cost CPU and preempted a worker, whose query then ran
-        # on cold caches.
-        saturated = frontend and (bool(self._queue) or self._pipelines_deep())
+        # Saturated (queries queued: every worker holds all the jobs it takes, its next ones
+        # among them), nothing can be dispatched before a worker answers: the broker then
+        # sleeps a tick (SATURATED_TICK_MS) and reads every worker's replies and the front end's
+        # requests in one batch, instead of waking once per reply and per request: each wake-up
+        # cost CPU and preempted a worker, whose query then ran on cold caches. (Not while the
+        # queue is empty: with a few clients a tick would bound each one's round trip.)
+        saturated = frontend and bool(self._queue)  # _dispatch left it so: no worker takes a job
         timeout = self._poll_timeout_ms()
         if saturated:
             for _ in self._poll_signals.poll(min(timeout, self.SATURATED_TICK_MS)):
@@ -245,6 +248,7 @@ class Server:
             for worker in list(self._links.values()):
                 if worker.link is not None:
                     self._read_worker(worker)
+            self._adapt_depths()
             self._drain_frontend()
         else:
             poller = self._poll_all if frontend else self._poll_backend
@@ -264,13 +268,20 @@ class Server:
         self._check_deadlines()
         self._dispatch()
 
-    def _pipelines_deep(self) -> bool:
-        """Every worker that takes jobs (as many as ``active_workers``) holds two or more."""
-        gen = self._current
-        if gen is None:
-            return False
-        deep = sum(len(w.jobs) >= 2 for w in gen.workers.values())
-        return deep >= min(self._active, len(gen.workers))
+    def _adapt_depths(self) -> None:
+        """After a tick's reading (each worker was given all it may hold before it): a worker
+        that answered everything while queries waited ran dry within the tick and may hold
+        twice as many (cheap queries: a tick's worth of work each); one that answered less
+        than half of them holds one fewer, down to ``pipeline`` (slow ones: less to take back)."""
+        if self._current is None:
+            return
+        base, waiting = self.config.pipeline, bool(self._queue)
+        for worker in self._current.workers.values():
+            held = len(worker.jobs)
+            if not held and waiting and worker.state == "idle":
+                worker.depth = min(8 * base, 2 * worker.depth)
+            elif held > worker.depth // 2 and worker.depth > base:
+                worker.depth -= 1
 
     #: while saturated, how long the broker sleeps between two batches (ms): a reply waits
     #: at most this long for the broker, and so do a ping, an info or a refusal (busy, bad
@@ -394,6 +405,7 @@ class Server:
                 "active_workers": self._active,
                 "pipeline": self.config.pipeline,
                 "jobs_done": [w.done for w in gen.workers.values()],  # per worker of this generation
+                "depths": [w.depth for w in gen.workers.values()],
                 "pid": os.getpid(),
                 "uptime_s": round(time.time() - self._started, 3),
                 "served": self._served,
@@ -409,18 +421,18 @@ class Server:
 
     def _dispatch(self) -> None:
         """Hand queued jobs to the current generation's workers: each to the worker holding the
-        fewest, up to ``pipeline`` each, none to a worker whose job has run longer than
+        fewest, up to its ``depth`` each, none to a worker whose job has run longer than
         ``steal_after_s``; what one worker gets at once goes in one write."""
         if self._current is None or not self._queue:
             return
         now = time.monotonic()
-        depth, stalled = self.config.pipeline, now - self.config.steal_after_s
+        stalled = now - self.config.steal_after_s
         ready = [w for w in self._current.workers.values()
                  if w.state in ("idle", "busy") and (not w.jobs or w.head_since > stalled)]
         if len(ready) > self._active:  # the ones holding jobs first: they are running, caches warm
             ready.sort(key=lambda w: not w.jobs)
             del ready[self._active:]
-        open_ = [w for w in ready if len(w.jobs) < depth]
+        open_ = [w for w in ready if len(w.jobs) < w.depth]
         sends: dict[bytes, list[tuple[bytes, ...]]] = {}
         while self._queue and open_:
             job = self._queue.popleft()
@@ -446,7 +458,7 @@ class Server:
             worker.jobs.append(job)
             self._in_flight[job.token] = worker
             sends.setdefault(worker.ident, []).append((b"J", job.token, payload))
-            if len(worker.jobs) >= depth:
+            if len(worker.jobs) >= worker.depth:
                 open_.remove(worker)
         for ident, messages in sends.items():
             worker = self._current.workers[ident]
@@ -515,7 +527,7 @@ class Server:
             raise
         finally:
             theirs.close()  # the worker holds it now: its end of file is the worker's exit
-        worker = _Worker(ident, gen.number, proc, link)
+        worker = _Worker(ident, gen.number, proc, link, depth=self.config.pipeline)
         gen.workers[ident] = worker
         fd = link.fileno()
         self._links[fd] = worker

@@ -936,3 +936,22 @@ def test_spare_workers_take_jobs_only_while_an_active_one_is_held_up(fakes):
             assert sorted(c.info()["server"]["jobs_done"])[1:] == [5, 13]
     finally:
         served.stop()
+
+
+def test_pipelines_deepen_for_cheap_queries_and_shrink_back_for_slow_ones(fakes):
+    served = Served(fakes["a"], "--pipeline", "2", "--active-workers", "2", workers=2)
+    try:
+        cheap = [(f"c{i}", f"cheap {i}") for i in range(400)]
+        got = _burst(served.endpoint, cheap, timeout_s=10.0)
+        assert len(got) == 400 and all(got[rid][1].ok and got[rid][1].result["total"] == results_for("A", q).total
+                                       for rid, q in cheap)
+        with served.client() as c:
+            grown = c.info()["server"]["depths"]
+        assert max(grown) > 2 and max(grown) <= 16, grown  # ran dry within a tick: may hold more
+        slow = [(f"s{i}", "sleep 0.004") for i in range(60)]
+        got = _burst(served.endpoint, slow, timeout_s=10.0)
+        assert len(got) == 60 and all(reply.ok for _, reply in got.values())
+        with served.client() as c:
+            assert c.info()["server"]["depths"] == [2, 2]  # back to --pipeline
+    finally:
+        served.stop()
