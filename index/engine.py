@@ -106,6 +106,43 @@ def run_factors(atom) -> list[tuple[frozenset[int], ...]]:
     return chunks
 
 
+def runs_imply_factors(atom) -> bool:
+    """True when ``atom``'s run factors imply every keyframe factor it can have (``_implied``):
+    its pattern is pieces of two or more runs ``V+`` of single values (``BF+ RF+ BF+``),
+    consecutive values different, between unbounded gaps. Every keyframe factor is then one
+    value or two consecutive ones of a piece, and the piece is a run factor
+    (tests/test_query_match.py checks this on random patterns)."""
+    from .query import ast
+
+    if getattr(atom, "edits", 0):
+        return False
+    p = atom.atom.pattern
+    sets = getattr(atom, "_sets", None)
+    if sets is None:
+        return False
+    piece: list = []
+    for it in (p.items if isinstance(p, ast.Seq) else (p,)):
+        while isinstance(it, ast.Tagged):
+            it = it.item
+        if not isinstance(it, ast.Repeat) or it.max is not None:
+            return False
+        item = it.item
+        while isinstance(item, ast.Tagged):
+            item = item.item
+        if isinstance(item, ast.Any):  # an unbounded gap ends a piece
+            if len(piece) == 1:
+                return False
+            piece = []
+            continue
+        if it.min != 1:  # ``4{2,}``: two keyframes of 4, which no run factor says
+            return False
+        s = sets.get(id(item))
+        if s is None or len(s) != 1 or (piece and piece[-1] == s):
+            return False
+        piece.append(s)
+    return len(piece) != 1
+
+
 def _implied(factor, runs: list) -> bool:
     """True when a keyframe factor of one element, or of two disjoint ones, follows from a
     run factor: then it has no run whose length it constrains (no middle run, and no run
@@ -199,8 +236,8 @@ class IndexSource:
         key = atom.key
         if key not in self.files.keys:
             raise MotionkeysError(f"key {key!r} is not in this index")
-        choices = getattr(atom, "factor_choices", None)
-        if getattr(atom, "edits", 0) and choices is not None:
+        choices = getattr(atom, "factor_choices", None) if getattr(atom, "edits", 0) else None
+        if choices is not None:
             if not choices or any(not any(len(f) for f in c) for c in choices):
                 return []
             per_choice = [self.materialize(self._hits(key, [f for f in c if len(f)])) for c in choices]
@@ -208,7 +245,10 @@ class IndexSource:
                 return []
             return [unique_ids(np.concatenate(per_choice), len(self._all))]
         runs = run_factors(atom)
-        keyframe_factors = [tuple(f) for f in atom.factors if len(f) and not _implied(f, runs)]
+        # (runs of single values, as most atoms: the run factors imply every keyframe factor,
+        # which then need not even be derived)
+        keyframe_factors = [] if runs_imply_factors(atom) else [
+            tuple(f) for f in atom.factors if len(f) and not _implied(f, runs)]
         # a keyframe factor's hits are a subset of the same factor's run-level hits (the same
         # walk, then a check of run lengths): the run factor adds nothing
         kf = set(keyframe_factors)

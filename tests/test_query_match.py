@@ -581,3 +581,34 @@ def test_every_plain_atom_is_read_by_the_regex_as_the_parser_reads_it(key, colon
     text = key + colon + "".join(t + q + sp for t, q, sp in elements)
     fast = _plain_atom(text)
     assert fast is not None and fast == _Parser(text).query(), text
+
+
+_run_el = st.sampled_from(["0+", "1+", "2+", "3+", "[1]+", "(2~0)+", "1{2,}", "1", "_", "_*", "_+", "_{2,}", "[1 2]+",
+                           "(1~1)+", "0+ $a", "2+ @#1"])
+
+
+@settings(max_examples=500, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(st.lists(_run_el, min_size=1, max_size=7).map(" ".join))
+def test_runs_imply_factors_only_when_every_keyframe_factor_is_implied(pattern):
+    """``index.engine.runs_imply_factors`` lets the engine skip an atom's keyframe factors:
+    only right when the run factors imply every one of them."""
+    from index.engine import _implied, run_factors, runs_imply_factors
+
+    try:
+        atom = compile_query(f"k: {pattern}", SMALL).atoms[0]
+    except (QueryValueError, QueryLimitError):
+        return
+    if runs_imply_factors(atom):
+        runs = run_factors(atom)
+        assert all(_implied(f, runs) for f in atom.factors if len(f)), (pattern, atom.factors, runs)
+
+
+def test_runs_imply_factors_examples():
+    from index.engine import runs_imply_factors
+
+    def imply(p):
+        return runs_imply_factors(compile_query(f"k: {p}", SMALL).atoms[0])
+
+    assert imply("1+ 2+ 3+") and imply("_* 1+ 2+ _* 3+ 0+ _*") and imply("1+ $a 2+")
+    assert not imply("1+") and not imply("1+ 2+ _* 3+") and not imply("1{2,} 2+") and not imply("1 2")
+    assert not imply("[1 2]+ 3+") and not imply("1+ _ 2+")

@@ -143,8 +143,7 @@ class CompiledAtomic:
             _check_fuzzy(core, self.key)
         self._collect_sets(atom.pattern)
         del self._known
-        self.factors = () if self.edits else necessary_factors(core, self._sets, self._size)
-        self.factor_choices = self._pigeonhole(core) if self.edits else (self.factors,)
+        self._core = core  # (``factors`` and ``factor_choices`` are worked out on first use)
         look_b = f"(?<=.{{{before}}})" if before else ""
         look_a = f"(?=.{{{after}}})" if after else ""
         items = self._top_items(core)
@@ -164,6 +163,18 @@ class CompiledAtomic:
             # with few candidates are matched by their regexes instead
             self._chain_args = (items, before, after) if _chain_shaped(items) else None
         self._after = after  # keyframes the trailing open gap needs after the match
+
+    @cached_property
+    def factors(self) -> tuple:
+        """The atom's necessary factors (see the class docstring), worked out on first use:
+        an index that needs none of them (``index.engine``: the run factors imply them) never
+        pays for the derivation."""
+        return () if self.edits else necessary_factors(self._core, self._sets, self._size)
+
+    @cached_property
+    def factor_choices(self) -> tuple:
+        """See the class docstring (on first use, as ``factors``)."""
+        return self._pigeonhole(self._core) if self.edits else (self.factors,)
 
     @cached_property
     def chain(self):
