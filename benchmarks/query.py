@@ -49,6 +49,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # the checkout's packages, installed or not
+    sys.path.insert(0, str(ROOT))
 DATA = ROOT.parent / "shared" / "data"
 KEYS = ("support", "shape.right_arm", "time.right_hand", "disp.left_hand", "weight.right_foot", "orient.left_hand")
 BUDGET_S = 2.0  # per query, as the engine's default

@@ -144,13 +144,17 @@ def runs_imply_factors(atom) -> bool:
 
 
 def _implied(factor, runs: list) -> bool:
-    """True when a keyframe factor of one element, or of two disjoint ones, follows from a
-    run factor: then it has no run whose length it constrains (no middle run, and no run
-    holding two of its keyframes), so any place holding the run factor holds it too."""
-    if len(factor) > 2 or (len(factor) == 2 and factor[0] & factor[1]):
-        return False
+    """True when a keyframe factor of one or two elements follows from a run factor: some
+    run factor holds, at consecutive elements, subsets of its sets, and for two elements
+    disjoint ones, so that they lie in two runs one after the other (``ranges`` lets one run
+    take consecutive elements that share its value). The factor then constrains no run's
+    length (no middle run, no run holding two of its keyframes): the last keyframe of the
+    first run and the first of the next hold it wherever the run factor holds."""
     k = len(factor)
-    return any(all(r[i + j] <= factor[j] for j in range(k)) for r in runs for i in range(len(r) - k + 1))
+    if k > 2:
+        return False
+    return any(all(r[i + j] <= factor[j] for j in range(k)) and (k == 1 or not r[i] & r[i + 1])
+               for r in runs for i in range(len(r) - k + 1))
 
 
 class IndexSource:
