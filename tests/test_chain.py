@@ -232,6 +232,62 @@ def test_a_plain_chain_in_one_pass_is_the_general_path(pieces, gaps, lead, trail
     assert fast.labels == slow.labels == [] and fast.refs == slow.refs == []
 
 
+def _fast_and_general(query: str, motions: list[list[int]]):
+    """``match_chain`` of a plain chain by its compiled pass and by the general array path."""
+    ca = compile_query(query, SMALL).atoms[0]
+    spec = ca.chain
+    assert spec is not None and spec.plain, query
+    symbols, offsets, times = _db(motions)
+    ra = RunArrays.from_symbols(symbols, offsets, times, SIZE)
+    ids = np.arange(len(motions), dtype=np.int64)
+    fast = match_chain(spec, ra, ids, ca.key, ca._local_labels)
+    object.__setattr__(spec.pieces[0], "plain", False)
+    try:
+        slow = match_chain(spec, ra, ids, ca.key, ca._local_labels)
+    finally:
+        object.__setattr__(spec.pieces[0], "plain", True)
+    return fast, slow
+
+
+def test_a_plain_match_starting_inside_the_previous_one_rescores_its_tolerance():
+    """Rule 1 in the compiled passes: a match whose first (tolerance) element starts inside
+    the previous match starts where that one ended, and its deviation is counted from there
+    (the branch the random chains above rarely reach)."""
+    got = check("k: (1~1)+ 3 0", [[0, 3, 0, 1, 2, 3, 0]])  # the second stretch of 0..2 starts at 2
+    assert [g[:4] for g in got] == [(0, 0, 2, round(1 - 0.5 * 1 / 3, 9)), (0, 3, 6, round(1 - 0.5 * 1 / 4, 9))]
+    got = check("k: (1~1)+ 3 _* 0", [[0, 3, 0, 1, 2, 3, 0]])  # the same through ``walk.plain_chain``
+    assert [g[:4] for g in got] == [(0, 0, 2, round(1 - 0.5 * 1 / 3, 9)), (0, 3, 6, round(1 - 0.5 * 1 / 4, 9))]
+    fast, slow = _fast_and_general("k: (1~1)+ 3 _* 0", [[0, 3, 0, 1, 2, 3, 0]])
+    assert list(fast.start) == [0, 3] and fast.score.tobytes() == slow.score.tobytes()
+
+
+_tol_first = st.builds(lambda c, e, q: f"({c}~{e}){q}", st.integers(0, 3), st.integers(1, 2), st.sampled_from(["+", "{2,}"]))
+
+
+@settings(max_examples=200, deadline=None)
+@given(_tol_first, st.lists(_plain_el, min_size=1, max_size=2).map(" ".join), st.sampled_from(["", " _* ", " _+ "]),
+       st.lists(_plain_el, min_size=1, max_size=2).map(" ".join), _motions)
+def test_plain_chains_led_by_a_tolerance_are_the_general_path(first, rest, gap, later, motions):
+    """Plain chains led by an unbounded tolerance over overlapping sets: matches that start
+    inside the previous one (rule 1) are common here, their deviations counted again from
+    the new start; the compiled pass gives the general path's rows and bit-identical scores,
+    and the plain matcher's rows."""
+    query = f"k: {first} {rest}" + (gap + later if gap else "")
+    try:
+        ca = compile_query(query, SMALL).atoms[0]
+    except Exception:
+        return
+    if ca.chain is None:
+        return
+    fast, slow = _fast_and_general(query, motions)
+    for a, b in ((fast.motion, slow.motion), (fast.start, slow.start), (fast.end, slow.end)):
+        assert np.array_equal(a, b), query
+    assert fast.score.tobytes() == slow.score.tobytes(), query
+    for (_, s1, e1), (_, s2, e2) in zip(fast.elements, slow.elements):
+        assert np.array_equal(s1, s2) and np.array_equal(e1, e2), query
+    check(query, motions)
+
+
 def test_blocks_of_starts_give_the_same_matches(monkeypatch):
     """Many starts are walked in blocks of whole motions: the same matches as in one."""
     from index.query import chain
