@@ -261,6 +261,7 @@ def _perform(args: argparse.Namespace) -> int:
                           atom_limit=atom_limit, segmenter=segmenter,
                           fuse_fn=client.fuse if fuses else None,
                           **({"denoise": None} if args.no_denoise else {}))
+    log.info("planner warm-up %.2f s", performer.warm())  # before the first performance, not after it
     sub = None
     if "://" in args.source:
         from capture.perform import subscribed_frames

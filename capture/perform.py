@@ -417,6 +417,28 @@ class Performer:
         self._count = 0
         self.push_seconds = 0.0  # CPU time spent in the streaming extractor (for the 30 Hz budget)
 
+    def warm(self, keyframes: int = 24, seed: int = 0) -> float:
+        """Plan one made-up performance (random symbols of every key, ``keyframes`` long) the
+        way :meth:`_end` plans a real one, and throw the plan away: the planner's compiled
+        loops (numba, cached on disk) load, or compile on a machine's first run (~3 s), here
+        instead of after the user's first performance (a fresh process's first plan took
+        ~150 ms, later ones ~0.2). Returns the seconds it took."""
+        from capture.querybuild import FUSED_MAX_SEGMENTS, QueryParams, plan_performance
+        from keys.errors import MotionkeysError
+        from keys.sequence import KeySequence
+
+        t0 = time.perf_counter()
+        rng = np.random.default_rng(seed)
+        frames = np.arange(keyframes, dtype=np.int64) * 3
+        seqs = {k: KeySequence(k, frames, frames / ANALYSIS_FPS, rng.integers(0, a.size, keyframes).astype(np.int16))
+                for k, a in self.alphabets.items()}
+        qp = QueryParams(tolerance=self.tolerance, edits=self.edits, max_segments=FUSED_MAX_SEGMENTS)
+        try:
+            plan_performance(seqs, self.keys, self.alphabets, params=qp, stats=self.stats)
+        except MotionkeysError as exc:  # a made-up performance may say nothing: the loops still ran
+            log.debug("warm-up plan: %s", exc)
+        return time.perf_counter() - t0
+
     def _start(self, frames: list[CleanFrame]) -> None:
         from keys.stream import StreamingExtractor
 

@@ -190,11 +190,24 @@ def _check_keys(args: argparse.Namespace, index: Path) -> None:
         idx.close()
 
 
-def _wait_for_server(endpoint: str, proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
+#: how long the demo waits for its index server: the first start on a machine compiles the
+#: engine's kernels (numba, cached on disk after that: ~10-15 s of CPU per worker, and longer
+#: on a busy machine); later starts take a second or two
+SERVER_START_S = 300.0
+#: after this long without an answer the demo says why it is still waiting
+SERVER_PATIENCE_S = 5.0
+
+
+def _wait_for_server(endpoint: str, proc: subprocess.Popen, timeout_s: float = SERVER_START_S) -> None:
     from server.client import Client
 
-    deadline = time.monotonic() + timeout_s
+    start = time.monotonic()
+    deadline, told = start + timeout_s, False
     while time.monotonic() < deadline:
+        if not told and time.monotonic() - start > SERVER_PATIENCE_S:
+            _say("waiting for the index server: its first start on this machine compiles the query "
+                 "kernels (once, cached after that; up to a minute)")
+            told = True
         if proc.poll() is not None:
             raise MotionkeysError(f"the index server exited with status {proc.returncode} before it answered")
         try:

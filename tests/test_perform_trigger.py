@@ -212,3 +212,22 @@ def test_frames_accepted_before_finish_give_the_pushed_sequences(alphabets):
         assert b.frames_received == a.frames_received == len(frames)
         for k in sa:
             assert np.array_equal(sa[k].symbols, sb[k].symbols) and np.array_equal(sa[k].frames, sb[k].frames), (cut, k)
+
+
+def test_warm_plans_a_made_up_performance_over_every_key_and_leaves_no_trace(alphabets, monkeypatch):
+    import capture.querybuild as qb
+
+    seen = []
+    real = qb.plan_performance
+
+    def spy(seqs, keys, alphs, **kw):
+        seen.append((sorted(seqs), {len(s) for s in seqs.values()}, keys))
+        return real(seqs, keys, alphs, **kw)
+
+    monkeypatch.setattr(qb, "plan_performance", spy)
+    asked = []
+    perf = Performer(alphabets, lambda q, n: asked.append(q) or _Page(), keys=None)
+    assert perf.warm(keyframes=30) >= 0.0
+    assert seen == [(sorted(alphabets), {30}, None)]  # the real planner, every key, as _end calls it
+    assert asked == [] and perf._count == 0 and perf._extractor is None  # nothing queried or counted
+    assert perf.flush() == []  # no performance left pending by the warm-up
