@@ -24,11 +24,16 @@ of every larger one, so every query has its source at every size):
   tol     ``k: (a~1)+ ... (e~1)+``       five runs with tolerance, numeric keys of >= 7 symbols
   comp4 / comp6: 4 or 6 keys at one instant of a clip: ``k0: p+ q+ $t r+`` and for the
           others ``ki: p+ q+ @$t r+`` (q holds while k0's q holds: the same time), WITHIN 10s.
-Index time is ``Index.search(q, limit=100)`` end to end (parse, compile, candidates, exact
-match, ranking; the page's ``Result`` objects are made when first read, timed apart as
-"+read": what a caller that reads all 100 adds, ``Index.search_json`` skips them); "cold" is a
-query's first run, "warm" its second (compile and candidate caches hit); "lookup" is the index's own part alone (trie walks and candidate sets, uncached),
-the rest is the query package's compile and exact matcher, whose cost follows the results. Baseline: each atom's google-re2 pattern (``CompiledAtomic.re2_text``, gaps kept
+Index time ("p50"/"p99") is ``Index.search(q, limit=100)`` from the query text to a page of
+up to 100 ranked matches (parse, compile, candidates, exact match, ranking) WITHOUT the page's
+``Result`` objects, which are made when first read: "+read" is what reading them adds (p50).
+"json" is the complete answer a server sends: ``Index.search_json(q, limit=100)``, the page
+as JSON documents, run after the first search with the compile and candidate caches emptied
+(a chain's memoised trie ranges and the CPU caches stay warm, so it can come out below "p50");
+"json ratio" is re2 against it. "cold" is a query's first run, "warm" its second (compile and
+candidate caches hit); "lookup" is the index's own part alone (trie walks and candidate sets,
+uncached), the rest is the query package's compile and exact matcher, whose cost follows the
+results. Baseline: each atom's google-re2 pattern (``CompiledAtomic.re2_text``, gaps kept
 inside a motion) scanned with ``finditer`` over the key's whole byte buffer (one byte per
 keyframe, 0xFF between motions), match positions mapped to motions; composites scan once
 per key and intersect the motion sets (a cheaper merge than the index's Eq. 19 join).
@@ -308,7 +313,7 @@ def bench(hours: float, base: dict, alphabets: dict, queries, workdir: Path, see
     warm_s = ix.warm()  # per-key runs for the chain matcher, as a server does after loading
     info = ix.info()
     per_key = [k["bytes"] for k in info["keys"]]
-    times: dict[str, dict[str, list]] = {c: {"cold": [], "read": [], "warm": [], "lookup": [], "re2": [], "total": [], "agree": [],
+    times: dict[str, dict[str, list]] = {c: {"cold": [], "read": [], "json": [], "warm": [], "lookup": [], "re2": [], "total": [], "agree": [],
                                              "timeouts": []} for c in CLASSES}
     from index.query import QueryTimeout
 
@@ -323,6 +328,13 @@ def bench(hours: float, base: dict, alphabets: dict, queries, workdir: Path, see
         if page is not None:
             page.results  # noqa: B018 - a page's Result objects are made on first read
         read = time.perf_counter() - t
+        clear_caches(ix)  # the JSON page cold as well: what a server's first answer costs
+        t = time.perf_counter()
+        try:
+            ix.search_json(q, limit=100, time_budget_s=BUDGET_S)
+        except QueryTimeout:
+            pass
+        as_json = time.perf_counter() - t
         t = time.perf_counter()
         try:
             ix.search(q, limit=100, time_budget_s=BUDGET_S)
@@ -330,8 +342,7 @@ def bench(hours: float, base: dict, alphabets: dict, queries, workdir: Path, see
             pass
         warm = time.perf_counter() - t
         compiled = compile_query(q, ix.alphabets)
-        ix.source._cache.clear()  # the index's own part: factor lookups and candidate sets, uncached
-        ix.source._cache_bytes = 0
+        clear_caches(ix)  # the index's own part: factor lookups and candidate sets, uncached
         t = time.perf_counter()
         query_candidates(compiled, ix.source)
         lookup = time.perf_counter() - t
@@ -342,6 +353,7 @@ def bench(hours: float, base: dict, alphabets: dict, queries, workdir: Path, see
         d = times[cls]
         d["cold"].append(cold)
         d["read"].append(read)
+        d["json"].append(as_json)
         d["warm"].append(warm)
         d["lookup"].append(lookup)
         d["re2"].append(re2_s)
@@ -355,6 +367,13 @@ def bench(hours: float, base: dict, alphabets: dict, queries, workdir: Path, see
             "bytes_per_key_per_35h": float(np.mean(per_key)) * 35 / real_h, "times": times}
 
 
+def clear_caches(ix) -> None:
+    """Empty ``ix``'s compiled-query memo and candidate cache: the next query runs cold."""
+    ix._compiled.clear()
+    ix.source._cache.clear()
+    ix.source._cache_bytes = 0
+
+
 def report(r: dict) -> None:
     ms = lambda xs, p: 1e3 * float(np.percentile(xs, p))  # noqa: E731
     print(f"\n== {r['hours']:.1f} h: {r['motions']} motions, {r['keyframes']} keyframes per key; "
@@ -362,17 +381,22 @@ def report(r: dict) -> None:
           f"{r['build_s'] / len(KEYS):.1f} s/key), load {1e3 * r['load_s']:.0f} ms, warm-up {1e3 * r['warm_s']:.0f} ms")
     print(f"   index {r['bytes_per_key'] / 1e6:.2f} MB per key = {r['bytes_per_key_per_35h'] / 1e6:.2f} MB per key "
           f"per 35 h (+ {r['shared_bytes'] / 1e6:.1f} MB keyframe times/frames shared by all keys)")
-    print(f"   {'class':8} {'n':>3} {'p50 ms':>8} {'p99 ms':>8} {'+read':>6} {'warm p50':>9} {'lookup':>7} {'re2 p50':>8} {'re2 p99':>8} "
-          f"{'ratio p50':>9} {'results p50':>11} {'subset':>6} {'timeouts':>8}")
+    print("   p50/p99: Index.search cold, the page's Result objects not made (+read: making them); "
+          "json: Index.search_json with compile and candidate caches emptied, the complete page as a server sends it")
+    print(f"   {'class':8} {'n':>3} {'p50 ms':>8} {'p99 ms':>8} {'+read':>6} {'json p50':>8} {'json p99':>8} "
+          f"{'warm p50':>9} {'lookup':>7} {'re2 p50':>8} {'re2 p99':>8} "
+          f"{'ratio p50':>9} {'json ratio':>10} {'results p50':>11} {'subset':>6} {'timeouts':>8}")
     for c in CLASSES:
         d = r["times"][c]
         if not d["cold"]:
             continue
         ratio = float(np.median(np.array(d["re2"]) / np.array(d["cold"])))
+        json_ratio = float(np.median(np.array(d["re2"]) / np.array(d["json"])))
         print(f"   {c:8} {len(d['cold']):3d} {ms(d['cold'], 50):8.2f} {ms(d['cold'], 99):8.2f} {ms(d['read'], 50):6.2f} "
-              f"{ms(d['warm'], 50):9.2f} "
+              f"{ms(d['json'], 50):8.2f} {ms(d['json'], 99):8.2f} {ms(d['warm'], 50):9.2f} "
               f"{ms(d['lookup'], 50):7.2f} "
-              f"{ms(d['re2'], 50):8.2f} {ms(d['re2'], 99):8.2f} {ratio:8.1f}x {np.median(d['total']):11.0f} "
+              f"{ms(d['re2'], 50):8.2f} {ms(d['re2'], 99):8.2f} {ratio:8.1f}x {json_ratio:9.1f}x "
+              f"{np.median(d['total']):11.0f} "
               f"{np.mean(d['agree']) * 100:5.0f}% {sum(d['timeouts']):8d}")
     sys.stdout.flush()
 
