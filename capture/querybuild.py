@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numba import njit
 
+from capture.keykernels import segment_arrays
 from index import fuse as _fuse
 from index.fuse import LENGTH_ALPHA, fuse_results  # noqa: F401  (re-exported: the fusion lives in index.fuse)
 from keys.alphabet import Alphabet
@@ -374,7 +375,6 @@ def build_atom(key: str, sequence: KeySequence, alphabet: Alphabet, span: tuple[
     if len(symbols) == 0:
         return None
     tol = 0 if alphabet.names is not None else int(params.tolerance)
-    from capture.keyselect import segment_arrays  # local: keyselect imports this module
 
     low, high, starts, ends = segment_arrays(symbols, tol, params.min_run)
     scores = _segment_rarities(key, low, high, alphabet, tol, stats)

@@ -368,7 +368,7 @@ def test_active_span_equals_the_plain_numpy_version(keys, stillness):
 @given(st.lists(st.tuples(st.integers(0, 9), st.integers(1, 4)), max_size=30), st.integers(0, 3), st.integers(1, 4))
 @settings(max_examples=300, deadline=None)
 def test_segment_arrays_equal_the_segment_lists(runs, tol, min_run):
-    from capture.keyselect import segment_arrays
+    from capture.keykernels import segment_arrays
     from capture.querybuild import run_segments
 
     s = np.repeat([v for v, _ in runs], [r for _, r in runs]).astype(np.int16) if runs else np.zeros(0, np.int16)
