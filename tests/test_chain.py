@@ -152,6 +152,9 @@ _lead = st.sampled_from(["", "", "_* ", "_+ ", "_{2,} "])
 _trail = st.sampled_from(["", "", " _*", " _+", " _{2,}"])
 _runs = st.lists(st.tuples(st.integers(0, 3), st.integers(1, 4)), min_size=2, max_size=25)
 _motions = st.lists(_runs.map(lambda rs: [v for v, n in rs for _ in range(n)]), min_size=1, max_size=4)
+#: with empty and one-keyframe motions among them (the compiled passes' edge cases)
+_motions_edge = st.lists(st.one_of(_runs.map(lambda rs: [v for v, n in rs for _ in range(n)]), st.just([]),
+                                   st.integers(0, 3).map(lambda v: [v])), min_size=1, max_size=5)
 
 
 @settings(max_examples=300, deadline=None)  # brute-force anchors are slow on a loaded machine
@@ -194,12 +197,12 @@ _plain_piece = st.lists(_plain_el, min_size=1, max_size=3).map(" ".join)
 
 @settings(max_examples=300, deadline=None)
 @given(st.lists(_plain_piece, min_size=1, max_size=3), st.lists(_gap, min_size=2, max_size=2),
-       st.sampled_from(["", "_* "]), st.sampled_from(["", " _*"]), _motions, st.booleans())
+       st.sampled_from(["", "_* "]), st.sampled_from(["", " _*"]), _motions_edge, st.booleans())
 def test_a_plain_chain_in_one_pass_is_the_general_path(pieces, gaps, lead, trail, motions, anchors):
     """A chain without tags or open-end minimums is matched in one compiled pass
     (``walk.single_piece`` for one piece, ``walk.plain_chain`` for several): the same rows,
     spans and bit-identical scores as the general array path (``_match_block``'s passes over
-    all rows), from the motions' runs or anchors."""
+    all rows), from the motions' runs or anchors, empty and one-keyframe motions among them."""
     body = pieces[0]
     for i, p in enumerate(pieces[1:]):
         body += gaps[i % len(gaps)] + p
@@ -266,7 +269,7 @@ _tol_first = st.builds(lambda c, e, q: f"({c}~{e}){q}", st.integers(0, 3), st.in
 
 @settings(max_examples=200, deadline=None)
 @given(_tol_first, st.lists(_plain_el, min_size=1, max_size=2).map(" ".join), st.sampled_from(["", " _* ", " _+ "]),
-       st.lists(_plain_el, min_size=1, max_size=2).map(" ".join), _motions)
+       st.lists(_plain_el, min_size=1, max_size=2).map(" ".join), _motions_edge)
 def test_plain_chains_led_by_a_tolerance_are_the_general_path(first, rest, gap, later, motions):
     """Plain chains led by an unbounded tolerance over overlapping sets: matches that start
     inside the previous one (rule 1) are common here, their deviations counted again from
