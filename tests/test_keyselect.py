@@ -282,3 +282,24 @@ def test_selection_on_bandai_clips_equals_the_plain_loops(shared_data):
     for mk in mks:
         assert select_keys(mk.sequences, alphabets, stats=st, params=p) == \
             _select_keys_python(mk.sequences, alphabets, stats=st, params=p)
+
+
+def test_a_single_rare_band_past_its_alphabet_goes_to_the_plain_loop():
+    """A key left with one lasting band whose value lies past its alphabet (the surprisal
+    tables end there): the compiled scoring gives up (it must not read the next key's table)
+    and the plain loop scores it; the random performances above reach this rarely."""
+    from capture.keyselect import _score_keys_python, _scores
+    from capture.querybuild import pack_symbols
+
+    small = Alphabet(0.0, 3.0, 1.0)  # symbols 0..3
+    seqs = {"a": KeySequence("a", np.arange(8), np.arange(8) / 30.0, np.full(8, 5)),  # past it
+            "b": KeySequence("b", np.arange(8), np.arange(8) / 30.0, np.array([0, 0, 1, 1, 2, 2, 3, 3]))}
+    alphabets = {"a": small, "b": NUMERIC}
+    stats = KeyStats({"a": np.array([50, 50, 50, 1]), "b": np.arange(10) + 1}, 3, {})
+    p = QueryParams(tolerance=0, stillness=0.0, min_segments=2, single_bits=0.5)
+    assert _scores(seqs, alphabets, stats, p, "rarest", 2, (0, 7), pack_symbols(seqs)) is None
+    assert score_keys(seqs, alphabets, stats=stats, params=p) == _score_keys_python(seqs, alphabets, stats=stats, params=p)
+    inside = {**seqs, "a": KeySequence("a", np.arange(8), np.arange(8) / 30.0, np.full(8, 3))}
+    got = score_keys(inside, alphabets, stats=stats, params=p)
+    assert got == _score_keys_python(inside, alphabets, stats=stats, params=p)
+    assert {s.key: s.bits > 0 for s in got}["a"]  # the rare value 3, held throughout: worth its bits
