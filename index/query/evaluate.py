@@ -114,6 +114,15 @@ def _rank_keys(found: list) -> list[tuple]:
     return [(-round(h.score_sum / h.parts, 6), h.start - h.end, mid, h.start) for mid, h in found]
 
 
+def _page_hits(found: list, offset: int, limit: int | None) -> list[tuple]:
+    """``(motion id, hit, score)`` of page ``[offset, offset + limit)`` (``limit`` None: to the
+    end) of the ranked ``found`` (``(motion id, hit)`` pairs; ``_rank_keys``' order)."""
+    keys = _rank_keys(found)
+    order = sorted(range(len(found)), key=keys.__getitem__)
+    stop = len(order) if limit is None else offset + limit
+    return [(*found[i], -keys[i][0]) for i in order[offset:stop]]
+
+
 def _hit_result(source, mid: int, h: _Hit, score: float) -> Result:
     """The reported ``Result`` of hit ``h`` in motion ``mid`` (``score`` rounded)."""
     return _named_result(source.motion_name, mid, h, score)
@@ -193,14 +202,9 @@ class CompiledQuery:
         """``(results[offset : offset + limit], total)`` of ``evaluate`` (``limit`` None: to
         the end). Every match is found and ranked, but ``Result`` objects are built only
         for the page asked for."""
-        found = self._collect(source, deadline, max_results)
-        if isinstance(found, _ChainHits):  # the query is one chain atom: ranked as arrays
-            return self._chain_page(found, source, offset, limit, max_results)
-        keys = _rank_keys(found)
-        order = sorted(range(len(found)), key=keys.__getitem__)
-        stop = len(order) if limit is None else offset + limit
-        page = [_hit_result(source, *found[i], -keys[i][0]) for i in order[offset:stop]]
-        return page, len(found)
+        build, total = self.evaluate_page_lazy(source, offset=offset, limit=limit, deadline=deadline,
+                                               max_results=max_results)
+        return build(), total
 
     def evaluate_page_lazy(self, source: MatchSource, *, offset: int = 0, limit: int | None = None,
                            deadline: float | None = None,
@@ -212,14 +216,11 @@ class CompiledQuery:
         atom's gathered columns (``_ChainPage``), else the page's hits."""
         found = self._collect(source, deadline, max_results)
         name = source.motion_name
-        if isinstance(found, _ChainHits):
+        if isinstance(found, _ChainHits):  # the query is one chain atom: ranked as arrays
             rows, total = self._chain_rows(found, offset, limit, max_results)
             page = found.page(rows)
             return (lambda: page.results(name)), total
-        keys = _rank_keys(found)
-        order = sorted(range(len(found)), key=keys.__getitem__)
-        stop = len(order) if limit is None else offset + limit
-        hits = [(*found[i], -keys[i][0]) for i in order[offset:stop]]
+        hits = _page_hits(found, offset, limit)
         return (lambda: [_named_result(name, mid, h, score) for mid, h, score in hits]), len(found)
 
     def motion_best(self, source: MatchSource, *, deadline: float | None = None,
@@ -234,7 +235,7 @@ class CompiledQuery:
             cm = found.cm
             if len(cm.motion) > max_results:
                 raise QueryLimitError(f"query matches more than {max_results} sub-clips; make it more specific")
-            # within a motion, _chain_page's ranking: score (rounded), longer, start; lexsort
+            # within a motion, _chain_rows' ranking: score (rounded), longer, start; lexsort
             # is stable, so full ties keep the row order there too
             neg = -np.round(cm.score, 6)
             order = np.lexsort((cm.start, cm.start - cm.end, neg, cm.motion))
@@ -301,19 +302,7 @@ class CompiledQuery:
         if isinstance(found, _ChainHits):
             rows, total = self._chain_rows(found, offset, limit, max_results)
             return found.documents(rows, source.motion_name), total
-        keys = _rank_keys(found)
-        order = sorted(range(len(found)), key=keys.__getitem__)
-        stop = len(order) if limit is None else offset + limit
-        return [_hit_result(source, *found[i], -keys[i][0]).to_json() for i in order[offset:stop]], len(found)
-
-    @classmethod
-    def _chain_page(cls, ch: "_ChainHits", source, offset: int, limit: int | None,
-                    max_results: int) -> tuple[list[Result], int]:
-        """``evaluate_page`` of a query that is one chain atom: its matches are arrays, ranked
-        as arrays (the same keys as ``evaluate_page``); only the page's rows become
-        ``Result``s."""
-        rows, total = cls._chain_rows(ch, offset, limit, max_results)
-        return ch.results(rows, source.motion_name), total
+        return [_hit_result(source, *x).to_json() for x in _page_hits(found, offset, limit)], len(found)
 
     @staticmethod
     def _chain_rows(ch: "_ChainHits", offset: int, limit: int | None, max_results: int) -> tuple[np.ndarray, int]:
