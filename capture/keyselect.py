@@ -356,7 +356,12 @@ class _SelectTable:
             got = self.rows_of[names] = np.array([self.row.get(k, -1) for k in names], dtype=np.int64)
             got.flags.writeable = False
             if len(self.rows_of) > 64:  # a few key orders at most; never grows without bound
-                self.rows_of.pop(next(iter(self.rows_of)))
+                # (the table is shared by threads planning at once: another may have dropped
+                # the same oldest entry, or be adding one)
+                try:
+                    self.rows_of.pop(next(iter(self.rows_of)), None)
+                except (StopIteration, RuntimeError):
+                    pass
         return got
 
 

@@ -303,3 +303,33 @@ def test_a_single_rare_band_past_its_alphabet_goes_to_the_plain_loop():
     got = score_keys(inside, alphabets, stats=stats, params=p)
     assert got == _score_keys_python(inside, alphabets, stats=stats, params=p)
     assert {s.key: s.bits > 0 for s in got}["a"]  # the rare value 3, held throughout: worth its bits
+
+
+def test_the_rows_memo_is_bounded_and_shared_by_threads():
+    """``_SelectTable.rows``: one table serves every thread planning with the same
+    statistics; its memo of key orders stays small, and threads evicting at once raise nothing."""
+    import itertools
+    import threading
+
+    from capture.keyselect import _select_table
+
+    alphabets = {f"k{i}": NUMERIC for i in range(5)}
+    table = _select_table(alphabets, KeyStats({}, 1), 0)
+    orders = list(itertools.permutations(list(alphabets) + ["none"], 3))  # 120 orders
+    errors = []
+
+    def plan():
+        try:
+            for names in orders:
+                got = table.rows(names)
+                assert got.tolist() == [table.row.get(k, -1) for k in names]
+        except Exception as exc:  # noqa: BLE001 - any error fails the test below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=plan) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    assert len(table.rows_of) <= 64 + len(threads)
