@@ -223,3 +223,19 @@ def test_a_lazy_page_builds_once_on_first_read_and_copies_as_a_page():
     for t in ts:
         t.join()
     assert got == [rows] * 8
+
+
+def test_a_lazy_page_read_after_its_index_is_closed(tmp_path):
+    """A page's builder keeps what it reads (gathered columns, hits, the names): reading an
+    unread page after ``Index.close`` dropped the memory maps gives the page."""
+    import gc
+
+    db = golden.synthetic_database(21, motions=12, max_keyframes=30, run_p=0.6)
+    path = build_index(db, ALPH, tmp_path / "idx")
+    queries = ("support: BF+", "support: _* BF+ RF+", "support: BF+ AND support: RF+")
+    with open_index(path) as ix:
+        eager = [ix.search(q, limit=5).results for q in queries]
+        pages = [ix.search(q, limit=5) for q in queries]
+        assert all("results" not in p.__dict__ for p in pages)
+    gc.collect()
+    assert [p.results for p in pages] == eager and all(eager)
