@@ -65,9 +65,10 @@ class ServerConfig:
     run before the jobs waiting behind it are taken back for another worker (and the worker
     gets no new ones until it answers), so that a slow query holds up nobody else's.
     ``active_workers``: how many workers take jobs while none is held up by a slow query (0:
-    one per CPU); the others wait as spares for when some are: on a saturated server, a worker
-    per CPU runs its jobs back to back, where more would preempt each other (and pay for it in
-    cold caches), and a slow query still does not leave a CPU without a worker."""
+    all of them); the others wait as spares for when some are. One per CPU costs the least CPU
+    per reply (the workers run their jobs back to back instead of preempting each other), but
+    on a machine that other processes load too, every runnable worker gets its own share of
+    the CPUs: there all of them active served more (benchmarks/serve.py, docs/protocol.md)."""
 
     index_path: str
     bind: str = "tcp://127.0.0.1:5555"
@@ -144,7 +145,7 @@ class Server:
         self._next_liveness = 0.0
         self._slots = itertools.count()
         self._links: dict[int, _Worker] = {}  # worker socket fd -> worker
-        self._active = config.active_workers or _cpus()
+        self._active = config.active_workers or config.workers
 
     # --- lifecycle ------------------------------------------------------------------------
 
@@ -714,14 +715,6 @@ class Server:
         return workers
 
     _last_failure = "no worker started"
-
-
-def _cpus() -> int:
-    """The CPUs this process may run on (its affinity, else the machine's)."""
-    try:
-        return len(os.sched_getaffinity(0)) or 1
-    except (AttributeError, OSError):  # pragma: no cover - not Linux
-        return os.cpu_count() or 1
 
 
 def _remove(jobs: "deque[_Job]", token: bytes) -> _Job:

@@ -32,7 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "waits for the broker in between (default 4; 1: one at a time)")
     p.add_argument("--active-workers", type=int, default=0, metavar="N",
                    help="workers that take queries while none is held up by a slow one; the others are spares "
-                        "for when some are (default 0: one per CPU)")
+                        "for when some are (default 0: all; one per CPU costs the least CPU on a machine of "
+                        "its own)")
     p.add_argument("--drain", type=float, default=5.0, metavar="S",
                    help="on SIGINT/SIGTERM, how long queries in flight may still finish (default 5)")
     p.add_argument("--allow-remote", action="store_true",
