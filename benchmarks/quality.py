@@ -457,7 +457,9 @@ def forget_queries(searcher) -> None:
     (``index.engine.Index._compiled`` and ``IndexSource._cache``; the oracle has none), so
     that a timed query compiles and looks up its atoms as a new performance's would: the
     171 queries' 398 atoms are only 143 different texts, and DTW keeps nothing between
-    queries. Reaches into the engine's private attributes: measurement only."""
+    queries. Reaches into the engine's private attributes: measurement only. (Not emptied: a
+    key's memo of trie ranges for chain anchors, a closure inside ``IndexSource.run_arrays``, used
+    only from ``index.query.chain.ANCHOR_MIN_RUNS`` runs of candidate motions.)"""
     compiled = getattr(searcher, "_compiled", None)
     source = getattr(searcher, "source", None)
     if compiled is None and type(searcher).__name__ == "Index":
