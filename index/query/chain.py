@@ -382,8 +382,8 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray, mask: np.ndar
     None: made here if the anchors need it),
     sorted: (keyframes, their runs, their motions). For an unbounded first element these are
     the starts of its set's stretches (the piece matches alike from every later place of the
-    stretch), else every keyframe of the set. (The motions come with the candidate motions'
-    runs for the price of a repeat; only anchors' are searched, ``RunArrays.motion_of``.)"""
+    stretch), else every keyframe of the set. (The motions come with ``walk.set_runs``' pass
+    over the candidate motions' runs; only anchors' are searched, ``RunArrays.motion_of``.)"""
     e0 = piece.elements[0]
     nruns = _candidate_runs(ra, motions)
     runs = None
@@ -402,17 +402,9 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray, mask: np.ndar
             keep = pos - ra.offsets[mo] >= before
             pos, runs, mo = pos[keep], runs[keep], mo[keep]
         return pos, runs, mo
-    lo = ra.run_start(runs)
-    if e0.unbounded:
-        return lo, runs, mo  # the walk finds where the interval ends (``_PieceMatches``)
-    # single places: every keyframe of the runs
-    n = ra.run_start(runs + 1) - lo
-    pos = np.repeat(lo - np.cumsum(n) + n, n) + np.arange(int(n.sum()), dtype=np.int64)
-    runs, mo = np.repeat(runs, n), np.repeat(mo, n)
-    if first and before:
-        keep = pos - ra.offsets[mo] >= before
-        pos, runs, mo = pos[keep], runs[keep], mo[keep]
-    return pos, runs, mo
+    # anchors: stretch starts of an unbounded first element (the walk finds where each
+    # interval of starts ends, ``_PieceMatches``)
+    return ra.run_start(runs), runs, mo
 
 
 class _PieceMatches:
