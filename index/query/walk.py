@@ -171,6 +171,107 @@ def greedy_rows(motion, start, end, hi):  # pragma: no cover - compiled
     return take, q
 
 
+@njit(cache=True, nogil=True)
+def single_piece(sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol_eps, p0, r0, m0,
+                 gap_weight, tol_weight):  # pragma: no cover - compiled
+    """Every match of a chain that is one piece with no constraints, labels or open-end
+    minimums, from its sorted candidate starts ``p0`` (runs ``r0``, motions ``m0``): what
+    ``chain._match_block`` makes of such a chain with one pass per step over all rows, in one
+    compiled pass (``walk_rows``'s walk, ``greedy_rows``' rule 1, the score and the element
+    spans). tol_eps: float64 ``[E]`` each element's tolerance (0: none measured); the weights
+    are the score's (``chain.GAP_WEIGHT``, ``TOLERANCE_WEIGHT``).
+
+    Returns (motion ``[k]``, start and end keyframes within the motion (end inclusive)
+    ``[k]``, score ``[k]``, element starts and ends within the motion ``[E, k]``) of the
+    taken matches, in order. The score is computed in the same order of operations as
+    ``_match_block``'s arrays, so it is the same float. (The walk and rule 1 are written out
+    here, not shared with ``plain_chain`` through inline helpers returning tuples: those made
+    this pass 2.5x slower, 16.8 -> 42.4 ms over 1M starts; ``_fits`` says the same.)"""
+    n = p0.shape[0]
+    E = mins.shape[0]
+    motion = np.empty(n, dtype=np.int64)
+    st = np.empty(n, dtype=np.int64)
+    en = np.empty(n, dtype=np.int64)
+    score = np.empty(n, dtype=np.float64)
+    es = np.empty((E, n), dtype=np.int64)
+    ee = np.empty((E, n), dtype=np.int64)
+    dev = np.empty(E, dtype=np.int64)
+    k = 0
+    prev_m = -1
+    prev_end = -1
+    unbounded0 = maxs[0] < 0
+    for i in range(n):
+        p = p0[i]
+        r = r0[i]
+        lo = p
+        good = True
+        for e in range(E):
+            es[e, k] = p
+            t = 0
+            d = 0
+            mx = maxs[e]
+            c = tol_center[e]
+            while luts[e, sym[r]]:
+                rend = start[r + 1]
+                take = rend - p
+                if mx >= 0 and take > mx - t:
+                    take = mx - t
+                if c >= 0:
+                    v = sym[r] - c
+                    d += take * (v if v >= 0 else -v)
+                t += take
+                p += take
+                if p == rend:
+                    r += 1
+                else:
+                    break
+                if mx >= 0 and t >= mx:
+                    break
+            ee[e, k] = es[e, k] + t
+            dev[e] = d
+            if t < mins[e]:
+                good = False
+                break
+        if not good:
+            continue
+        m = m0[i]
+        # rule 1: leftmost, non-overlapping; a match whose interval of starts [lo, hi]
+        # reaches past the previous match's end starts there (its first element shrinks)
+        hi = lo + (ee[0, k] - es[0, k]) - mins[0] if unbounded0 else lo
+        if m != prev_m:
+            prev_m = m
+            prev_end = -1
+        q = lo
+        if lo < prev_end:
+            if hi < prev_end:
+                continue
+            q = prev_end
+            es[0, k] = q
+            if tol_center[0] >= 0:
+                d = 0
+                for x in range(q, ee[0, k]):
+                    v = np.int64(symbols[x]) - tol_center[0]
+                    d += v if v >= 0 else -v
+                dev[0] = d
+        prev_end = p
+        tol = 0.0
+        for e in range(E):
+            if tol_eps[e] > 0:
+                tol = tol + dev[e] / tol_eps[e]
+        penalty = gap_weight * 0 + tol_weight * tol + 0.0
+        s = 1.0 - penalty / (p - q)
+        score[k] = s if s > 0.0 else 0.0
+        base = offsets[m]
+        motion[k] = m
+        st[k] = q - base
+        en[k] = p - 1 - base
+        for e in range(E):
+            es[e, k] -= base
+            ee[e, k] -= base + 1
+        k += 1
+    return motion[:k], st[:k], en[:k], score[:k], es[:, :k], ee[:, :k]
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _walk_into(sym, start, luts, mins, maxs, tol_center, e0, e1, p, r, es, ee, dev, k):  # pragma: no cover - compiled
     """Walk elements ``e0..e1-1`` from keyframe ``p`` in run ``r`` (``walk_rows``' walk of one
@@ -203,91 +304,6 @@ def _walk_into(sym, start, luts, mins, maxs, tol_center, e0, e1, p, r, es, ee, d
         if t < mins[e]:
             return False, p, r
     return True, p, r
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _leftmost(lo, prev_end, unbounded0, min0, symbols, c0, es, ee, dev, k):  # pragma: no cover - compiled
-    """Rule 1 (leftmost, non-overlapping) for the match walked from ``lo`` into column ``k``:
-    its start, or -1 when it is not taken. A match whose interval of starts ``[lo, hi]``
-    reaches past the previous match's end ``prev_end`` starts there (its first element,
-    with centre ``c0`` if a tolerance, shrinks and its deviation is counted again)."""
-    if lo >= prev_end:
-        return lo
-    hi = lo + (ee[0, k] - es[0, k]) - min0 if unbounded0 else lo
-    if hi < prev_end:
-        return -1
-    es[0, k] = prev_end
-    if c0 >= 0:
-        d = 0
-        for x in range(prev_end, ee[0, k]):
-            v = np.int64(symbols[x]) - c0
-            d += v if v >= 0 else -v
-        dev[0] = d
-    return prev_end
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _score(dev, tol_eps, gap_weight, gaps, tol_weight, length):  # pragma: no cover - compiled
-    """A match's score from its elements' deviations and its gaps' keyframes, in
-    ``chain._match_block``'s order of operations (the same float)."""
-    tol = 0.0
-    for e in range(dev.shape[0]):
-        if tol_eps[e] > 0:
-            tol = tol + dev[e] / tol_eps[e]
-    penalty = gap_weight * gaps + tol_weight * tol + 0.0
-    s = 1.0 - penalty / length
-    return s if s > 0.0 else 0.0
-
-
-@njit(cache=True, nogil=True)
-def single_piece(sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol_eps, p0, r0, m0,
-                 gap_weight, tol_weight):  # pragma: no cover - compiled
-    """Every match of a chain that is one piece with no constraints, labels or open-end
-    minimums, from its sorted candidate starts ``p0`` (runs ``r0``, motions ``m0``): what
-    ``chain._match_block`` makes of such a chain with one pass per step over all rows, in one
-    compiled pass (``walk_rows``'s walk, ``greedy_rows``' rule 1, the score and the element
-    spans). tol_eps: float64 ``[E]`` each element's tolerance (0: none measured); the weights
-    are the score's (``chain.GAP_WEIGHT``, ``TOLERANCE_WEIGHT``).
-
-    Returns (motion ``[k]``, start and end keyframes within the motion (end inclusive)
-    ``[k]``, score ``[k]``, element starts and ends within the motion ``[E, k]``) of the
-    taken matches, in order. The score is computed in the same order of operations as
-    ``_match_block``'s arrays, so it is the same float."""
-    n = p0.shape[0]
-    E = mins.shape[0]
-    motion = np.empty(n, dtype=np.int64)
-    st = np.empty(n, dtype=np.int64)
-    en = np.empty(n, dtype=np.int64)
-    score = np.empty(n, dtype=np.float64)
-    es = np.empty((E, n), dtype=np.int64)
-    ee = np.empty((E, n), dtype=np.int64)
-    dev = np.empty(E, dtype=np.int64)
-    k = 0
-    prev_m = -1
-    prev_end = -1
-    for i in range(n):
-        lo = p0[i]
-        good, p, _ = _walk_into(sym, start, luts, mins, maxs, tol_center, 0, E, lo, r0[i], es, ee, dev, k)
-        if not good:
-            continue
-        m = m0[i]
-        if m != prev_m:
-            prev_m = m
-            prev_end = -1
-        q = _leftmost(lo, prev_end, maxs[0] < 0, mins[0], symbols, tol_center[0], es, ee, dev, k)
-        if q < 0:
-            continue
-        prev_end = p
-        score[k] = _score(dev, tol_eps, gap_weight, 0, tol_weight, p - q)
-        base = offsets[m]
-        motion[k] = m
-        st[k] = q - base
-        en[k] = p - 1 - base
-        for e in range(E):
-            es[e, k] -= base
-            ee[e, k] -= base + 1
-        k += 1
-    return motion[:k], st[:k], en[:k], score[:k], es[:, :k], ee[:, :k]
 
 
 @njit(cache=True, nogil=True)
@@ -331,6 +347,7 @@ def plain_chain(sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol_
     k = 0
     cur_m = -1
     prev_end = -1
+    unbounded0 = maxs[0] < 0
     for i in range(n):
         m = m0[i]
         mend = offsets[m + 1]
@@ -399,11 +416,28 @@ def plain_chain(sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol_
             p, r = pe, pr
         if not ok:
             continue
-        q0 = _leftmost(lo, prev_end, maxs[0] < 0, mins[0], symbols, tol_center[0], es, ee, dev, k)  # rule 1
-        if q0 < 0:
-            continue
+        # rule 1, as ``single_piece``
+        hi = lo + (ee[0, k] - es[0, k]) - mins[0] if unbounded0 else lo
+        q0 = lo
+        if lo < prev_end:
+            if hi < prev_end:
+                continue
+            q0 = prev_end
+            es[0, k] = q0
+            if tol_center[0] >= 0:
+                d = 0
+                for x in range(q0, ee[0, k]):
+                    v = np.int64(symbols[x]) - tol_center[0]
+                    d += v if v >= 0 else -v
+                dev[0] = d
         prev_end = p
-        score[k] = _score(dev, tol_eps, gap_weight, gaps, tol_weight, p - q0)
+        tol = 0.0
+        for e in range(E):
+            if tol_eps[e] > 0:
+                tol = tol + dev[e] / tol_eps[e]
+        penalty = gap_weight * gaps + tol_weight * tol + 0.0
+        sc = 1.0 - penalty / (p - q0)
+        score[k] = sc if sc > 0.0 else 0.0
         base = offsets[m]
         motion[k] = m
         st[k] = q0 - base
