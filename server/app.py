@@ -205,6 +205,16 @@ class Server:
                     self._fail_jobs(worker, "shutting_down", "server stopped before this query finished")
                     self._kill(worker)
                 break
+        # jobs taken back from a worker (held up, or dead) after the signal wait in the queue:
+        # none is left unanswered (_dispatch hands them on while any worker can take them)
+        self._refuse_queue()
+
+    def _refuse_queue(self) -> None:
+        """Answer every queued job ``shutting_down``."""
+        while self._queue:
+            job = self._queue.popleft()
+            self._reply(job.envelope, protocol.error_reply(
+                job.request.id, "shutting_down", "server is stopping", job.request.encoding))
 
     def _shutdown(self) -> None:
         """Stop every worker (STOP, then kill after 2 s), close sockets."""
@@ -342,10 +352,7 @@ class Server:
             log.info("%s: shutting down", signal.Signals(signum).name)
             self._draining = True
             self._drain_deadline = time.monotonic() + self.config.drain_s
-            while self._queue:
-                job = self._queue.popleft()
-                self._reply(job.envelope, protocol.error_reply(
-                    job.request.id, "shutting_down", "server is stopping", job.request.encoding))
+            self._refuse_queue()
             if self._pending is not None:
                 self._abandon(self._pending, "shutting_down", "server is stopping")
 
@@ -438,12 +445,8 @@ class Server:
         while self._queue and open_:
             job = self._queue.popleft()
             request = job.request
-            budget = request.params["time_budget_s"]
-            remaining = budget - (now - job.received)
+            remaining = self._budget_left(job, now)
             if remaining <= 0:
-                self._reply(job.envelope, protocol.error_reply(
-                    request.id, "query_timeout", f"query waited {now - job.received:.3f} s in the queue, longer "
-                    f"than its time budget of {budget:g} s", request.encoding))
                 continue
             try:  # the whole budget and when it started: the worker counts what it waits too
                 payload = protocol.dumps({"id": request.id, "op": request.op, "params": request.params,
@@ -471,7 +474,7 @@ class Server:
                 for job in unsent:
                     del self._in_flight[job.token]
                 self._queue.extendleft(reversed(unsent))
-                self._on_worker_lost(worker, f"worker unreachable ({exc})")
+                self._on_worker_lost(worker, f"worker unreachable ({exc})", kill=True)
 
     def _on_backend(self, worker: "_Worker", message: bytes) -> None:
         if not message:
@@ -599,6 +602,10 @@ class Server:
     def _check_deadlines(self) -> None:
         now = time.monotonic()
         for worker in self._busy_workers():
+            if now > worker.jobs[0].deadline and worker.link is not None:
+                self._read_worker(worker)  # it may have answered since the poll: not that job
+                if not worker.jobs or worker.state == "gone":
+                    continue
             if now > worker.jobs[0].deadline:
                 budget = worker.jobs[0].request.params["time_budget_s"]
                 self._fail_jobs(worker, "query_timeout", f"query ran past its time budget of {budget:g} s and was "
@@ -613,9 +620,13 @@ class Server:
         if now < self._next_liveness:
             return
         self._next_liveness = now + 0.25
+        self._expire_queued(now)
         for worker in self._all_workers():
             if worker.state != "gone" and worker.proc.poll() is not None:
-                self._on_worker_lost(worker, f"worker process exited with status {worker.proc.returncode}")
+                if worker.link is not None:  # the replies it sent before it died count
+                    self._read_worker(worker)
+                if worker.state != "gone":
+                    self._on_worker_lost(worker, f"worker process exited with status {worker.proc.returncode}")
         for worker in self._retired:
             if worker.proc.poll() is not None:
                 self._close_link(worker)
@@ -624,6 +635,23 @@ class Server:
             self._respawn_at.pop(0)
             if len(self._current.workers) < self.config.workers:
                 self._spawn(self._current, next(self._slots))
+
+    def _expire_queued(self, now: float) -> None:
+        """Answer ``query_timeout`` to the queued jobs whose budget has gone (while every worker
+        is held up by slow queries, nothing else would until one is free)."""
+        if self._queue:
+            self._queue = deque(job for job in self._queue if self._budget_left(job, now) > 0)
+
+    def _budget_left(self, job: _Job, now: float) -> float:
+        """Seconds of ``job``'s budget left at ``now``; at none, its client gets
+        ``query_timeout`` (here)."""
+        budget = job.request.params["time_budget_s"]
+        remaining = budget - (now - job.received)
+        if remaining <= 0:
+            self._reply(job.envelope, protocol.error_reply(
+                job.request.id, "query_timeout", f"query waited {now - job.received:.3f} s in the queue, longer "
+                f"than its time budget of {budget:g} s", job.request.encoding))
+        return remaining
 
     def _busy_workers(self) -> list[_Worker]:
         """Every worker holding jobs (each once)."""
@@ -658,8 +686,8 @@ class Server:
         self._queue.extendleft(reversed(waiting))
         try:
             worker.link.send(b"C", *(job.token for job in waiting))
-        except ChannelClosed as exc:
-            self._on_worker_lost(worker, f"worker unreachable ({exc})")
+        except ChannelClosed as exc:  # dead, or wedged (a half-written message): kill it
+            self._on_worker_lost(worker, f"worker unreachable ({exc})", kill=True)
 
     def _on_worker_lost(self, worker: _Worker, reason: str, kill: bool = False) -> None:
         """A worker failed to start, died, or was killed: answer its query, forget it, and
