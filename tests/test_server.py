@@ -5,6 +5,7 @@ Every recv has a timeout and every server is stopped (then killed) in teardown.
 from __future__ import annotations
 
 import json
+import os
 import selectors
 import shutil
 import signal
@@ -954,4 +955,123 @@ def test_pipelines_deepen_for_cheap_queries_and_shrink_back_for_slow_ones(fakes)
         with served.client() as c:
             assert c.info()["server"]["depths"] == [2, 2]  # back to --pipeline
     finally:
+        served.stop()
+
+
+# --- stress: every reply to its own request, exactly once, through kills, reload, SIGTERM ------
+
+def _expected_result(name: str, q: str) -> dict:
+    """The ``result`` of the fake ``name``'s reply to ``q`` at limit 5, without ``elapsed_ms``."""
+    doc = json.loads(protocol.page_reply("", results_for(name, q, limit=5)))["result"]
+    doc.pop("elapsed_ms", None)
+    return doc
+
+
+class _Load:
+    """Clients (DEALER sockets, one thread) each keeping ``depth`` requests outstanding, a mix
+    of quick and slow queries, every reply checked against the fake's own answer."""
+
+    MIX = ("quick", "quick", "quick", "sleep 0.012", "quick", "quick", "sleep 0.03", "quick")
+
+    def __init__(self, endpoint: str, clients: int = 6, depth: int = 4):
+        self.socks = [_connect(endpoint) for _ in range(clients)]
+        self.depth = depth
+        self.mix = self.MIX
+        self.sent = 0
+        self.outstanding: dict[str, tuple[str, int, float]] = {}  # id -> (query, socket, sent at)
+        self.replies: dict[str, protocol.Reply] = {}
+        self.problems: list[str] = []  # duplicates, strangers, wrong sockets, wrong pages
+        self.names: dict[str, str] = {}  # id -> the fake that answered it
+
+    def send(self, i: int) -> None:
+        word = self.mix[self.sent % len(self.mix)]
+        rid = f"{i}.{self.sent}"
+        q = f"{word} {self.sent}" if word == "quick" else word
+        self.sent += 1
+        self.outstanding[rid] = (q, i, time.monotonic())
+        self.socks[i].send_multipart([b"", protocol.encode_request(rid, "query", {"q": q, "limit": 5})])
+
+    def run(self, seconds: float, feed: bool = True) -> None:
+        """Receive (and, ``feed``, keep every client ``depth`` deep) for ``seconds``."""
+        if feed:
+            for i in range(len(self.socks)):
+                while sum(1 for _, s, _ in self.outstanding.values() if s == i) < self.depth:
+                    self.send(i)
+        poller = zmq.Poller()
+        for s in self.socks:
+            poller.register(s, zmq.POLLIN)
+        end = time.monotonic() + seconds
+        while time.monotonic() < end and (feed or self.outstanding):
+            for sock, _ in poller.poll(50):
+                i = self.socks.index(sock)
+                while sock.poll(0):
+                    refused = self.check(i, sock.recv_multipart()[-1]) == "shutting_down"
+                    if feed and not refused:
+                        self.send(i)
+
+    def check(self, i: int, frame: bytes) -> str | None:
+        """Check one reply that client ``i`` received; its error code (None: ok)."""
+        reply = protocol.decode_reply(frame)
+        if reply.id in self.replies or reply.id not in self.outstanding:
+            self.problems.append(f"reply to {reply.id!r} not outstanding (a duplicate or a stranger)")
+            return None
+        q, owner, _ = self.outstanding.pop(reply.id)
+        self.replies[reply.id] = reply
+        if owner != i:
+            self.problems.append(f"reply to {reply.id} went to client {i}")
+        if reply.ok:
+            result = dict(reply.result)
+            result.pop("elapsed_ms", None)
+            name = result["results"][0]["motion"].split("/")[0] if result["results"] else "?"
+            self.names[reply.id] = name
+            if result != _expected_result(name, q):
+                self.problems.append(f"reply to {reply.id} ({q!r}) is not {name}'s page")
+        return reply.code or None
+
+    def close(self) -> None:
+        for s in self.socks:
+            s.close()
+
+
+def test_stress_every_reply_is_its_request_s_once_through_kill_reload_and_sigterm(fakes):
+    served = Served(fakes["a"], "--pipeline", "4", "--time-budget", "2", workers=3)
+    load = _Load(served.endpoint)
+    try:
+        load.run(0.6)
+        victims = children(served.proc.pid)
+        assert len(victims) == 3
+        load.mix = ("quick",)  # nothing slow for a while: every worker holds a full pipeline
+        load.run(0.3)
+        os.kill(victims[0], signal.SIGKILL)
+        load.run(0.2)
+        load.mix = load.MIX
+        load.run(0.4)
+        with served.client() as c:
+            assert c.reload(str(fakes["b"]))["index"]["name"] == "B"
+        after_reload = load.sent  # requests from here on were sent after the reload's reply
+        load.run(0.6)
+        slow = _connect(served.endpoint)  # keeps the server draining while the clients send on
+        slow.send_multipart([b"", protocol.encode_request("slow", "query", {"q": "sleep 0.6"})])
+        load.run(0.1)
+        served.proc.send_signal(signal.SIGTERM)
+        load.run(0.15)  # still sending: the late ones are refused
+        load.run(5.0, feed=False)
+        assert slow.poll(3000) and protocol.decode_reply(slow.recv_multipart()[-1]).ok
+        slow.close()
+        assert served.proc.wait(10) == 0
+        time.sleep(0.2)
+        load.run(0.1, feed=False)  # anything sent twice would be here
+        assert not load.problems, load.problems[:5]
+        assert not load.outstanding, f"{len(load.outstanding)} never answered: {list(load.outstanding)[:5]}"
+        codes = {}
+        for reply in load.replies.values():
+            codes[reply.code or None] = codes.get(reply.code or None, 0) + 1
+        assert set(codes) <= {None, "internal", "shutting_down"}, codes
+        assert codes.get("internal", 0) <= 1, codes  # only the job the killed worker was running
+        assert codes[None] > 200, codes  # it was a load
+        late = [rid for rid in load.names if int(rid.split(".")[1]) >= after_reload]
+        assert late and all(load.names[rid] == "B" for rid in late)
+        assert {"A", "B"} <= set(load.names.values())
+    finally:
+        load.close()
         served.stop()
