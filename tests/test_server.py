@@ -856,6 +856,24 @@ def test_jobs_a_crashed_worker_had_not_started_are_answered_by_another(fakes):
         served.stop()
 
 
+def test_a_queued_query_whose_budget_runs_out_is_answered_while_every_worker_is_held_up(fakes):
+    served = Served(fakes["a"], workers=1)
+    try:
+        sock = _connect(served.endpoint)
+        t0 = time.monotonic()
+        sock.send_multipart([b"", protocol.encode_request("slow", "query", {"q": "sleep 1.2"})])
+        sock.send_multipart([b"", protocol.encode_request("short", "query", {"q": "x", "time_budget_ms": 200})])
+        assert sock.poll(3000)
+        reply = protocol.decode_reply(sock.recv_multipart()[-1])
+        took = time.monotonic() - t0
+        assert reply.id == "short" and reply.code == "query_timeout" and "in the queue" in reply.message
+        assert took < 0.8, took  # not when the slow one is done (1.2 s)
+        assert sock.poll(3000) and protocol.decode_reply(sock.recv_multipart()[-1]).ok
+        sock.close()
+    finally:
+        served.stop()
+
+
 def _job(request_id: str, q: str, budget_s: float = 1.0, **extra) -> bytes:
     return protocol.dumps({"id": request_id, "op": "query", "params": {"q": q, "limit": 3, "offset": 0,
                                                                       "time_budget_s": budget_s}, **extra})
