@@ -9,8 +9,8 @@ generator costs about one request's worth of Python per reply, not a thread per 
 shares the server's cores, so its CPU per reply is printed and kept small. Every reply is
 checked against the answer computed in-process before the run (`ReplyChecker`: a reply that
 is byte for byte the expected page's encoding is right without parsing it, any other is
-parsed and compared): `wrong` counts replies that differ, `lost` the requests never
-answered. Both must be 0.
+parsed and compared): `wrong` counts replies that differ (printed apart: replies whose id was
+not outstanding, and other pages per query), `lost` the requests never answered. Both must be 0.
 
 Backends, side by side: `fake` (server.fake: queries cost nothing, so this is the server's own
 overhead), `index` (the 35 h index), and the in-process baseline (`index.search` in a loop on
@@ -163,6 +163,12 @@ class ReplyChecker:
             # after the id up to elapsed_ms's value, and after that value ("0")
             self.parts[q] = (frame[len(self.HEAD):cut], frame[cut + 1:])
         self.parsed = 0  # frames that needed parsing
+        # what the wrong ones were, to tell a server's mix-up from an engine that answers
+        # otherwise than the in-process one: replies whose id was not outstanding (answered
+        # twice, or someone else's), and the wrong pages per query (all of one query's replies
+        # wrong, the others right: the index code, not the server)
+        self.strangers = 0
+        self.differs: dict[str, int] = {}
         self.engine_ms = 0.0  # the sum of the right replies' elapsed_ms (the engine's own time)
 
     def check(self, frame: bytes, outstanding: dict) -> tuple[str | None, float | None, bool | str]:
@@ -191,6 +197,10 @@ class ReplyChecker:
         result = doc.get("result")
         elapsed = result.pop("elapsed_ms", 0.0) if isinstance(result, dict) else 0.0
         right = q is not None and result == self.expected[q]
+        if q is None:
+            self.strangers += 1
+        elif not right:
+            self.differs[q] = self.differs.get(q, 0) + 1
         if right and isinstance(elapsed, (int, float)):
             self.engine_ms += elapsed
         return q, t_sent, right
@@ -331,7 +341,8 @@ def load(endpoint: str, clients: int, seconds: float, expected: dict[str, dict],
     return {"clients": clients, "mode": "closed" if rate is None else f"{rate:g}/s", "replies": len(latencies),
             "qps": right_in_time / max(elapsed, 1e-9), "p50": pct(50), "p99": pct(99), "max": pct(100),
             "lost": len(outstanding), "wrong": wrong, "errors": errors, "generator_cpu": generator_cpu,
-            "generator_stall_ms": stall * 1e3, "parsed": checker.parsed,
+            "generator_stall_ms": stall * 1e3, "parsed": checker.parsed, "strangers": checker.strangers,
+            "differs": checker.differs,
             "engine_us": checker.engine_ms * 1e3 / max(answered, 1)}
 
 
@@ -412,6 +423,9 @@ def main() -> int:
                         print(f"  {backend:5s} {row['mode']:>7s} {clients:3d} clients: {row['qps']:7.0f} q/s  "
                               f"p50 {row['p50']:8.2f} ms  p99 {row['p99']:8.2f} ms  lost {row['lost']}  "
                               f"wrong {row['wrong']}  errors {row['errors'] or 0}  parsed {row['parsed']}", flush=True)
+                        if row["wrong"]:  # which: a server's mix-up, or pages unlike the in-process ones
+                            print(f"    wrong: {row['strangers']} not outstanding (twice, or another's); "
+                                  f"other pages by query: {row['differs']}", flush=True)
             finally:
                 proc.terminate()
                 proc.wait(30)
