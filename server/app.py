@@ -11,8 +11,9 @@ own Unix socket (``server.channel``), not ZeroMQ: a ZeroMQ hop costs two I/O thr
 The broker (this module, one thread) does only cheap things: it reads and validates every
 request (``server.protocol``), answers ``ping`` and ``info`` itself, queues queries (``query``
 and ``fuse``: a fuse runs all its atoms in one worker, where the index is) and hands
-each to an idle worker of the current *generation*, forwards the worker's reply frame
-untouched, and watches deadlines, worker exits and signals. ``reload`` (or SIGHUP) starts a
+each to a worker of the current *generation* (into its pipeline of jobs; which worker, how
+many each holds and which are taken back is ``server.dispatch``), forwards the worker's reply
+frame untouched, and watches deadlines, worker exits and signals. ``reload`` (or SIGHUP) starts a
 new generation of workers on the new index; only when all of them have opened it does the
 broker send new queries there (queries in flight finish on the old generation, whose workers
 then stop); if any of them fails, the new generation is discarded and the old one keeps
@@ -37,8 +38,9 @@ import zmq
 import zmq.backend
 
 from keys.errors import MotionkeysError
-from server import channel, protocol
+from server import channel, dispatch, protocol
 from server.channel import ChannelClosed
+from server.dispatch import Job, Worker
 from server.protocol import Limits, Request
 from server.worker import DEFAULT_SEARCHER
 
@@ -61,8 +63,8 @@ class ServerConfig:
     ``pipeline``: jobs a worker holds at once (the one it runs and the next ones, so that it
     never waits for the broker between two), at least: a worker that runs out of jobs within
     one of the saturated broker's ticks may hold twice as many (up to 8x, cheap queries),
-    one fewer again when it answers less than half of them in a tick; ``steal_after_s``: how long a worker's job may
-    run before the jobs waiting behind it are taken back for another worker (and the worker
+    one fewer again when it answers less than half of them in a tick (``dispatch.adapt_depths``);
+    ``steal_after_s``: how long a worker's job may run before the jobs waiting behind it are taken back for another worker (and the worker
     gets no new ones until it answers), so that a slow query holds up nobody else's.
     ``active_workers``: how many workers take jobs while none is held up by a slow query (0:
     all of them); the others wait as spares for when some are. One per CPU costs the least CPU
@@ -87,35 +89,10 @@ class ServerConfig:
 
 
 @dataclass
-class _Worker:
-    ident: bytes
-    generation: int
-    proc: subprocess.Popen
-    link: "channel.Channel | None"  # None once closed
-    state: str = "starting"  # starting -> idle <-> busy -> stopping
-    jobs: "deque[_Job]" = field(default_factory=deque)  # sent, unanswered, in order: jobs[0] runs
-    head_since: float = 0.0  # when jobs[0] started, as the broker knows it (the reply before it)
-    done: int = 0  # jobs answered
-    depth: int = 1  # jobs it may hold (ServerConfig.pipeline and up, see Server._adapt_depths)
-    retiring: bool = False
-    stop_sent: float = 0.0
-
-
-@dataclass
-class _Job:
-    token: bytes
-    envelope: list[bytes]
-    request: Request
-    received: float
-    deadline: float = 0.0  # kill the worker running it after this (its budget and a grace)
-    requeued: bool = False  # taken back once from a worker that died before it started
-
-
-@dataclass
 class _Generation:
     number: int
     index_path: str
-    workers: dict[bytes, _Worker] = field(default_factory=dict)
+    workers: dict[bytes, Worker] = field(default_factory=dict)
     info: dict | None = None
     started: float = 0.0
     requester: tuple[list[bytes], Request] | None = None  # who asked for this reload
@@ -131,9 +108,9 @@ class Server:
         self.config = config
         self.on_ready = on_ready
         self._tokens = itertools.count(1)
-        self._queue: deque[_Job] = deque()
-        self._in_flight: dict[bytes, _Worker] = {}
-        self._retired: list[_Worker] = []
+        self._queue: deque[Job] = deque()
+        self._in_flight: dict[bytes, Worker] = {}
+        self._retired: list[Worker] = []
         self._current: _Generation | None = None
         self._pending: _Generation | None = None
         self._draining = False
@@ -144,7 +121,7 @@ class Server:
         self._served = 0
         self._next_liveness = 0.0
         self._slots = itertools.count()
-        self._links: dict[int, _Worker] = {}  # worker socket fd -> worker
+        self._links: dict[int, Worker] = {}  # worker socket fd -> worker
         self._active = config.active_workers or config.workers
 
     # --- lifecycle ------------------------------------------------------------------------
@@ -280,19 +257,9 @@ class Server:
         self._dispatch()
 
     def _adapt_depths(self) -> None:
-        """After a tick's reading (each worker was given all it may hold before it): a worker
-        that answered everything while queries waited ran dry within the tick and may hold
-        twice as many (cheap queries: a tick's worth of work each); one that answered less
-        than half of them holds one fewer, down to ``pipeline`` (slow ones: less to take back)."""
-        if self._current is None:
-            return
-        base, waiting = self.config.pipeline, bool(self._queue)
-        for worker in self._current.workers.values():
-            held = len(worker.jobs)
-            if not held and waiting and worker.state == "idle":
-                worker.depth = min(8 * base, 2 * worker.depth)
-            elif held > worker.depth // 2 and worker.depth > base:
-                worker.depth -= 1
+        """After a tick's reading: see ``dispatch.adapt_depths``."""
+        if self._current is not None:
+            dispatch.adapt_depths(list(self._current.workers.values()), self.config.pipeline, bool(self._queue))
 
     #: while saturated, how long the broker sleeps between two batches (ms): a reply waits
     #: at most this long for the broker, and so do a ping, an info or a refusal (busy, bad
@@ -317,7 +284,7 @@ class Server:
                 frames.append(frame.bytes)
             self._on_frontend(frames)
 
-    def _read_worker(self, worker: "_Worker") -> None:
+    def _read_worker(self, worker: Worker) -> None:
         try:
             messages = worker.link.read_messages()
         except ChannelClosed:  # the worker has gone (exited, killed, or it crashed)
@@ -397,7 +364,7 @@ class Server:
                 request.encoding))
         else:
             token = next(self._tokens).to_bytes(8, "big")
-            self._queue.append(_Job(token, envelope, request, time.monotonic()))
+            self._queue.append(Job(token, envelope, request, time.monotonic()))
 
     def _info(self) -> dict[str, Any]:
         gen = self._current
@@ -434,13 +401,8 @@ class Server:
         if self._current is None or not self._queue:
             return
         now = time.monotonic()
-        stalled = now - self.config.steal_after_s
-        ready = [w for w in self._current.workers.values()
-                 if w.state in ("idle", "busy") and (not w.jobs or w.head_since > stalled)]
-        if len(ready) > self._active:  # the ones holding jobs first: they are running, caches warm
-            ready.sort(key=lambda w: not w.jobs)
-            del ready[self._active:]
-        open_ = [w for w in ready if len(w.jobs) < w.depth]
+        open_ = dispatch.open_workers(list(self._current.workers.values()), self._active, now,
+                                      self.config.steal_after_s)
         sends: dict[bytes, list[tuple[bytes, ...]]] = {}
         while self._queue and open_:
             job = self._queue.popleft()
@@ -455,45 +417,34 @@ class Server:
                 self._reply(job.envelope, protocol.error_reply(
                     request.id, "bad_request", f"query tree is not JSON data: {exc}", request.encoding))
                 continue
-            worker = min(open_, key=lambda w: len(w.jobs))
-            if not worker.jobs:
-                worker.state, worker.head_since = "busy", now
-            job.deadline = now + remaining + max(self.config.hard_grace_s, 0.5 * remaining)
-            worker.jobs.append(job)
+            worker = dispatch.hand(open_, job, now, remaining, self.config.hard_grace_s)
             self._in_flight[job.token] = worker
             sends.setdefault(worker.ident, []).append((b"J", job.token, payload))
-            if len(worker.jobs) >= worker.depth:
-                open_.remove(worker)
         for ident, messages in sends.items():
             worker = self._current.workers[ident]
             try:
                 worker.link.send_many(messages)
             except ChannelClosed as exc:  # it died since we last heard: these jobs go to another
-                sent = len(messages)
-                unsent = [worker.jobs.pop() for _ in range(sent)][::-1]
+                unsent = dispatch.unsend(worker, len(messages))
                 for job in unsent:
                     del self._in_flight[job.token]
                 self._queue.extendleft(reversed(unsent))
                 self._on_worker_lost(worker, f"worker unreachable ({exc})", kill=True)
 
-    def _on_backend(self, worker: "_Worker", message: bytes) -> None:
+    def _on_backend(self, worker: Worker, message: bytes) -> None:
         if not message:
             return
         kind = message[:1]
         if kind == b"D":
-            worker.head_since = time.monotonic()  # it starts its next job now
             token = message[1:9]
             if self._in_flight.get(token) is not worker:  # one we gave up on (timed out, taken back)
+                worker.head_since = time.monotonic()  # it starts its next job now
                 return
             del self._in_flight[token]
-            worker.done += 1
-            jobs = worker.jobs
-            job = jobs.popleft() if jobs[0].token == token else _remove(jobs, token)
+            job = dispatch.answered(worker, token, time.monotonic())
             self._reply(job.envelope, message[9:])
-            if not jobs:
-                worker.state = "idle"
-                if worker.retiring:
-                    self._stop(worker)
+            if not worker.jobs and worker.retiring:
+                self._stop(worker)
         elif kind == b"R":
             doc = protocol.loads(message[1:], "json")
             worker.state = "idle"
@@ -518,7 +469,7 @@ class Server:
             self._spawn(gen, next(self._slots))
         return gen
 
-    def _spawn(self, gen: _Generation, slot: int) -> _Worker:
+    def _spawn(self, gen: _Generation, slot: int) -> Worker:
         ident = f"g{gen.number}w{slot}-{os.urandom(3).hex()}".encode()
         link, theirs = channel.pair()
         try:
@@ -531,7 +482,7 @@ class Server:
             raise
         finally:
             theirs.close()  # the worker holds it now: its end of file is the worker's exit
-        worker = _Worker(ident, gen.number, proc, link, depth=self.config.pipeline)
+        worker = Worker(ident, gen.number, proc, link, depth=self.config.pipeline)
         gen.workers[ident] = worker
         fd = link.fileno()
         self._links[fd] = worker
@@ -539,7 +490,7 @@ class Server:
             poller.register(fd, zmq.POLLIN)
         return worker
 
-    def _close_link(self, worker: "_Worker") -> None:
+    def _close_link(self, worker: Worker) -> None:
         """Stop polling a worker's socket and close it (once)."""
         if worker.link is None:
             return
@@ -611,7 +562,7 @@ class Server:
                 self._fail_jobs(worker, "query_timeout", f"query ran past its time budget of {budget:g} s and was "
                                                    "stopped")
                 self._on_worker_lost(worker, "killed after overrunning its time budget", kill=True)
-            elif len(worker.jobs) > 1 and now - worker.head_since > self.config.steal_after_s:
+            elif len(worker.jobs) > 1 and dispatch.stalled(worker, now, self.config.steal_after_s):
                 self._take_back(worker)
         pending = self._pending
         if pending is not None and now - pending.started > self.config.start_timeout_s:
@@ -642,45 +593,41 @@ class Server:
         if self._queue:
             self._queue = deque(job for job in self._queue if self._budget_left(job, now) > 0)
 
-    def _budget_left(self, job: _Job, now: float) -> float:
+    def _budget_left(self, job: Job, now: float) -> float:
         """Seconds of ``job``'s budget left at ``now``; at none, its client gets
         ``query_timeout`` (here)."""
         budget = job.request.params["time_budget_s"]
-        remaining = budget - (now - job.received)
+        remaining = job.budget_left(now)
         if remaining <= 0:
             self._reply(job.envelope, protocol.error_reply(
                 job.request.id, "query_timeout", f"query waited {now - job.received:.3f} s in the queue, longer "
                 f"than its time budget of {budget:g} s", job.request.encoding))
         return remaining
 
-    def _busy_workers(self) -> list[_Worker]:
+    def _busy_workers(self) -> list[Worker]:
         """Every worker holding jobs (each once)."""
         return list({id(w): w for w in self._in_flight.values()}.values())
 
-    def _fail_jobs(self, worker: _Worker, code: str, message: str) -> None:
+    def _fail_jobs(self, worker: Worker, code: str, message: str) -> None:
         """Answer the job ``worker`` runs with an error; the ones waiting behind it (never
         started) go back to the front of the queue, once (or get ``shutting_down`` while the
         server stops). The worker holds none afterwards."""
-        jobs, worker.jobs = worker.jobs, deque()
-        again = []
-        for i, job in enumerate(jobs):
-            if self._in_flight.get(job.token) is not worker:
-                continue
+        jobs = [job for job in worker.jobs if self._in_flight.get(job.token) is worker]
+        worker.jobs = deque()
+        for job in jobs:
             del self._in_flight[job.token]
-            if i > 0 and self._draining:
-                self._reply(job.envelope, protocol.error_reply(job.request.id, "shutting_down",
-                                                               "server is stopping", job.request.encoding))
-            elif i > 0 and not job.requeued:
-                job.requeued = True
-                again.append(job)
-            else:
-                self._reply(job.envelope, protocol.error_reply(job.request.id, code, message, job.request.encoding))
+        failed, refused, again = dispatch.split_lost(jobs, self._draining)
+        for job in failed:
+            self._reply(job.envelope, protocol.error_reply(job.request.id, code, message, job.request.encoding))
+        for job in refused:
+            self._reply(job.envelope, protocol.error_reply(job.request.id, "shutting_down", "server is stopping",
+                                                           job.request.encoding))
         self._queue.extendleft(reversed(again))
 
-    def _take_back(self, worker: _Worker) -> None:
+    def _take_back(self, worker: Worker) -> None:
         """The jobs waiting behind ``worker``'s long-running one go back to the front of the
         queue (for the other workers); the worker is told to drop them ("C")."""
-        waiting = [worker.jobs.pop() for _ in range(len(worker.jobs) - 1)][::-1]
+        waiting = dispatch.take_back(worker)
         for job in waiting:
             del self._in_flight[job.token]
         self._queue.extendleft(reversed(waiting))
@@ -689,7 +636,7 @@ class Server:
         except ChannelClosed as exc:  # dead, or wedged (a half-written message): kill it
             self._on_worker_lost(worker, f"worker unreachable ({exc})", kill=True)
 
-    def _on_worker_lost(self, worker: _Worker, reason: str, kill: bool = False) -> None:
+    def _on_worker_lost(self, worker: Worker, reason: str, kill: bool = False) -> None:
         """A worker failed to start, died, or was killed: answer its query, forget it, and
         either fail a pending reload or replace it in the current generation."""
         if worker.state == "gone":
@@ -716,7 +663,7 @@ class Server:
             self._respawn_at.append(time.monotonic() + delay)
             self._respawn_at.sort()
 
-    def _stop(self, worker: _Worker) -> None:
+    def _stop(self, worker: Worker) -> None:
         worker.state = "stopping"
         try:
             if worker.link is not None:
@@ -725,17 +672,17 @@ class Server:
             pass
 
     @staticmethod
-    def _kill(worker: _Worker) -> None:
+    def _kill(worker: Worker) -> None:
         if worker.proc.poll() is None:
             worker.proc.kill()
 
-    def _generation_of(self, worker: _Worker) -> _Generation | None:
+    def _generation_of(self, worker: Worker) -> _Generation | None:
         for gen in (self._current, self._pending):
             if gen is not None and gen.workers.get(worker.ident) is worker:
                 return gen
         return None
 
-    def _all_workers(self) -> list[_Worker]:
+    def _all_workers(self) -> list[Worker]:
         workers = list(self._retired)
         for gen in (self._current, self._pending):
             if gen is not None:
@@ -743,15 +690,6 @@ class Server:
         return workers
 
     _last_failure = "no worker started"
-
-
-def _remove(jobs: "deque[_Job]", token: bytes) -> _Job:
-    """Remove and return the job of ``token`` from ``jobs`` (it is there)."""
-    for job in jobs:
-        if job.token == token:
-            jobs.remove(job)
-            return job
-    raise KeyError(token)
 
 
 class _SignalPipe:

@@ -13,13 +13,14 @@ import subprocess
 import sys
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
 import pytest
 import zmq
 
-from server import protocol
+from server import dispatch, protocol
 from server.client import Client, RemoteError, ServerUnavailable
 from server.curve import is_loopback
 from server.fake import results_for, write_fake
@@ -967,9 +968,11 @@ def test_pipelines_deepen_for_cheap_queries_and_shrink_back_for_slow_ones(fakes)
         with served.client() as c:
             grown = c.info()["server"]["depths"]
         assert max(grown) > 2 and max(grown) <= 16, grown  # ran dry within a tick: may hold more
-        slow = [(f"s{i}", "sleep 0.004") for i in range(60)]
+        # 2 ms each: many ticks' worth, and under the 5 ms after which the jobs behind one are
+        # taken back (the fake's "sleep" polls every 5 ms: it would be taken back at times)
+        slow = [(f"s{i}", "hang 0.002") for i in range(100)]
         got = _burst(served.endpoint, slow, timeout_s=10.0)
-        assert len(got) == 60 and all(reply.ok for _, reply in got.values())
+        assert len(got) == 100 and all(reply.ok for _, reply in got.values())
         with served.client() as c:
             assert c.info()["server"]["depths"] == [2, 2]  # back to --pipeline
     finally:
@@ -1093,3 +1096,81 @@ def test_stress_every_reply_is_its_request_s_once_through_kill_reload_and_sigter
     finally:
         load.close()
         served.stop()
+
+
+# --- the broker's scheduling, without sockets (server.dispatch) -----------------------------
+
+def _worker(name: str, depth: int = 4, state: str = "idle") -> "dispatch.Worker":
+    return dispatch.Worker(name.encode(), 1, None, None, state=state, depth=depth)
+
+
+def _sched_job(n: int, budget_s: float = 1.0, received: float = 0.0) -> "dispatch.Job":
+    request = protocol.Request(f"r{n}", "query", {"q": f"q {n}", "time_budget_s": budget_s}, "json")
+    return dispatch.Job(n.to_bytes(8, "big"), [b"client"], request, received)
+
+
+def test_dispatch_open_workers_skip_stalled_and_full_ones_and_keep_the_running_ones_active():
+    a, b, c, spare = _worker("a"), _worker("b", depth=1), _worker("c"), _worker("s")
+    a.jobs.append(_sched_job(1)), b.jobs.append(_sched_job(2)), c.jobs.append(_sched_job(3))
+    a.head_since, b.head_since, c.head_since = 0.999, 0.999, 0.990  # c's job has run 10 ms
+    opened = dispatch.open_workers([spare, a, b, c], active=2, now=1.0, steal_after_s=0.005)
+    assert opened == [a]  # b is full, c stalled; a and b (running) are the two active, not the spare
+    assert dispatch.open_workers([spare, c], active=1, now=1.0, steal_after_s=0.005) == [spare]
+    assert dispatch.open_workers([_worker("x", state="starting")], 4, 1.0, 0.005) == []
+
+
+def test_dispatch_hand_answer_take_back_and_lose():
+    a, b = _worker("a", depth=2), _worker("b", depth=2)
+    open_ = [a, b]
+    jobs = [_sched_job(n) for n in range(4)]
+    got = [dispatch.hand(open_, job, now=0.5, remaining=0.5, hard_grace_s=1.0) for job in jobs]
+    assert got == [a, b, a, b] and open_ == [] and a.state == b.state == "busy" and a.head_since == 0.5
+    assert jobs[0].deadline == 0.5 + 0.5 + 1.0
+    assert dispatch.take_back(a) == [jobs[2]] and list(a.jobs) == [jobs[0]]
+    assert dispatch.answered(a, jobs[0].token, now=0.7) is jobs[0] and a.state == "idle" and a.done == 1
+    b.jobs.append(jobs[2])
+    assert dispatch.answered(b, jobs[3].token, now=0.8) is jobs[3]  # out of order
+    assert list(b.jobs) == [jobs[1], jobs[2]] and b.head_since == 0.8
+    assert dispatch.unsend(b, 1) == [jobs[2]]
+    jobs[3].requeued = True
+    assert dispatch.split_lost([jobs[0], jobs[1], jobs[3]], draining=False) == ([jobs[0], jobs[3]], [], [jobs[1]])
+    assert jobs[1].requeued
+    assert dispatch.split_lost([jobs[0], jobs[2]], draining=True) == ([jobs[0]], [jobs[2]], [])
+    assert _sched_job(9, budget_s=0.3, received=1.0).budget_left(1.2) == pytest.approx(0.1)
+
+
+def test_dispatch_depths_grow_for_workers_that_ran_dry_and_shrink_back():
+    dry, slow, base = _worker("d", depth=4), _worker("s", depth=16, state="busy"), 4
+    slow.jobs.extend(_sched_job(n) for n in range(12))
+    for _ in range(5):
+        dispatch.adapt_depths([dry, slow], base, waiting=True)
+    assert dry.depth == 32 and slow.depth == 11  # 8 x base at most; one fewer a tick
+    dispatch.adapt_depths([dry], base, waiting=False)
+    assert dry.depth == 32  # nothing waited: no sign it could have held more
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from("hatl"), st.integers(0, 2)), max_size=60))
+def test_dispatch_every_job_is_in_exactly_one_place_whatever_happens(ops):
+    """Hand (h), answer a head (a), take back (t), lose a worker (l) in any order: each job is
+    queued, held by one worker, or answered/refused once, never two of these."""
+    workers = [_worker(f"w{i}", depth=3, state="busy") for i in range(3)]
+    queue = deque(_sched_job(n) for n in range(30))
+    done: list = []
+    for op, w in ops:
+        worker = workers[w]
+        if op == "h" and queue:
+            open_ = dispatch.open_workers(workers, 3, now=0.0, steal_after_s=1.0)
+            if open_:
+                dispatch.hand(open_, queue.popleft(), 0.0, 1.0, 1.0)
+        elif op == "a" and worker.jobs:
+            done.append(dispatch.answered(worker, worker.jobs[0].token, 0.0))
+        elif op == "t" and worker.jobs:
+            queue.extendleft(reversed(dispatch.take_back(worker)))
+        elif op == "l":
+            failed, refused, again = dispatch.split_lost(list(worker.jobs), draining=False)
+            worker.jobs = deque()
+            done.extend(failed + refused)
+            queue.extendleft(reversed(again))
+        places = [j.token for j in queue] + [j.token for x in workers for j in x.jobs] + [j.token for j in done]
+        assert sorted(places) == sorted(n.to_bytes(8, "big") for n in range(30))
