@@ -36,8 +36,8 @@ def pair() -> tuple["Channel", socket.socket]:
 
 
 class Channel:
-    """One end of a link. ``send`` writes one message; the broker's non-blocking end reads
-    with ``read_messages``, a worker's blocking end with ``recv``."""
+    """One end of a link. ``send`` writes one message, ``send_many`` several; both ends read
+    with ``read_messages`` (a worker's blocking end may wait for some)."""
 
     def __init__(self, sock: socket.socket):
         self.sock = sock
@@ -134,27 +134,6 @@ class Channel:
         if start < end:  # the beginning of the next message
             self._partial = [bytes(data[start:])]
             self._have, self._need = end - start, need
-
-    def recv(self) -> bytes:
-        """The next message (blocking end); raises ``ChannelClosed`` at end of file."""
-        header = self._exactly(4)
-        (n,) = _HEADER.unpack(header)
-        if n > MAX_MESSAGE:
-            raise ChannelClosed(f"message of {n} bytes")
-        return self._exactly(n)
-
-    def _exactly(self, n: int) -> bytes:
-        if n == 0:
-            return b""
-        data = self.sock.recv(n, socket.MSG_WAITALL)
-        while len(data) < n:  # MSG_WAITALL may still return early (a signal)
-            if not data:
-                raise ChannelClosed("end of file")
-            more = self.sock.recv(n - len(data), socket.MSG_WAITALL)
-            if not more:
-                raise ChannelClosed("end of file")
-            data += more
-        return data
 
     def close(self) -> None:
         self.sock.close()

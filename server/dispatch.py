@@ -56,7 +56,6 @@ class Worker:
     done: int = 0  # jobs answered
     depth: int = 1  # jobs it may hold (ServerConfig.pipeline and up, see adapt_depths)
     retiring: bool = False
-    stop_sent: float = 0.0
 
 
 def stalled(worker: Worker, now: float, steal_after_s: float) -> bool:

@@ -707,10 +707,12 @@ def test_channel_blocking_end_reads_what_the_broker_sends_and_sees_it_go():
     peer = channel.Channel(theirs)
     link.send(b"J", b"\x00" * 8, b'{"id": 1}')
     link.send(b"S")
-    assert peer.recv() == b"J" + b"\x00" * 8 + b'{"id": 1}' and peer.recv() == b"S"
+    got = peer.read_messages(wait=True)
+    got += [] if len(got) == 2 else peer.read_messages(wait=True)
+    assert got == [b"J" + b"\x00" * 8 + b'{"id": 1}', b"S"]
     link.close()
     with pytest.raises(channel.ChannelClosed):
-        peer.recv()
+        peer.read_messages(wait=True)
     peer.close()
 
 
