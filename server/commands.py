@@ -83,7 +83,8 @@ def _serve(args: argparse.Namespace) -> int:
                     max_time_budget_s=args.time_budget)
     config = ServerConfig(index_path=args.index, bind=args.bind, workers=args.workers, limits=limits,
                           searcher=args.searcher, max_queue=args.max_queue, drain_s=args.drain,
-                          curve_dir=args.curve, allow_remote=args.allow_remote, pipeline=args.pipeline, active_workers=args.active_workers)
+                          curve_dir=args.curve, allow_remote=args.allow_remote, pipeline=args.pipeline,
+                          active_workers=args.active_workers)
 
     def ready(endpoint: str) -> None:
         print(f"motionkeys: serving {args.index} on {endpoint} with {args.workers} workers", flush=True)
