@@ -376,6 +376,7 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=2000.0, help="open-loop rate (q/s in all) of the paced runs; 0: none")
     ap.add_argument("--backends", default="fake,index")
     ap.add_argument("--pipeline", type=int, help="serve's --pipeline (default: serve's default)")
+    ap.add_argument("--active-workers", type=int, help="serve's --active-workers (default: serve's default)")
     ap.add_argument("--time-budget", type=float, default=2.0, help="the server's per-query budget (s)")
     ap.add_argument("--corpus", choices=("real", "synthetic"), default="real",
                     help="real: benchmarks/query.py's replicated real keys (falls back to synthetic without it)")
@@ -405,7 +406,8 @@ def main() -> int:
                       f"({'real keys' if real else 'synthetic'})", flush=True)
                 expected, baseline = expected_pages(index, mix)
                 searcher = "index.engine:open_index"
-            extra = ("--pipeline", str(args.pipeline)) if args.pipeline else ()
+            extra = (("--pipeline", str(args.pipeline)) if args.pipeline else ()) + (
+                ("--active-workers", str(args.active_workers)) if args.active_workers is not None else ())
             proc, endpoint = start_server(index, searcher, args.workers, args.time_budget, extra)
             try:
                 for rate in modes:

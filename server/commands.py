@@ -30,10 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--pipeline", type=int, default=4, metavar="N",
                    help="queries a worker holds at once: the one it runs and the next ones, so that it never "
                         "waits for the broker in between (default 4; 1: one at a time)")
-    p.add_argument("--active-workers", type=int, default=0, metavar="N",
+    p.add_argument("--active-workers", type=int, default=os.cpu_count() or 1, metavar="N",
                    help="workers that take queries while none is held up by a slow one; the others are spares "
-                        "for when some are (default 0: all; one per CPU costs the least CPU on a machine of "
-                        "its own)")
+                        "for when some are (default: one per CPU, the least CPU per reply and the shortest "
+                        "tail; 0: all of them, which holds up better on a machine other jobs load)")
     p.add_argument("--drain", type=float, default=5.0, metavar="S",
                    help="on SIGINT/SIGTERM, how long queries in flight may still finish (default 5)")
     p.add_argument("--allow-remote", action="store_true",
