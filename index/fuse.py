@@ -281,6 +281,13 @@ def rank_best(bests: Sequence["MotionBest | None"], *, keyframes: np.ndarray | N
             "covered": matched[rank], "best_atom": best_atom[rank]}
 
 
+def warm() -> None:
+    """Load (or, on a machine's first run, compile: ~1 s) the fusion's compiled ranking, as a
+    server worker does before it reports ready, so that the first ``fuse`` does not pay for it.
+    An empty ranking passes the same argument types as every real one."""
+    rank_best([None])
+
+
 def fuse_best(bests: Sequence["MotionBest | None"], *, limit: int = 100, keyframes: np.ndarray | None = None,
               alpha: float = LENGTH_ALPHA, rank_keys: list | None = None,
               ranking: dict | None = None) -> list[Result]:

@@ -118,6 +118,9 @@ def serve(fd: int, identity: str, searcher_spec: str, index_path: str, generatio
             warm = getattr(searcher, "warm", None)
             if callable(warm):  # optional: build what first queries would (Index: every key's runs)
                 log.debug("worker %s warmed its index in %.3f s", identity, warm() or 0.0)
+                from index import fuse
+
+                fuse.warm()  # the fuse op's compiled ranking (its first use cost ~0.8 s on a fresh machine)
             info = searcher.info()
             ready = protocol.dumps({"generation": generation, "pid": os.getpid(), "info": info})
             stats = (info.get("key_stats") or {}) if isinstance(info, dict) else {}

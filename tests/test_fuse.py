@@ -269,3 +269,34 @@ def test_fuse_search_reports_the_whole_ranking_when_asked(small):
     whole = fuse_search(idx, ATOMS[:2], limit=1000, keyframes=kf)
     assert ranking["motion"].tolist() == [r.motion_id for r in whole.results]
     assert "ranking" not in whole.stats
+
+
+def test_warm_compiles_the_ranking_every_real_fusion_uses():
+    """index.fuse.warm (a server worker calls it before it reports ready) gives the compiled
+    ranking the argument types of real rankings: one and two atoms, with and without
+    lengths, add no signature after it (in a fresh process: this one has ranked already)."""
+    import subprocess
+    import sys
+
+    code = """
+import numpy as np
+from index import fuse
+from index.query.evaluate import MotionBest
+assert not fuse._fuse_rows.signatures
+fuse.warm()
+signatures = list(fuse._fuse_rows.signatures)
+assert len(signatures) == 1, signatures
+ms = np.array([1, 4, 7], dtype=np.int64)
+b = MotionBest(ms, np.array([0.5, 1.0, 0.25]), ms, ms + 2, np.full(3, 3, dtype=np.int64), 3)
+one = fuse.rank_best([b])
+fuse.rank_best([b, None, MotionBest(ms[1:], np.array([0.9, 0.1]), ms[1:], ms[1:], np.ones(2, np.int64), 2)],
+               keyframes=np.arange(10, dtype=np.int32))
+assert list(fuse._fuse_rows.signatures) == signatures, (signatures, fuse._fuse_rows.signatures)
+assert one["motion"].tolist() == [4, 1, 7], one
+print("ok")
+"""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
