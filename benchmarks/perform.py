@@ -161,7 +161,7 @@ def main() -> None:
         _atoms_in_process(Path(args.index), args.performances)
         return
 
-    from capture.perform import Performer, alphabets_from_info, stats_from_info
+    from capture.perform import ATOM_LIMIT, Performer, alphabets_from_info, stats_from_info
     from server.client import Client
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -176,8 +176,10 @@ def main() -> None:
             print(f"index: {idx.get('motions')} motions, {idx.get('hours', 0):.3f} h, {len(alphabets)} keys; "
                   f"server {endpoint}")
             paths = ["server", "client"] if args.path == "both" else [args.path]
+            # as `motionkeys perform` does before it listens: the planner's compiled loops load here
+            Performer(alphabets, lambda q, n: client.query(q, limit=n), stats=stats).warm()
             rows: dict[str, list[dict]] = {p: [] for p in paths}
-            same = compared = 0
+            same = compared = beyond = 0
             frames_total = 0
             push_total = 0.0
             for i, (name, frames) in enumerate(_performances(args.performances)):
@@ -190,9 +192,13 @@ def main() -> None:
                     push_total += perf.push_seconds
                     pages[path] = [r.page.results if r.page is not None else None for r in results]
                     rows[path] += [r.timings for r in results if not r.error]
+                    atoms = [q for r in results for q in r.queries]
                 if len(pages) == 2:
                     compared += 1
-                    same += pages["server"] == pages["client"]
+                    if pages["server"] == pages["client"]:
+                        same += 1
+                    elif any(client.query(q, limit=1).total > perf.atom_limit for q in atoms):
+                        beyond += 1  # the client fused only each atom's first atom_limit results
             client.close()
         finally:
             proc.send_signal(signal.SIGTERM)
@@ -213,7 +219,9 @@ def main() -> None:
             ratio = f"   {pct('client', key, 50) / pct('server', key, 50):10.2f}x"
         print(f"  {key:<10} {cells}{ratio}")
     if compared:
-        print(f"  identical fused results both ways: {same} of {compared} performances")
+        print(f"  identical fused results both ways: {same} of {compared} performances; {beyond} of the "
+              f"{compared - same} others have an atom with more matches than the client path fetches per atom "
+              f"(its first {ATOM_LIMIT}: the server's fuse ranks all of them)")
     every = [r for p in paths for r in rows[p]]
     print(f"  end detection waits {every[0]['detect_wait_ms'] / 1000:.2f} s of stillness (PerformParams.hold_s)")
     per_frame = push_total / max(frames_total, 1)
