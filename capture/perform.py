@@ -423,7 +423,6 @@ class Performer:
         loops (numba, cached on disk) load, or compile on a machine's first run (~3 s), here
         instead of after the user's first performance (a fresh process's first plan took
         ~150 ms, later ones ~0.2). Returns the seconds it took."""
-        from capture.querybuild import FUSED_MAX_SEGMENTS, QueryParams, plan_performance
         from keys.errors import MotionkeysError
         from keys.sequence import KeySequence
 
@@ -432,12 +431,19 @@ class Performer:
         frames = np.arange(keyframes, dtype=np.int64) * 3
         seqs = {k: KeySequence(k, frames, frames / ANALYSIS_FPS, rng.integers(0, a.size, keyframes).astype(np.int16))
                 for k, a in self.alphabets.items()}
-        qp = QueryParams(tolerance=self.tolerance, edits=self.edits, max_segments=FUSED_MAX_SEGMENTS)
         try:
-            plan_performance(seqs, self.keys, self.alphabets, params=qp, stats=self.stats)
+            self._plan(seqs)
         except MotionkeysError as exc:  # a made-up performance may say nothing: the loops still ran
             log.debug("warm-up plan: %s", exc)
         return time.perf_counter() - t0
+
+    def _plan(self, seqs: dict) -> tuple[list[str], list[str]]:
+        """The keys and atoms of a performance's key sequences (``plan_performance`` with this
+        performer's keys, tolerance, edits and statistics)."""
+        from capture.querybuild import FUSED_MAX_SEGMENTS, QueryParams, plan_performance
+
+        qp = QueryParams(tolerance=self.tolerance, edits=self.edits, max_segments=FUSED_MAX_SEGMENTS)
+        return plan_performance(seqs, self.keys, self.alphabets, params=qp, stats=self.stats)
 
     def _start(self, frames: list[CleanFrame]) -> None:
         from keys.stream import StreamingExtractor
@@ -463,7 +469,6 @@ class Performer:
         self._fed += 1
 
     def _end(self) -> PerformanceResult | None:
-        from capture.querybuild import FUSED_MAX_SEGMENTS, QueryParams, plan_performance
         from keys.errors import MotionkeysError
 
         t_end = time.perf_counter()
@@ -491,9 +496,8 @@ class Performer:
         timings["finish_ms"] = (t1 - t_end) * 1000
         n_kf = len(ext.keyframe_frames())
         res = PerformanceResult(self._count, self._frames, n_kf, self._frames / ANALYSIS_FPS, [])
-        qp = QueryParams(tolerance=self.tolerance, edits=self.edits, max_segments=FUSED_MAX_SEGMENTS)
         try:
-            res.keys, res.queries = plan_performance(seqs, self.keys, self.alphabets, params=qp, stats=self.stats)
+            res.keys, res.queries = self._plan(seqs)
         except MotionkeysError as exc:
             res.error = str(exc)
             res.timings = timings
