@@ -113,15 +113,22 @@ def chain_mode(request, monkeypatch):
     return request.param
 
 
+def seeded_databases(tmp_path_factory, specs, tag: str) -> list:
+    """``(index, oracle)`` of each ``(seed, motions, run_p)`` of ``specs``: a golden synthetic
+    database of up to 30 keyframes per motion, indexed in a fresh folder ``{tag}{seed}``
+    (the fixtures of this module and of the modules that import it)."""
+    out = []
+    for seed, motions, run_p in specs:
+        db = golden.synthetic_database(seed, motions=motions, max_keyframes=30, run_p=run_p)
+        path = build_index(db, ALPH, tmp_path_factory.mktemp(f"{tag}{seed}") / "idx")
+        out.append((open_index(path), Oracle(db, ALPH)))
+    return out
+
+
 @pytest.fixture(scope="module")
 def databases(tmp_path_factory):
     """A few seeded databases, built once per module: (index, oracle)."""
-    out = []
-    for seed, run_p in ((1, 0.6), (2, 0.3), (3, 0.8)):
-        db = golden.synthetic_database(seed, motions=10, max_keyframes=30, run_p=run_p)
-        path = build_index(db, ALPH, tmp_path_factory.mktemp(f"db{seed}") / "idx")
-        out.append((open_index(path), Oracle(db, ALPH)))
-    return out
+    return seeded_databases(tmp_path_factory, ((1, 10, 0.6), (2, 10, 0.3), (3, 10, 0.8)), "db")
 
 
 # derandomized: the same 250 queries every run (a wider search found a catastrophic fuzzy

@@ -8,11 +8,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from index.api import SearchPage
-from index.build import build_index
-from index.engine import MAX_LIMIT, open_index
+from index.engine import MAX_LIMIT
 from index.fuse import fuse_search, motion_best_fn, motion_keyframes
-from index.oracle import Oracle
 from keys.errors import MotionkeysError
 
 
@@ -32,11 +29,7 @@ chain_mode = engine_tests.chain_mode
 @pytest.fixture(scope="module")
 def databases(tmp_path_factory):
     """Seeded databases, built once: (index, oracle)."""
-    out = []
-    for seed, motions, run_p in ((11, 12, 0.6), (12, 30, 0.3), (13, 20, 0.8)):
-        db = golden.synthetic_database(seed, motions=motions, max_keyframes=30, run_p=run_p)
-        path = build_index(db, ALPH, tmp_path_factory.mktemp(f"mb{seed}") / "idx")
-        out.append((open_index(path), Oracle(db, ALPH)))
+    out = engine_tests.seeded_databases(tmp_path_factory, ((11, 12, 0.6), (12, 30, 0.3), (13, 20, 0.8)), "mb")
     yield out
     for idx, _ in out:
         idx.close()

@@ -31,10 +31,8 @@ chain_mode = engine_tests.chain_mode
 @pytest.fixture(scope="module")
 def databases(tmp_path_factory):
     """Seeded databases, built once."""
-    out = []
-    for seed, motions, run_p in ((21, 12, 0.6), (22, 30, 0.3), (23, 20, 0.8)):
-        db = golden.synthetic_database(seed, motions=motions, max_keyframes=30, run_p=run_p)
-        out.append(open_index(build_index(db, ALPH, tmp_path_factory.mktemp(f"sj{seed}") / "idx")))
+    out = [ix for ix, _ in engine_tests.seeded_databases(tmp_path_factory, ((21, 12, 0.6), (22, 30, 0.3), (23, 20, 0.8)),
+                                                          "sj")]
     yield out
     for idx in out:
         idx.close()
