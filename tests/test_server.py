@@ -4,6 +4,7 @@ Every recv has a timeout and every server is stopped (then killed) in teardown.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import selectors
@@ -725,13 +726,27 @@ def test_channel_refuses_a_corrupt_length():
     theirs.close()
 
 
-def test_a_worker_exits_when_its_broker_closes_the_link(fakes):
+@contextlib.contextmanager
+def _worker_process(index, identity: str):
+    """A real worker process (``python -m server.worker``, the fake searcher on ``index``) on
+    one end of a channel pair: yields ``(link, proc)``; the link is closed and a worker still
+    running is killed afterwards."""
     link, theirs = channel.pair()
-    cmd = [sys.executable, "-m", "server.worker", "--fd", str(theirs.fileno()), "--identity", "t1",
-           "--searcher", "server.fake:open_fake", "--index", str(fakes["a"]), "--generation", "1"]
+    cmd = [sys.executable, "-m", "server.worker", "--fd", str(theirs.fileno()), "--identity", identity,
+           "--searcher", "server.fake:open_fake", "--index", str(index), "--generation", "1"]
     proc = subprocess.Popen(cmd, cwd=ROOT, pass_fds=(theirs.fileno(),))
     theirs.close()
     try:
+        yield link, proc
+    finally:
+        link.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_a_worker_exits_when_its_broker_closes_the_link(fakes):
+    with _worker_process(fakes["a"], "t1") as (link, proc):
         ready = read_all(link, 1, timeout=20)
         assert ready and ready[0][:1] == b"R" and json.loads(ready[0][1:])["generation"] == 1
         job = protocol.dumps({"id": "x", "op": "query", "params": {"q": "hello", "limit": 3, "offset": 0,
@@ -743,10 +758,6 @@ def test_a_worker_exits_when_its_broker_closes_the_link(fakes):
             "elapsed_ms": protocol.decode_reply(done[0][9:]).result["elapsed_ms"]}
         link.close()  # the broker "dies": the idle worker reads end of file and exits 0
         assert proc.wait(5) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
 
 
 class _ChunkedSocket:
@@ -897,12 +908,7 @@ def test_a_job_s_budget_counts_from_when_the_broker_received_it(fakes):
 
 
 def test_a_worker_runs_its_jobs_in_order_and_drops_the_ones_taken_back(fakes):
-    link, theirs = channel.pair()
-    cmd = [sys.executable, "-m", "server.worker", "--fd", str(theirs.fileno()), "--identity", "t2",
-           "--searcher", "server.fake:open_fake", "--index", str(fakes["a"]), "--generation", "1"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, pass_fds=(theirs.fileno(),))
-    theirs.close()
-    try:
+    with _worker_process(fakes["a"], "t2") as (link, proc):
         assert read_all(link, 1, timeout=20)[0][:1] == b"R"
         link.send_many([(b"J", b"token001", _job("s", "sleep 0.4")), (b"J", b"token002", _job("a", "a")),
                         (b"J", b"token003", _job("b", "b")), (b"J", b"token004", _job("c", "c"))])
@@ -912,11 +918,6 @@ def test_a_worker_runs_its_jobs_in_order_and_drops_the_ones_taken_back(fakes):
         assert [protocol.decode_reply(m[9:]).id for m in done] == ["s", "b"]
         link.send(b"S")
         assert proc.wait(5) == 0
-    finally:
-        link.close()
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
 
 
 def test_channel_reads_everything_queued_in_one_call_and_can_wait():
