@@ -317,30 +317,25 @@ def bench(hours: float, base: dict, alphabets: dict, queries, workdir: Path, see
                                              "timeouts": []} for c in CLASSES}
     from index.query import QueryTimeout
 
-    for cls, q in queries:
+    def timed(search, q):
+        """(seconds, page) of one query; page None when it ran out of its budget (then
+        counted at the budget)."""
         t = time.perf_counter()
         try:
-            page = ix.search(q, limit=100, time_budget_s=BUDGET_S)
+            page = search(q, limit=100, time_budget_s=BUDGET_S)
         except QueryTimeout:
-            page = None  # counted at the budget
-        cold = time.perf_counter() - t
+            page = None
+        return time.perf_counter() - t, page
+
+    for cls, q in queries:
+        cold, page = timed(ix.search, q)
         t = time.perf_counter()
         if page is not None:
             page.results  # noqa: B018 - a page's Result objects are made on first read
         read = time.perf_counter() - t
         clear_caches(ix)  # the JSON page cold as well: what a server's first answer costs
-        t = time.perf_counter()
-        try:
-            ix.search_json(q, limit=100, time_budget_s=BUDGET_S)
-        except QueryTimeout:
-            pass
-        as_json = time.perf_counter() - t
-        t = time.perf_counter()
-        try:
-            ix.search(q, limit=100, time_budget_s=BUDGET_S)
-        except QueryTimeout:
-            pass
-        warm = time.perf_counter() - t
+        as_json, _ = timed(ix.search_json, q)
+        warm, _ = timed(ix.search, q)
         compiled = compile_query(q, ix.alphabets)
         clear_caches(ix)  # the index's own part: factor lookups and candidate sets, uncached
         t = time.perf_counter()
