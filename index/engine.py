@@ -327,6 +327,15 @@ class IndexSource:
                 return np.zeros(0, dtype=np.int32)
             return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
+        def occurrences(factor) -> tuple[np.ndarray, np.ndarray]:
+            # every suffix position of the factor and its motion, both as stored (suffix order)
+            rs = ranges(factor)
+            if len(rs) == 1:
+                (a, b), = rs
+                return sa[a:b], sa_motion[a:b]
+            return (np.concatenate([sa[a:b] for a, b in rs] or [sa[:0]]),
+                    np.concatenate([sa_motion[a:b] for a, b in rs] or [sa_motion[:0]]))
+
         try:
             # the run text and run offsets are the suffix index's own (memory-mapped, shared
             # by every process); only the run starts are built here
@@ -335,7 +344,8 @@ class IndexSource:
                 text=np.asarray(suffix.text).view(np.ndarray),
                 run_offsets=np.asarray(suffix.run_offsets).view(np.ndarray),
                 run_len=np.asarray(suffix.run_len).view(np.ndarray),
-                anchors=anchors, anchor_count=lambda factor: sum(b - a for a, b in ranges(factor)))
+                anchors=anchors, anchor_count=lambda factor: sum(b - a for a, b in ranges(factor)),
+                occurrences=occurrences)
         except ValueError as exc:
             raise MotionkeysError(f"key {key!r}: the index's run text does not match its symbols ({exc}); "
                                   "rebuild it") from None
@@ -359,7 +369,9 @@ class _Narrowed:
         self.key_text = source.key_text
         self.run_arrays = source.run_arrays
 
-    def candidates(self, atom) -> np.ndarray:
+    def candidates(self, atom) -> np.ndarray | None:
+        """The atom's candidates, or None: a chain atom to start from the suffix index's
+        occurrences of its first piece (``chain.starts_from_index``) in every motion."""
         return self._cands[id(atom)]
 
 
@@ -372,10 +384,18 @@ def query_candidates(compiled, source: IndexSource) -> dict[int, np.ndarray]:
     its atoms' factor hits (smallest first), and the atoms that defined it get it as is.
     """
     from .query import ast
+    from .query.chain import starts_from_index
 
     n = len(source.motion_ids())
     for a in compiled.atoms:
         source.ensure_sound(a.key)
+    if isinstance(compiled.tree.expr, ast.Atom) and compiled.atoms[0].is_chain:
+        # a query that is one chain atom whose first piece is single values: its matches
+        # start at the suffix index's occurrences of that piece's runs, which are fewer and
+        # more precise than any candidate motions (None: ``match_chain`` over every motion)
+        a = compiled.atoms[0]
+        if a.key in source.files.keys and starts_from_index(a.chain, source.run_arrays(a.key)):
+            return {id(a): None}
     lists = [source.atom_hits(a) for a in compiled.atoms]
     it = iter(range(len(lists)))
     defining: set[int] = set()  # atoms whose hits went straight into the root
@@ -444,7 +464,8 @@ class Index:
         build, total = compiled.evaluate_page_lazy(_Narrowed(self.source, cands), offset=offset, limit=limit,
                                                    deadline=deadline)
         stats = {k: self.source.stats[k] - before[k] for k in before}
-        stats["candidates"] = int(sum(len(c) for c in cands.values()))
+        # (a chain started from the index's occurrences has no candidate motions: counted 0)
+        stats["candidates"] = int(sum(len(c) for c in cands.values() if c is not None))
         return SearchPage.lazy(build, total, offset, (time.perf_counter() - t0) * 1e3, stats)
 
     def search_json(self, query: str | dict, *, limit: int = 100, offset: int = 0,

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from keys.alphabet import Alphabet
 
 from index.query import compile_query
-from index.query.chain import RunArrays, match_chain
+from index.query.chain import RunArrays, match_chain, starts_from_index
 
 SMALL = {"k": Alphabet(0.0, 3.0, 1.0)}  # symbols 0..3
 SIZE = SMALL["k"].size
@@ -43,7 +43,11 @@ def _anchors(symbols, offsets):
                and (mask is None or mask[motion[r]])]
         return np.array(out, dtype=np.int64)
 
-    return runs, (lambda factor: len(runs(factor)))  # never more than the runs: anchors used
+    def occurrences(factor):  # every motion, in an order that is not text order
+        r = runs(factor)[::-1]
+        return r.astype(np.int32), motion[r]
+
+    return runs, (lambda factor: len(runs(factor))), occurrences  # (the count never exceeds the runs)
 
 
 def _plain(ca, symbols, offsets, times, motions):
@@ -55,12 +59,20 @@ def _plain(ca, symbols, offsets, times, motions):
     return out
 
 
-def _chain(ca, symbols, offsets, times, motions, anchors: bool):
+def _chain(ca, symbols, offsets, times, motions, anchors: bool | str):
+    """anchors "index": every motion is asked for, and a chain whose first piece is single
+    values starts from that piece's occurrences (``starts_from_index``), with no motions."""
     kw = {}
     if anchors:
-        kw["anchors"], kw["anchor_count"] = _anchors(symbols, offsets)
+        kw["anchors"], kw["anchor_count"], occ = _anchors(symbols, offsets)
+        if anchors == "index":
+            kw["occurrences"] = occ
     ra = RunArrays.from_symbols(symbols, offsets, times, SIZE, **kw)
-    cm = match_chain(ca.chain, ra, np.asarray(motions, dtype=np.int64), ca.key, ca._local_labels)
+    ids = np.asarray(motions, dtype=np.int64)
+    if anchors == "index" and starts_from_index(ca.chain, ra):
+        assert len(ids) == len(offsets) - 1  # (only a query over every motion starts so)
+        ids = None
+    cm = match_chain(ca.chain, ra, ids, ca.key, ca._local_labels)
     out = []
     for i in range(len(cm.motion)):
         els = tuple(sorted((p, int(s[i]), int(e[i])) for p, s, e in cm.elements if s[i] >= 0))
@@ -70,7 +82,7 @@ def _chain(ca, symbols, offsets, times, motions, anchors: bool):
     return sorted(out)
 
 
-def check(query: str, motions: list[list[int]], anchors: bool = False):
+def check(query: str, motions: list[list[int]], anchors: bool | str = False):
     cq = compile_query(query, SMALL)
     ca = cq.atoms[0]
     assert ca.chain is not None, query
@@ -82,7 +94,7 @@ def check(query: str, motions: list[list[int]], anchors: bool = False):
     return got
 
 
-@pytest.mark.parametrize("anchors", [False, True])
+@pytest.mark.parametrize("anchors", [False, True, "index"])
 @pytest.mark.parametrize("query,motions,spans", [
     ("k: 1+", [[1, 1, 2, 1, 0, 1, 1]], [(0, 0, 1), (0, 3, 3), (0, 5, 6)]),
     ("k: 1+ 2+", [[1, 1, 2, 2, 0, 1, 2], [2, 1]], [(0, 0, 3), (0, 5, 6)]),
@@ -92,6 +104,11 @@ def check(query: str, motions: list[list[int]], anchors: bool = False):
     ("k: _+ 1+ _{2,}", [[1, 1, 0, 1, 0, 0, 1]], [(0, 1, 1), (0, 3, 3)]),
     ("k: 1+ @#3 2", [[1, 2, 1, 1, 2, 1, 2]], [(0, 2, 4)]),
     ("k: 0..1+ 2", [[0, 1, 2, 3, 1, 2]], [(0, 0, 2), (0, 4, 5)]),
+    # single values started from their runs' occurrences: the first value's elements end with
+    # their run (``Piece.lead_span``), a bounded one anywhere in its last keyframes
+    ("k: 1 1 2", [[1, 1, 1, 2, 1, 2, 1, 1, 2, 2]], [(0, 1, 3), (0, 6, 8)]),
+    ("k: 1{1,2} 2 1{1,2}", [[1, 2, 1, 1, 1, 2, 1]], [(0, 0, 3), (0, 4, 6)]),
+    ("k: 1 1+ 2+", [[1, 2, 1, 1, 2, 2]], [(0, 2, 5)]),
 ])
 def test_examples(query, motions, spans, anchors):
     got = check(query, motions, anchors)
@@ -107,7 +124,7 @@ def test_few_candidate_runs_are_walked_without_looking_up_anchors(monkeypatch):
     motions = [[1, 1, 2, 2, 0, 1, 2], [2, 1], [1, 2, 3, 1, 2]]
     symbols, offsets, times = _db(motions)
     asked = []
-    runs, count = _anchors(symbols, offsets)
+    runs, count, _ = _anchors(symbols, offsets)
     ra = RunArrays.from_symbols(symbols, offsets, times, SIZE, anchors=lambda f, m: asked.append(f) or runs(f, m),
                                 anchor_count=lambda f: asked.append(f) or count(f))
     for q in ("k: 1+ 2+", "k: 1+ _* 2+ 3", "k: [1 2]+ 1"):
@@ -159,11 +176,12 @@ _motions_edge = st.lists(st.one_of(_runs.map(lambda rs: [v for v, n in rs for _ 
 
 @settings(max_examples=300, deadline=None)  # brute-force anchors are slow on a loaded machine
 @given(st.lists(_piece, min_size=1, max_size=3), st.lists(_gap, min_size=2, max_size=2), _lead, _trail,
-       _motions, st.sampled_from([False, 0, 10 ** 9]))
+       _motions, st.sampled_from([False, 0, 10 ** 9, "index"]))
 def test_chain_equals_the_plain_matcher(pieces, gaps, lead, trail, motions, anchors):
-    """anchors: False = starts from the motions' runs; else from suffix-index anchors with
-    ``ANCHOR_FORWARD_MIN`` = anchors (0: the rest of the piece checked from every anchor
-    before walking back; 10 ** 9: never)."""
+    """anchors: False = starts from the motions' runs; "index" = a first piece of single
+    values from its run factor's occurrences in every motion (``starts_from_index``); else
+    from suffix-index anchors with ``ANCHOR_FORWARD_MIN`` = anchors (0: the rest of the piece
+    checked from every anchor before walking back; 10 ** 9: never)."""
     import index.query.chain as chain_module
 
     body = pieces[0]
@@ -182,9 +200,9 @@ def test_chain_equals_the_plain_matcher(pieces, gaps, lead, trail, motions, anch
     if cq.atoms[0].chain is None:
         return
     saved = chain_module.ANCHOR_FORWARD_MIN
-    chain_module.ANCHOR_FORWARD_MIN = saved if anchors is False else anchors
+    chain_module.ANCHOR_FORWARD_MIN = saved if anchors in (False, "index") else anchors
     try:
-        check(query, motions, anchors is not False)
+        check(query, motions, anchors if anchors == "index" else anchors is not False)
     finally:
         chain_module.ANCHOR_FORWARD_MIN = saved
 
@@ -217,7 +235,7 @@ def test_a_plain_chain_in_one_pass_is_the_general_path(pieces, gaps, lead, trail
     piece = spec.pieces[0]
     assert spec.plain
     symbols, offsets, times = _db(motions)
-    kw = dict(zip(("anchors", "anchor_count"), _anchors(symbols, offsets))) if anchors else {}
+    kw = dict(zip(("anchors", "anchor_count"), _anchors(symbols, offsets)[:2])) if anchors else {}
     ra = RunArrays.from_symbols(symbols, offsets, times, SIZE, **kw)
     ids = np.arange(len(motions), dtype=np.int64)
     fast = match_chain(spec, ra, ids, ca.key, ca._local_labels)

@@ -39,8 +39,8 @@ import numpy as np
 from index.query import ast
 from index.query.regexgen import split_at_gaps
 from index.query.sets import sorted_unique
-from index.query.walk import (anchor_walk, greedy_rows, motion_of, plain_chain, run_starts, set_runs, single_piece,
-                              walk_rows)
+from index.query.walk import (anchor_walk, greedy_rows, motion_of, plain_chain, run_keyframes, run_starts, set_runs,
+                              single_piece, walk_rows)
 
 #: score weights: the same as compile.py's (imported there from here would be circular)
 GAP_WEIGHT = 0.5
@@ -100,6 +100,41 @@ class Piece:
         object.__setattr__(self, "tol_eps", np.array([e.tol[1] if e.tol is not None else 0 for e in els],
                                                      dtype=np.float64))
         object.__setattr__(self, "plain", all(e.label is None and not e.at for e in els))
+
+    @functools.cached_property
+    def run_factor(self) -> tuple | None:
+        """The runs a match of this piece covers, in order, when every element is one value
+        (``(frozenset({v}), ...)``, consecutive equal values one run), else None.
+
+        Each element takes at least one keyframe of its value and neighbouring runs differ,
+        so the elements of one value in a row lie in one run and the next value starts the
+        next run: a match starts in the first run of an occurrence of this factor, and the
+        suffix index lists every such occurrence (``piece_starts`` with ``motions=None``)."""
+        vals: list = []
+        for e in self.elements:
+            if len(e.symbols) != 1:
+                return None
+            (v,) = e.symbols
+            if not vals or vals[-1] != v:
+                vals.append(v)
+        return tuple(frozenset((v,)) for v in vals)
+
+    @functools.cached_property
+    def lead_span(self) -> tuple[int, int]:
+        """(least, most) keyframes the elements of the first value take together when the
+        piece goes on to another value (``run_factor`` of two runs or more): they must end
+        where their run ends, so a match starts that many keyframes before the end of its
+        first run; most -1: unbounded (from the run's start). (0, -1) otherwise: anywhere."""
+        f = self.run_factor
+        if f is None or len(f) < 2:
+            return 0, -1
+        lo = hi = 0
+        for e in self.elements:
+            if e.symbols != f[0]:
+                break
+            lo += e.min
+            hi = -1 if hi < 0 or e.max is None else hi + e.max
+        return lo, hi
 
 
 @dataclass(frozen=True)
@@ -220,7 +255,9 @@ class RunArrays:
     positions where a factor of run sets starts in the motions of ``mask``, bool ``[M]``, from
     a suffix index, whose motion per suffix filters them in suffix order, without a random
     access per position) and ``anchor_count`` (the factor's size over all motions, cheap) to
-    choose between it and the candidate motions' runs.
+    choose between it and the candidate motions' runs; ``occurrences`` (optional, with
+    them): ``factor -> (positions, motions)``, every run position where a factor of run sets
+    starts and its motion, in any order (``starts_from_index``).
     """
 
     sym: np.ndarray
@@ -233,6 +270,7 @@ class RunArrays:
     counts: np.ndarray | None = None
     anchors: Callable | None = None
     anchor_count: Callable | None = None
+    occurrences: Callable | None = None
     _time_cache: dict = field(default_factory=dict)
 
     def motion_of(self, runs: np.ndarray) -> np.ndarray:
@@ -376,15 +414,45 @@ def _candidate_runs(ra: RunArrays, motions: np.ndarray) -> int:
     return int((ra.run_offsets[motions + 1] - ra.run_offsets[motions]).sum()) - len(motions)
 
 
-def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray, mask: np.ndarray | None, first: bool,
+#: a chain whose first piece's run factor occurs at most this often in the key is started
+#: from those occurrences (``starts_from_index``) instead of from the candidate motions' runs
+FROM_INDEX_MAX = 1 << 15
+
+
+def starts_from_index(spec: ChainSpec, ra: RunArrays) -> bool:
+    """Whether ``match_chain(spec, ra, None)`` (every motion) starts ``spec`` from the
+    suffix index's occurrences of its first piece's run factor: the piece is made of single
+    values (``Piece.run_factor``), the run arrays have ``occurrences``, and the factor occurs at most
+    ``FROM_INDEX_MAX`` times. Then no candidate motions are needed: the occurrences are
+    where a match can start, found with one trie walk, and nothing else is scanned."""
+    f = spec.pieces[0].run_factor
+    return f is not None and ra.occurrences is not None and ra.anchor_count(f) <= FROM_INDEX_MAX
+
+
+def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray | None, mask: np.ndarray | None, first: bool,
                  before: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Candidate starts of ``piece`` in ``motions`` (``mask``: bool ``[M]`` of the same, or
-    None: made here if the anchors need it),
+    None: made here if the anchors need it; ``motions`` None: every motion, from the suffix
+    index's occurrences of ``piece.run_factor``, which must not be None),
     sorted: (keyframes, their runs, their motions). For an unbounded first element these are
     the starts of its set's stretches (the piece matches alike from every later place of the
     stretch), else every keyframe of the set. (The motions come with ``walk.set_runs``' pass
     over the candidate motions' runs; only anchors' are searched, ``RunArrays.motion_of``.)"""
     e0 = piece.elements[0]
+    if motions is None:
+        # every motion: the piece starts in the first run of an occurrence of its run
+        # factor, which the suffix index lists (``starts_from_index``); every other start
+        # fails the walk, so these are the starts below restricted to where a match can be
+        runs, mo = ra.occurrences(piece.run_factor)
+        order = np.argsort(runs)
+        runs, mo = runs[order].astype(np.int64), mo[order].astype(np.int64)
+        if e0.unbounded:
+            return ra.run_start(runs), runs, mo
+        pos, runs, mo = run_keyframes(ra.start, runs, mo, *piece.lead_span)
+        if first and before:
+            keep = pos - ra.offsets[mo] >= before
+            pos, runs, mo = pos[keep], runs[keep], mo[keep]
+        return pos, runs, mo
     nruns = _candidate_runs(ra, motions)
     runs = None
     if ra.anchors is not None and e0.unbounded and nruns > ANCHOR_MIN_RUNS:
@@ -454,7 +522,8 @@ BLOCK_STARTS = 1 << 18
 def match_chain(spec: ChainSpec, ra: RunArrays, motions: np.ndarray, key: str = "",
                 local_labels: frozenset = frozenset(), *, deadline: float | None = None,
                 max_matches: int | None = None) -> ChainMatches:
-    """Every match of the chain ``spec`` in ``motions`` (sorted int64 ids).
+    """Every match of the chain ``spec`` in ``motions`` (sorted int64 ids; None: in every
+    motion, when ``starts_from_index(spec, ra)``).
 
     The first piece's starts are walked in blocks of whole motions; ``deadline``
     (``time.monotonic()``) and ``max_matches`` are checked between blocks
@@ -464,7 +533,8 @@ def match_chain(spec: ChainSpec, ra: RunArrays, motions: np.ndarray, key: str = 
 
     from index.query.errors import QueryLimitError, QueryTimeout
 
-    motions = np.asarray(motions, dtype=np.int64)
+    if motions is not None:
+        motions = np.asarray(motions, dtype=np.int64)
 
     def check_time():
         if deadline is not None and time.monotonic() > deadline:
@@ -472,7 +542,8 @@ def match_chain(spec: ChainSpec, ra: RunArrays, motions: np.ndarray, key: str = 
 
     check_time()
     # (with few runs to walk, an impossible chain is found as fast by walking them)
-    if ra.anchor_count is not None and _candidate_runs(ra, motions) > ANCHOR_MIN_RUNS and _impossible(spec, ra):
+    if motions is not None and ra.anchor_count is not None and _candidate_runs(ra, motions) > ANCHOR_MIN_RUNS \
+            and _impossible(spec, ra):
         lo = runs = m_of = np.zeros(0, dtype=np.int64)
     else:
         lo, runs, m_of = piece_starts(spec.pieces[0], ra, motions, None, True, spec.before)

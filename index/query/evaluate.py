@@ -50,8 +50,11 @@ class MatchSource(Protocol):
         """int64 ``[m]``: every motion id."""
         ...
 
-    def candidates(self, atom: CompiledAtomic) -> np.ndarray:
-        """int64 ids of the motions where ``atom`` may match (a superset of the true ones)."""
+    def candidates(self, atom: CompiledAtomic) -> np.ndarray | None:
+        """int64 ids of the motions where ``atom`` may match (a superset of the true ones);
+        None only for a query that is one chain atom, from a source with ``run_arrays``
+        whose anchors list where its first piece occurs: matched in every motion
+        (``chain.match_chain`` with ``motions=None``)."""
         ...
 
     def sequence(self, key: str, motion_id: int) -> tuple[np.ndarray, np.ndarray]:
@@ -263,7 +266,12 @@ class CompiledQuery:
         chains: dict[int, _ChainHits] = {}
         least = CHAIN_MIN_MOTIONS_ALONE if isinstance(self.tree.expr, ast.Atom) else CHAIN_MIN_MOTIONS
         for a in self.atoms:
-            ids = np.asarray(source.candidates(a))
+            ids = source.candidates(a)
+            if ids is None:  # a chain atom to start from the index itself (every motion)
+                ra = run_arrays(a.key)
+                return _ChainHits(a, match_chain(a.chain, ra, None, a.key, a._local_labels, deadline=deadline,
+                                                 max_matches=max_results), ra)
+            ids = np.asarray(ids)
             if run_arrays is not None and len(ids) >= least and a.is_chain:
                 # every match at once, as arrays (index/query/chain.py): an exact filter too
                 ra = run_arrays(a.key)

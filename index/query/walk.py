@@ -491,6 +491,38 @@ def set_runs(run_offsets, sym, start, lut, motions, unbounded):  # pragma: no co
 
 
 @njit(cache=True, nogil=True)
+def run_keyframes(start, runs, motions, least, most):  # pragma: no cover - compiled
+    """The keyframes of the runs ``runs`` (sorted int64, of ``motions``) that lie at least
+    ``least`` and at most ``most`` (-1: any number) keyframes before their run's end:
+    (keyframes, their runs, their motions), int64, in order; ``set_runs`` for a bounded
+    first element, over the runs given instead of a set's runs in some motions, without the
+    places from which the first value's elements cannot end with the run
+    (``Piece.lead_span``)."""
+    n = 0
+    for i in range(runs.shape[0]):
+        a, b = np.int64(start[runs[i]]), np.int64(start[runs[i] + 1]) - least + 1
+        if most >= 0 and b + least - 1 - most > a:
+            a = b + least - 1 - most
+        if b > a:
+            n += b - a
+    pos = np.empty(n, dtype=np.int64)
+    rr = np.empty(n, dtype=np.int64)
+    mo = np.empty(n, dtype=np.int64)
+    k = 0
+    for i in range(runs.shape[0]):
+        r = runs[i]
+        a, b = np.int64(start[r]), np.int64(start[r + 1]) - least + 1
+        if most >= 0 and b + least - 1 - most > a:
+            a = b + least - 1 - most
+        for x in range(a, b):
+            pos[k] = x
+            rr[k] = r
+            mo[k] = motions[i]
+            k += 1
+    return pos, rr, mo
+
+
+@njit(cache=True, nogil=True)
 def run_starts(text, run_len, symbols, offsets, out, counts):  # pragma: no cover - compiled
     """Fill ``out`` (``[T + 1]``) with the first keyframe of every run position of a run
     text ``[T]`` (a separator: its motion's end, which is where the next motion's first run
@@ -591,6 +623,7 @@ def warm_up(kinds=None) -> None:
     one = np.zeros(1, dtype=np.int64)
     start = np.array([0, 1, 1], dtype=np.int32)
     greedy_rows(one, one, one, one)
+    run_keyframes(start, one, one, 0, -1)  # (run starts are built in memory: always int32, writable)
     ro = np.zeros(1, dtype=np.int32)
     ro.flags.writeable = False  # a view of the memory-mapped suffix array
     for dt, sdt, writable in kinds:
