@@ -30,11 +30,14 @@ import regex
 from keys.alphabet import Alphabet
 
 from index.query import ast
-from index.query.chain import chain_spec, is_chain as _chain_shaped
+from index.query.chain import chain_spec
 from index.query.errors import QueryLimitError, QueryTimeout, QueryValueError
 from index.query.factors import necessary_factors
+from index.query.jsonform import from_json
+from index.query.parse import parse
 from index.query.regexgen import Emitter, encode, is_gap, min_len, safe_for_re, split_at_gaps, unbounded_gap
-from index.query.validate import check_key, symbol_set
+from index.query.simplify import simplify
+from index.query.validate import check_key, symbol_set, validate
 
 __all__ = ["AtomMatch", "CompiledAtomic", "compile_atoms", "compile_query", "encode"]
 
@@ -123,30 +126,29 @@ class CompiledAtomic:
 
     def __init__(self, atom: ast.Atom, alphabet: Alphabet, index: int, local_labels: frozenset = frozenset(),
                  known_sets: dict | None = None):
+        """known_sets: the symbol set of every single-keyframe node of the pattern, by
+        ``id(node)`` (``validate``'s ``AtomFacts.sets``, kept as this atom's); None: resolved here."""
         self.atom = atom
         self.key = atom.key
         self.index = index
         self.alphabet = alphabet
         self.edits = atom.edits
         self._size = alphabet.size
-        self._sets: dict[int, frozenset] = {}
-        self._known = known_sets or {}  # symbol sets ``validate`` resolved, by (id(node), key)
         self._local_labels = local_labels
-        core, before, after, self.open_left, self.open_right = self._strip(atom.pattern)
-        if min_len(core) == 0:
+        core, before, after, self.open_left, self.open_right, items = self._strip(atom.pattern)
+        length = sum(map(_min_len, items))
+        if length == 0:
             raise QueryValueError(f"{self.key}: the pattern can match zero keyframes; give it at least one value")
-        if self.edits and self.edits >= min_len(core):
+        if self.edits and self.edits >= length:
             raise QueryValueError(
-                f"{self.key}: ~{self.edits} edits on a pattern of {min_len(core)} keyframe(s) would match anywhere"
+                f"{self.key}: ~{self.edits} edits on a pattern of {length} keyframe(s) would match anywhere"
             )
         if self.edits:
             _check_fuzzy(core, self.key)
-        self._collect_sets(atom.pattern)
-        del self._known
+        self._sets: dict[int, frozenset] = known_sets if known_sets is not None else self._collect_sets(atom.pattern)
         self._core = core  # (``factors`` and ``factor_choices`` are worked out on first use)
         look_b = f"(?<=.{{{before}}})" if before else ""
         look_a = f"(?=.{{{after}}})" if after else ""
-        items = self._top_items(core)
         if self.edits:
             em = Emitter(self._sets)
             body = "".join(em.emit(it, path, True, "fuzzy") for path, it in items)
@@ -161,7 +163,7 @@ class CompiledAtomic:
             self._re2_args = (items, look_b, look_a)
             # the chain form's arrays are built on first use (``chain``): a composite's atoms
             # with few candidates are matched by their regexes instead
-            self._chain_args = (items, before, after) if _chain_shaped(items) else None
+            self._chain_args = (items, before, after) if _is_chain(items) else None
         self._after = after  # keyframes the trailing open gap needs after the match
 
     @cached_property
@@ -175,6 +177,61 @@ class CompiledAtomic:
     def factor_choices(self) -> tuple:
         """See the class docstring (on first use, as ``factors``)."""
         return self._pigeonhole(self._core) if self.edits else (self.factors,)
+
+    @cached_property
+    def run_factors(self) -> tuple:
+        """Necessary factors of the atom *over runs* (``index.engine.run_factors``' docstring
+        says what and why; tests/test_compile_fast.py holds the two equal): a tuple of tuples
+        of symbol sets, () for ``~k`` atoms. Worked out on first use, in one walk."""
+        if self.edits:
+            return ()
+        flat: list = []
+        _run_walk(self.atom.pattern, self._sets, flat)
+        flat.append(None)
+        chunks, cur = [], []
+        after = None  # the set of the possessive stretch just before, if any
+        for x in flat:
+            if x is None:  # a break between chunks
+                if len(cur) >= 2:
+                    chunks.append(tuple(cur))
+                cur, after = [], None
+            else:
+                s, tail = x
+                # the next element starts in the run after a possessive stretch: outside its set
+                cur.append(s - after if after is not None else s)
+                after = s if tail else None
+        return tuple(chunks)
+
+    @cached_property
+    def runs_imply_factors(self) -> bool:
+        """``index.engine.runs_imply_factors``: the run factors imply every keyframe factor
+        the atom can have (pieces of two or more runs ``V+`` of single values, consecutive
+        values different, between unbounded gaps), so an index needs no keyframe factor."""
+        if self.edits:
+            return False
+        p = self.atom.pattern
+        sets = self._sets
+        piece: list = []
+        for it in (p.items if type(p) is ast.Seq else (p,)):
+            while type(it) is ast.Tagged:
+                it = it.item
+            if type(it) is not ast.Repeat or it.max is not None:
+                return False
+            item = it.item
+            while type(item) is ast.Tagged:
+                item = item.item
+            if type(item) is ast.Any:  # an unbounded gap ends a piece
+                if len(piece) == 1:
+                    return False
+                piece = []
+                continue
+            if it.min != 1:  # ``4{2,}``: two keyframes of 4, which no run factor says
+                return False
+            s = sets.get(id(item))
+            if s is None or len(s) != 1 or (piece and piece[-1] == s):
+                return False
+            piece.append(s)
+        return len(piece) != 1
 
     @cached_property
     def chain(self):
@@ -242,14 +299,16 @@ class CompiledAtomic:
 
     # -- construction
     def _strip(self, p):
-        """Split leading/trailing unbounded gaps off the pattern (see module docstring)."""
-        self._core_path = ""
-        if not isinstance(p, ast.Seq):
+        """Split leading/trailing unbounded gaps off the pattern (see module docstring):
+        (core, keyframes the gaps before / after need, open left / right, the core's top-level
+        ``(path, node)`` items)."""
+        if type(p) is not ast.Seq:
             if unbounded_gap(p):
                 raise QueryValueError(f"{self.key}: the pattern has nothing but gaps; give it at least one value")
-            return p, 0, 0, False, False
-        items = list(p.items)
-        idx = list(range(len(items)))
+            return p, 0, 0, False, False, [("", p)]
+        items = p.items
+        if items and not (is_gap(items[0]) or is_gap(items[-1])):  # the common case: nothing to strip
+            return p, 0, 0, False, False, [(str(i), it) for i, it in enumerate(items)]
 
         def take(seq):
             n, mins, unbounded = 0, 0, False
@@ -266,11 +325,10 @@ class CompiledAtomic:
         core = items[nl:len(items) - nr]
         if not core:
             raise QueryValueError(f"{self.key}: the pattern has nothing but gaps; give it at least one value")
-        self._core_index = idx[nl:len(items) - nr]
+        top = [(str(i), it) for i, it in enumerate(core, nl)]
         if len(core) == 1:
-            self._core_path = str(self._core_index[0])
-            return core[0], before, after, nl > 0, nr > 0
-        return ast.Seq(tuple(core)), before, after, nl > 0, nr > 0
+            return core[0], before, after, nl > 0, nr > 0, top
+        return (p if len(core) == len(items) else ast.Seq(tuple(core))), before, after, nl > 0, nr > 0, top
 
     def _pigeonhole(self, core) -> tuple:
         """Factor choices of a ``~k`` atom: the core's top level cut into k+1 consecutive
@@ -311,27 +369,22 @@ class CompiledAtomic:
             out.append(f)
         return tuple(out)
 
-    def _collect_sets(self, p) -> None:
-        """The symbol set of every single-keyframe node under ``p``, by id (``_sets``)."""
-        known, key, sets = self._known, self.key, self._sets
+    def _collect_sets(self, p) -> dict[int, frozenset]:
+        """The symbol set of every single-keyframe node under ``p``, by id (``_sets``), for
+        an atom compiled without ``validate``'s."""
+        key, sets = self.key, {}
         stack = [p]
         while stack:
             x = stack.pop()
             if isinstance(x, _LEAVES):
-                found = known.get((id(x), key))
-                sets[id(x)] = found if found is not None else symbol_set(x, self.alphabet, key)
+                sets[id(x)] = symbol_set(x, self.alphabet, key)
             elif isinstance(x, ast.Seq):
                 stack.extend(x.items)
             elif isinstance(x, ast.Alt):
                 stack.extend(x.options)
             elif isinstance(x, (ast.Repeat, ast.Tagged)):
                 stack.append(x.item)
-
-    def _top_items(self, core) -> list[tuple[str, object]]:
-        """(path, node) of the core's top-level elements."""
-        if isinstance(core, ast.Seq):
-            return [(str(self._core_index[i]), it) for i, it in enumerate(core.items)]
-        return [(self._core_path, core)]
+        return sets
 
     def _split(self, items: list, look_b: str, look_a: str) -> list[_Piece]:
         """The core cut at its top-level unbounded gaps into pieces matched one after the
@@ -651,6 +704,84 @@ class CompiledAtomic:
 
 
 _LEAVES = (ast.Value, ast.Range, ast.Tolerance, ast.Set, ast.Any)
+_KEYFRAME = frozenset((ast.Value, ast.Range, ast.Tolerance, ast.Set, ast.Any))  # one keyframe each
+_CHAIN_LEAF = frozenset((ast.Value, ast.Range, ast.Tolerance, ast.Set))  # chain.py's element leaves
+
+
+def _min_len(item: tuple) -> int:
+    """``min_len`` of a ``(path, node)`` item, the common nodes without its recursion."""
+    p = item[1]
+    t = type(p)
+    if t in _KEYFRAME:
+        return 1
+    if t is ast.Repeat and type(p.item) in _KEYFRAME:
+        return p.min
+    return min_len(p)
+
+
+def _is_chain(items: list) -> bool:
+    """``index.query.chain.is_chain(items)`` in one loop over the core's top-level
+    ``(path, node)`` items (tests/test_compile_fast.py holds the two equal): cut at unbounded
+    gaps as ``regexgen.split_at_gaps`` (a gap right after one joins it), every piece not empty
+    and each of its elements a possibly tagged value set or a repetition of one at least once."""
+    prev_gap = False
+    empty = True  # the current piece has no element yet
+    for _, it in items:
+        t = type(it)
+        if t is ast.Any or (t is ast.Repeat and type(it.item) is ast.Any):
+            if not (prev_gap or (t is ast.Repeat and it.max is None)):
+                return False  # a bounded gap inside a piece is no chain element
+            if not prev_gap:  # a new piece begins: the one before must hold something
+                if empty:
+                    return False
+                empty = True
+            prev_gap = True
+            continue
+        prev_gap = False
+        if t is ast.Tagged:
+            it = it.item
+            t = type(it)
+        if t is ast.Repeat:
+            if type(it.item) not in _CHAIN_LEAF or it.min < 1 or (it.max is not None and it.max < it.min):
+                return False
+        elif t not in _CHAIN_LEAF:
+            return False
+        empty = False
+    return not empty
+
+
+def _run_walk(p, sets: dict, out: list) -> None:
+    """Append to ``out`` what ``CompiledAtomic.run_factors`` reads of ``p``: per element
+    ``(symbol set, tail)`` (tail: an unbounded possessive stretch, after which the next run
+    holds a value outside its set), None where a chunk of consecutive runs breaks."""
+    while type(p) is ast.Tagged:
+        p = p.item
+    t = type(p)
+    if t in _CHAIN_LEAF:
+        out.append((sets[id(p)], False))
+    elif t is ast.Seq:
+        for it in p.items:
+            _run_walk(it, sets, out)
+    elif t is ast.Repeat and p.min >= 1:
+        item = p.item
+        while type(item) is ast.Tagged:
+            item = item.item
+        if type(item) in _CHAIN_LEAF:
+            s = sets[id(item)]
+            # one value: the whole stretch is inside one run; several: the stretch may span
+            # runs, so only its first and last run join their neighbours
+            if len(s) == 1:
+                out.append((s, p.max is None))
+            else:
+                out.extend(((s, False), None, (s, p.max is None)))
+        else:
+            inner: list = []
+            _run_walk(item, sets, inner)
+            out.extend(inner)
+            out.append(None)
+            out.extend(inner)
+    else:
+        out.append(None)
 
 
 def _check_fuzzy(p, key: str) -> None:
@@ -689,13 +820,16 @@ def _labels_of(p) -> set:
     return out
 
 
-def compile_atoms(query: ast.Query, alphabets: dict[str, Alphabet], known_sets: dict | None = None) -> list[CompiledAtomic]:
-    """One ``CompiledAtomic`` per atom of a validated query, in order (``known_sets``: what
-    ``validate`` resolved, see there)."""
+def compile_atoms(query: ast.Query, alphabets: dict[str, Alphabet], facts: list | None = None) -> list[CompiledAtomic]:
+    """One ``CompiledAtomic`` per atom of a validated query, in order (``facts``: the
+    ``validate.AtomFacts`` of each atom, which spare the walks for its sets and labels)."""
     out = []
     for i, a in enumerate(ast.atoms(query)):
         alphabet = check_key(a.key, alphabets)
-        out.append(CompiledAtomic(a, alphabet, i, frozenset(_labels_of(a.pattern)), known_sets))
+        if facts is not None:
+            out.append(CompiledAtomic(a, alphabet, i, facts[i].labels, facts[i].sets))
+        else:
+            out.append(CompiledAtomic(a, alphabet, i, frozenset(_labels_of(a.pattern))))
     return out
 
 
@@ -706,10 +840,6 @@ def compile_query(query, alphabets: dict[str, Alphabet], *, within: float | None
     (seconds). Raises the errors of ``index.query.errors``.
     """
     from index.query.evaluate import CompiledQuery  # evaluate imports this module
-    from index.query.jsonform import from_json
-    from index.query.parse import parse
-    from index.query.simplify import simplify
-    from index.query.validate import validate
 
     if isinstance(query, str):
         tree = parse(query)
@@ -722,11 +852,11 @@ def compile_query(query, alphabets: dict[str, Alphabet], *, within: float | None
     else:
         raise QueryValueError(f"a query must be text, a JSON object or a tree, got {type(query).__name__}")
     tree = simplify(tree)
-    known: dict = {}
-    validate(tree, alphabets, known)
+    facts: list = []
+    validate(tree, alphabets, facts)
     if within is not None:
         tree = ast.Query(tree.expr, within)
-    atoms = compile_atoms(tree, alphabets, known)
+    atoms = compile_atoms(tree, alphabets, facts)
     # a chain atom's regex (made only if the regex path matches it) is one character class
     # per element, linear in the query's length (itself limited); the others are checked
     total = sum(len(a.regex_text) for a in atoms if not a.is_chain)

@@ -348,27 +348,101 @@ class _Parser:
         return ast.Value(v)
 
 
-#: the commonest atom, ``KEY: e1 e2 ...`` with each element a value (a name or a whole
-#: number) or a tolerance ``(c~e)``, each optionally ``+``: read by ``_plain_atom`` with one
-#: regex match instead of the tokenizer and the recursive descent (a third of a short query's
-#: compile). Anything else, errors included, goes through the parser.
-_ELEMENT = r"(?:(?!(?:AND|OR|NOT|WITHIN)(?![A-Za-z0-9_.\-]))[A-Za-z][A-Za-z0-9_.\-]*|\d+|\(\s*\d+\s*~\s*\d+\s*\))\+?"
-_PLAIN_ATOM = re.compile(
-    rf"\s*([A-Za-z][A-Za-z0-9_.\-]*)\s*:(?!:)\s*((?:{_ELEMENT}(?=[\s(]|$)\s*)+)")
-_PLAIN_ELEMENT = re.compile(r"(?:([A-Za-z][A-Za-z0-9_.\-]*)|(\d+)|\(\s*(\d+)\s*~\s*(\d+)\s*\))(\+?)\s*")
+#: the commonest queries, atoms ``KEY: e1 e2 ...`` joined by AND, maybe ``WITHIN t``, each
+#: element a value (a name or a whole number), a tolerance ``(c~e)`` or ``_``, maybe with one
+#: of ``+ * ?``, maybe followed by tags (``$a``, ``@$a``, ``@#3``, ``@0.5s``): read by
+#: ``_plain_query`` with one regex match per token and no recursive descent (the general
+#: parser was half of a short query's compile). Anything else, errors included, goes through
+#: the parser. Each alternative is one outer group (``lastgroup`` names the token).
+_WORD = r"(?!(?:AND|OR|NOT|WITHIN)(?![A-Za-z0-9_.\-]))[A-Za-z][A-Za-z0-9_.\-]*"  # an identifier, not a keyword
+_ENDS = r"(?=[\s(]|\Z)"  # where the tokenizer would end the token too
+_FAST_TOKEN = re.compile(
+    rf"\s*(?:(?P<key>(?P<kname>{_WORD})\s*:(?!:))"
+    rf"|(?P<el>(?:(?P<name>{_WORD})|(?P<num>\d+)|\(\s*(?P<center>\d+)\s*~\s*(?P<eps>\d+)\s*\)|(?P<gap>_)(?![A-Za-z0-9]))"
+    rf"(?P<quant>[+*?]?){_ENDS})"
+    rf"|(?P<tag>(?P<sigil>\$|@\$)(?P<label>{_WORD}){_ENDS}|@\#(?P<kf>\d+){_ENDS}"
+    rf"|@(?P<t>\d+(?:\.\d+)?)(?P<tunit>ms|s){_ENDS})"
+    rf"|(?P<and>AND(?=\s))"
+    rf"|(?P<within>WITHIN\s+(?P<w>\d+(?:\.\d+)?)(?P<wunit>ms|s){_ENDS}))")
+_TRAILING = re.compile(r"\s*")
+_QUANT = {"": None, "+": (1, None), "*": (0, None), "?": (0, 1)}
 
 
-def _plain_atom(text: str) -> ast.Query | None:
-    """The tree of ``text`` when it is one plain atom (see ``_PLAIN_ATOM``), the same as the
-    parser's (tests/test_query_match.py holds the two equal); None otherwise."""
-    m = _PLAIN_ATOM.fullmatch(text)
-    if m is None or m.group(1) in KEYWORDS:
-        return None
-    items = []
-    for name, num, center, eps, plus in _PLAIN_ELEMENT.findall(m.group(2)):
-        node = (ast.Value(name) if name else ast.Value(int(num)) if num else ast.Tolerance(int(center), int(eps)))
-        items.append(ast.Repeat(node, 1, None) if plus else node)
-    return ast.Query(ast.Atom(m.group(1), items[0] if len(items) == 1 else ast.Seq(tuple(items)), 0), None)
+def _plain_query(text: str) -> ast.Query | None:
+    """The tree of ``text`` when it is a plain query (see ``_FAST_TOKEN``), the same as the
+    parser's (tests/test_query_parse.py holds the two equal on random texts); None otherwise."""
+    atoms: list = []
+    key = None  # the current atom's key token, its items, the last item's tags
+    items: list = []
+    label, at = None, []
+    within = None
+    pos, n = 0, len(text)
+    match, fast_match = _TRAILING.match, _FAST_TOKEN.match
+
+    def close_item():
+        if label is not None or at:
+            items[-1] = ast.Tagged(items[-1], label, tuple(at))
+
+    while True:
+        m = fast_match(text, pos)
+        if m is None:
+            if match(text, pos).end() != n:
+                return None
+            break
+        pos = m.end()
+        kind = m.lastgroup
+        if kind == "el":
+            if key is None or within is not None:
+                return None
+            if items:
+                close_item()
+                label, at = None, []
+            g = m.group
+            if g("name") is not None:
+                node = ast.Value(g("name"))
+            elif g("num") is not None:
+                node = ast.Value(int(g("num")))
+            elif g("gap") is not None:
+                node = ast.Any()
+            else:
+                node = ast.Tolerance(int(g("center")), int(g("eps")))
+            q = _QUANT[g("quant")]
+            items.append(node if q is None else ast.Repeat(node, *q))
+        elif kind == "tag":
+            if key is None or not items or within is not None:
+                return None
+            g = m.group
+            if g("sigil") == "$":
+                if label is not None:
+                    return None  # the parser's error: at most one label
+                label = g("label")
+            elif g("sigil") is not None:
+                at.append(ast.AtLabel(g("label")))
+            elif g("kf") is not None:
+                at.append(ast.AtKeyframe(int(g("kf"))))
+            else:
+                v = float(g("t"))
+                at.append(ast.AtTime(v / 1000.0 if g("tunit") == "ms" else v))
+        elif kind == "key":
+            if key is not None or within is not None:
+                return None  # two atoms without AND between them, or one after WITHIN
+            key, items = m.group("kname"), []
+        else:  # AND or WITHIN: the atom so far is complete
+            if key is None or not items or within is not None:
+                return None
+            close_item()
+            label, at = None, []
+            atoms.append(ast.Atom(key, items[0] if len(items) == 1 else ast.Seq(tuple(items)), 0))
+            key = None
+            if kind == "within":
+                v = float(m.group("w"))
+                within = v / 1000.0 if m.group("wunit") == "ms" else v
+    if within is None:
+        if key is None or not items:
+            return None
+        close_item()
+        atoms.append(ast.Atom(key, items[0] if len(items) == 1 else ast.Seq(tuple(items)), 0))
+    return ast.Query(atoms[0] if len(atoms) == 1 else ast.And(tuple(atoms)), within)
 
 
 def parse(text: str) -> ast.Query:
@@ -376,8 +450,8 @@ def parse(text: str) -> ast.Query:
     or ``QueryLimitError``."""
     if not isinstance(text, str):
         raise QuerySyntaxError(f"a query must be text, got {type(text).__name__}", "", 0)
-    if len(text) <= 200:  # (long texts: the parser, which checks the length limit first)
-        tree = _plain_atom(text)
+    if len(text) <= MAX_QUERY_CHARS:  # (longer texts: the parser, which refuses them)
+        tree = _plain_query(text)
         if tree is not None:
             return tree
     return _Parser(text).query()

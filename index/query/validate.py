@@ -8,6 +8,7 @@ Also resolves value nodes to symbol sets (``symbol_set``), used by ``compile``.
 from __future__ import annotations
 
 import difflib
+from typing import NamedTuple
 
 from keys.alphabet import Alphabet
 
@@ -88,11 +89,19 @@ def check_key(key: str, alphabets: dict[str, Alphabet]) -> Alphabet:
     raise UnknownKeyError(key, near, len(names))
 
 
-def validate(query: ast.Query, alphabets: dict[str, Alphabet], sets: dict | None = None) -> None:
+class AtomFacts(NamedTuple):
+    """What ``validate`` learnt of one atom on its walk, for ``compile`` (which would walk the
+    pattern again for each): ``sets`` maps every single-keyframe node of the pattern, by
+    ``id``, to its symbol set; ``labels``: the labels (``$name``) the pattern defines."""
+
+    sets: dict
+    labels: frozenset
+
+
+def validate(query: ast.Query, alphabets: dict[str, Alphabet], facts: list | None = None) -> None:
     """Raise the first problem of ``query`` (see module docstring); return None if fine.
 
-    sets: if given, filled with the symbol set of every single-keyframe node, by
-    ``(id(node), key)`` (``compile`` reuses them instead of resolving every value again)."""
+    facts: if given, filled with one ``AtomFacts`` per atom, in ``ast.atoms`` order."""
     atoms = ast.atoms(query)
     if len(atoms) > MAX_ATOMS:
         raise QueryLimitError(f"query has {len(atoms)} atomic queries; the limit is {MAX_ATOMS}")
@@ -104,8 +113,9 @@ def validate(query: ast.Query, alphabets: dict[str, Alphabet], sets: dict | None
         alphabet = check_key(atom.key, alphabets)
         if not 0 <= atom.edits <= MAX_EDITS:
             raise QueryLimitError(f"{atom.key}: ~{atom.edits} edits; the limit is {MAX_EDITS}")
-        counts = {"nodes": 0, "gaps": 0}
-        _walk(atom.pattern, atom, alphabet, False, counts, defined, referenced, ai, sets)
+        found = _walk(atom, alphabet, defined, referenced, ai)
+        if facts is not None:
+            facts.append(found)
     _check_not_labels(query.expr, False)
     missing = sorted(referenced - set(defined))
     if missing:
@@ -114,49 +124,73 @@ def validate(query: ast.Query, alphabets: dict[str, Alphabet], sets: dict | None
         raise QueryLimitError(f"query defines {len(defined)} labels; the limit is {MAX_LABELS}")
 
 
-def _walk(p, atom, alphabet, repeated, counts, defined, referenced, ai, sets) -> None:
-    counts["nodes"] += 1
-    if counts["nodes"] > MAX_PATTERN_NODES:
-        raise QueryLimitError(f"{atom.key}: pattern has more than {MAX_PATTERN_NODES} elements")
-    if isinstance(p, (ast.Value, ast.Range, ast.Tolerance, ast.Set, ast.Any)):
-        found = symbol_set(p, alphabet, atom.key)
-        if sets is not None:
-            sets[(id(p), atom.key)] = found
-        return
-    if isinstance(p, ast.Repeat):
-        top = p.max if p.max is not None else p.min
-        if top > MAX_REPEAT:
-            raise QueryLimitError(f"{atom.key}: repetition bound {top} is above the limit {MAX_REPEAT}")
-        if p.max is None and isinstance(p.item, ast.Any):
-            counts["gaps"] += 1
-            if counts["gaps"] > MAX_UNBOUNDED_GAPS:
-                raise QueryLimitError(f"{atom.key}: more than {MAX_UNBOUNDED_GAPS} unbounded gaps")
-        _walk(p.item, atom, alphabet, True, counts, defined, referenced, ai, sets)
-        return
-    if isinstance(p, ast.Tagged):
-        if repeated:
-            raise QueryValueError(
-                f"{atom.key}: labels and @ constraints cannot be used inside a repeated group "
-                "(a repeated element has no single span); tag the whole repetition instead"
-            )
-        if p.label is not None:
-            if p.label in defined:
-                raise QueryValueError(f"label ${p.label} is defined twice")
-            defined[p.label] = ai
-        for c in p.at:
-            if isinstance(c, ast.AtLabel):
-                referenced.add(c.label)
-            elif isinstance(c, ast.AtTime) and not (0 <= c.seconds < 1e7):
-                raise QueryValueError(f"{atom.key}: @{c.seconds}s is not a time in a clip")
-            elif isinstance(c, ast.AtKeyframe) and not (0 <= c.index < 10**9):
-                raise QueryValueError(f"{atom.key}: @#{c.index} is not a keyframe index")
-        _walk(p.item, atom, alphabet, repeated, counts, defined, referenced, ai, sets)
-        return
-    if isinstance(p, (ast.Seq, ast.Alt)):
-        for c in ast.children(p):
-            _walk(c, atom, alphabet, repeated, counts, defined, referenced, ai, sets)
-        return
-    raise QueryValueError(f"{atom.key}: not a pattern element: {p!r}")
+_LEAVES = (ast.Value, ast.Range, ast.Tolerance, ast.Set, ast.Any)
+
+
+def _walk(atom: ast.Atom, alphabet: Alphabet, defined: dict, referenced: set, ai: int) -> AtomFacts:
+    """Check every node of ``atom``'s pattern in pre-order (the first problem met is the one
+    raised) and resolve its single-keyframe nodes; one loop over a stack, dispatching on the
+    node's type (the commonest nodes, values and runs of them, first)."""
+    key = atom.key
+    size = alphabet.size
+    names = alphabet.names
+    sets: dict[int, frozenset] = {}
+    labels: set[str] = set()
+    nodes = gaps = 0
+    stack = [(atom.pattern, False)]
+    pop, push = stack.pop, stack.append
+    while stack:
+        p, repeated = pop()
+        nodes += 1
+        if nodes > MAX_PATTERN_NODES:
+            raise QueryLimitError(f"{key}: pattern has more than {MAX_PATTERN_NODES} elements")
+        t = type(p)
+        if t is ast.Value:
+            v = p.value
+            # the common values inline; anything else (and every error) through ``_symbol``
+            if names is None and type(v) is int and 0 <= v < size:
+                sets[id(p)] = frozenset((v,))
+            elif names is not None and type(v) is str and v in names:
+                sets[id(p)] = frozenset((names.index(v),))
+            else:
+                sets[id(p)] = frozenset((_symbol(v, alphabet, key),))
+        elif t is ast.Repeat:
+            top = p.max if p.max is not None else p.min
+            if top > MAX_REPEAT:
+                raise QueryLimitError(f"{key}: repetition bound {top} is above the limit {MAX_REPEAT}")
+            if p.max is None and isinstance(p.item, ast.Any):
+                gaps += 1
+                if gaps > MAX_UNBOUNDED_GAPS:
+                    raise QueryLimitError(f"{key}: more than {MAX_UNBOUNDED_GAPS} unbounded gaps")
+            push((p.item, True))
+        elif t is ast.Seq or t is ast.Alt:
+            kids = p.items if t is ast.Seq else p.options
+            for i in range(len(kids) - 1, -1, -1):
+                push((kids[i], repeated))
+        elif t is ast.Tagged:
+            if repeated:
+                raise QueryValueError(
+                    f"{key}: labels and @ constraints cannot be used inside a repeated group "
+                    "(a repeated element has no single span); tag the whole repetition instead"
+                )
+            if p.label is not None:
+                if p.label in defined:
+                    raise QueryValueError(f"label ${p.label} is defined twice")
+                defined[p.label] = ai
+                labels.add(p.label)
+            for c in p.at:
+                if isinstance(c, ast.AtLabel):
+                    referenced.add(c.label)
+                elif isinstance(c, ast.AtTime) and not (0 <= c.seconds < 1e7):
+                    raise QueryValueError(f"{key}: @{c.seconds}s is not a time in a clip")
+                elif isinstance(c, ast.AtKeyframe) and not (0 <= c.index < 10**9):
+                    raise QueryValueError(f"{key}: @#{c.index} is not a keyframe index")
+            push((p.item, repeated))
+        elif isinstance(p, _LEAVES):
+            sets[id(p)] = symbol_set(p, alphabet, key)
+        else:
+            raise QueryValueError(f"{key}: not a pattern element: {p!r}")
+    return AtomFacts(sets, frozenset(labels))
 
 
 def _check_not_labels(e, under_not: bool) -> None:
