@@ -180,67 +180,164 @@ def _rank(per_atom: Sequence[dict[int, float]], covered: dict[int, int], limit: 
     return order, score, best
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _round6(v):  # pragma: no cover (compiled; tested against Python's round)
+    """``(round(v, 6), True)`` as Python rounds (the exact binary value of ``v`` rounded half
+    to even at the 6th decimal, then the nearest double), or ``(0.0, False)`` out of range
+    (negative, NaN, 1e9 or more: the caller's Python ``round`` decides). ``v * 1e6`` is
+    split exactly into ``y + err`` (Dekker's product: 1e6 has 14 significant bits, so only
+    ``v`` is split), so a value next to a rounding midpoint goes the way its exact value
+    lies; ``k / 1e6`` is the nearest double to the decimal, as Python's string conversion."""
+    if not (0.0 <= v < 1e9):
+        return 0.0, False
+    y = v * 1e6
+    c = 134217729.0 * v  # 2 ** 27 + 1: v = hi + lo, 26 and 27 significant bits
+    hi = c - (c - v)
+    lo = v - hi
+    err = (hi * 1e6 - y) + lo * 1e6  # y + err == v * 1e6 exactly
+    k = float(int(y))  # y >= 0: its floor
+    if k == y and err < 0.0:  # an integer from above or below: the exact value's floor
+        k -= 1.0
+    d = (y - (k + 0.5)) + err  # the sign of the exact v * 1e6 - (k + 1/2) (y - (k + 1/2) is exact)
+    if d > 0.0 or (d == 0.0 and k % 2.0 == 1.0):
+        k += 1.0
+    return k / 1e6, True
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _before(i, j, rounded, ints, lengths):  # pragma: no cover (compiled)
+    """Whether group ``i`` ranks before group ``j``: :func:`rank_best`'s order (score down,
+    atoms matched down, then with ``lengths`` the shorter motion (unknown last) and more
+    matched keyframes; last the lower id). ``ints``: :func:`_rank_rows`' rows."""
+    if rounded[i] != rounded[j]:
+        return rounded[i] > rounded[j]
+    if ints[1, i] != ints[1, j]:
+        return ints[1, i] > ints[1, j]
+    if lengths:
+        li = ints[4, i] if ints[4, i] >= 0 else 2 ** 62
+        lj = ints[4, j] if ints[4, j] >= 0 else 2 ** 62
+        if li != lj:
+            return li < lj
+        if ints[3, i] != ints[3, j]:
+            return ints[3, i] > ints[3, j]
+    return ints[0, i] < ints[0, j]
+
+
 @njit(cache=True, nogil=True)
-def _fuse_rows(motion, score, covered, atom, order, n_atoms, keyframes, median, alpha):  # pragma: no cover
-    """:func:`_rank`'s arithmetic over every atom's per-motion rows (concatenated in atom
-    order), visited in ``order`` (by motion, each motion's rows in atom order, so that its
-    scores add up in :func:`_rank`'s order): per motion its summed score, discounted by
+def _rank_rows(motion, score, covered, starts, n_atoms, keyframes, median, alpha):  # pragma: no cover
+    """The whole of :func:`rank_best` over every atom's per-motion rows (concatenated in atom
+    order; atom ``a`` at ``starts[a]:starts[a + 1]``, its motions ascending and unique): the
+    atoms merged by motion, each motion's rows in atom order (so that its scores add up in
+    :func:`_rank`'s order): per motion its summed score, discounted by
     ``max(1, length / median) ** alpha`` (``keyframes`` empty: no discount) and divided by
-    ``n_atoms``, atoms matched, the first atom with its best score (``atom``: each row's
-    atom), matched keyframes and length (-1 unknown). ``rounded`` is that score rounded to 6
-    places, exactly as Python's ``round`` where ``exact``; where the value lies within 1e-6 of
-    a rounding midpoint (or out of range) the caller rounds it with Python's own ``round``.
-    Motions come out in ascending id order. Plain loops only: numba compiles this in about a
-    second (its sorts took ten)."""
-    n = len(order)
-    groups = 0
-    for i in range(n):
-        if i == 0 or motion[order[i]] != motion[order[i - 1]]:
-            groups += 1
-    ids = np.empty(groups, dtype=np.int64)
-    hits = np.zeros(groups, dtype=np.int64)
-    best_atom = np.empty(groups, dtype=np.int64)
-    matched = np.zeros(groups, dtype=np.int64)
-    length = np.full(groups, -1, dtype=np.int64)
-    value = np.zeros(groups)
-    rounded = np.zeros(groups)
-    exact = np.ones(groups, dtype=np.bool_)
-    g = -1
-    top = 0.0
-    for i in range(n):
-        row = order[i]
-        m = motion[row]
-        if i == 0 or m != motion[order[i - 1]]:
-            g += 1
-            ids[g] = m
-            value[g] = 0.0
-            top = score[row]
-            best_atom[g] = atom[row]
-        elif score[row] > top:
-            top = score[row]
-            best_atom[g] = atom[row]
-        value[g] += score[row]
-        hits[g] += 1
-        matched[g] += covered[row]
-    for g in range(groups):
-        m = ids[g]
+    ``n_atoms``, rounded to 6 places as Python rounds (:func:`_round6`), and ranked (a merge
+    sort on :func:`_before`).
+
+    Returns ``(ints, floats, ok)``: int64 ``[6, motions]`` rows id, atoms matched, first atom
+    with the motion's best score, matched keyframes, length (-1 unknown), rounded here (1)
+    or not (0); float64 ``[2, motions]`` the rounded score and the unrounded one. ``ok``: every
+    score rounded here and the columns in rank order; else (a score out of :func:`_round6`'s
+    range) they are in motion order, for the caller to round and rank. Three objects back:
+    boxing each returned array was a large part of a call. Plain loops only: numba compiles
+    this in about a second (its sorts took ten)."""
+    atoms = len(starts) - 1
+    rows = starts[atoms]
+    at = starts[:atoms].copy()
+    ints = np.zeros((6, rows), dtype=np.int64)
+    floats = np.zeros((2, rows))
+    ok = True
+    has_length = False
+    g = 0
+    while True:
+        m = -1
+        for a in range(atoms):  # the smallest motion at the atoms' heads
+            if at[a] < starts[a + 1] and (m < 0 or motion[at[a]] < m):
+                m = motion[at[a]]
+        if m < 0:
+            break
+        total = 0.0
+        top = 0.0
+        hits = 0
+        matched = 0
+        best = 0
+        for a in range(atoms):  # its rows, in atom order
+            r = at[a]
+            if r < starts[a + 1] and motion[r] == m:
+                sc = score[r]
+                if hits == 0 or sc > top:  # ties: the earliest atom's match
+                    top = sc
+                    best = a
+                total += sc
+                hits += 1
+                matched += covered[r]
+                at[a] = r + 1
+        length = -1
         if len(keyframes) and 0 <= m < len(keyframes):
             k = keyframes[m]
-            value[g] /= max(1.0, k / median) ** alpha
-            length[g] = k
-        v = value[g] / n_atoms
-        value[g] = v
-        y = v * 1e6
-        if not (0.0 <= y < 1e15):
-            exact[g] = False
-            continue
-        whole = float(int(y))  # y >= 0: its floor
-        frac = y - whole
-        if abs(frac - 0.5) < 1e-6:
-            exact[g] = False
-            continue
-        rounded[g] = (whole + 1.0 if frac > 0.5 else whole) / 1e6
-    return ids, hits, best_atom, matched, length, value, rounded, exact
+            total /= max(1.0, k / median) ** alpha
+            length = k
+            has_length = True
+        v = total / n_atoms
+        rounded, exact = _round6(v)
+        ok = ok and exact
+        ints[0, g], ints[1, g], ints[2, g], ints[3, g], ints[4, g], ints[5, g] = m, hits, best, matched, length, exact
+        floats[0, g], floats[1, g] = rounded, v
+        g += 1
+    ints = ints[:, :g]
+    floats = floats[:, :g]
+    if not ok or g < 2:
+        return ints, floats, ok
+    # bottom-up merge sort of the groups (stable; the keys are unique anyway)
+    rank = np.arange(g)
+    tmp = np.empty(g, dtype=np.int64)
+    sc = floats[0]
+    width = 1
+    while width < g:
+        lo = 0
+        while lo < g:
+            mid = min(lo + width, g)
+            hi = min(lo + 2 * width, g)
+            i, j, k = lo, mid, lo
+            while i < mid and j < hi:
+                if _before(rank[j], rank[i], sc, ints, has_length):
+                    tmp[k] = rank[j]
+                    j += 1
+                else:
+                    tmp[k] = rank[i]
+                    i += 1
+                k += 1
+            while i < mid:
+                tmp[k] = rank[i]
+                i += 1
+                k += 1
+            while j < hi:
+                tmp[k] = rank[j]
+                j += 1
+                k += 1
+            lo = hi
+        rank, tmp = tmp, rank
+        width *= 2
+    ranked_ints = np.empty((6, g), dtype=np.int64)
+    ranked_floats = np.empty((2, g))
+    for t in range(g):
+        r = rank[t]
+        for c in range(6):
+            ranked_ints[c, t] = ints[c, r]
+        ranked_floats[0, t] = floats[0, r]
+        ranked_floats[1, t] = floats[1, r]
+    return ranked_ints, ranked_floats, ok
+
+
+def _median(keyframes: np.ndarray) -> float:
+    """``float(np.median(keyframes))`` (the mean of the two middle values of an even count, in
+    float64 as numpy's mean adds them) by one partial sort: np.median's own dispatch was a
+    tenth of the fusion's time."""
+    n = len(keyframes)
+    h = n // 2
+    if n % 2:
+        return float(np.partition(keyframes, h)[h])
+    part = np.partition(keyframes, (h - 1, h))
+    return (float(part[h - 1]) + float(part[h])) / 2
 
 
 def rank_best(bests: Sequence["MotionBest | None"], *, keyframes: np.ndarray | None = None,
@@ -250,35 +347,40 @@ def rank_best(bests: Sequence["MotionBest | None"], *, keyframes: np.ndarray | N
     arrays in rank order: ``motion`` (ids), ``score`` (fused, rounded to 6 places), ``hits``
     (atoms matched), ``length`` (keyframes; -1 unknown), ``covered`` (keyframes the atoms'
     matches span) and ``best_atom`` (the first atom with the motion's best match, counting
-    only the atoms with results). Compiled (:func:`_fuse_rows`): the same scores and order as
-    the per-motion dictionaries."""
+    only the atoms with results). One compiled pass (:func:`_rank_rows`: merge, sums,
+    rounding and the sort): the same scores and order as the per-motion dictionaries."""
     present = [b for b in bests if b is not None and len(b.motion)]
     n_atoms = max(len(bests), 1)
     if present:
+        # fresh, writable, contiguous arrays of one type whatever the engine hands over (the
+        # compiled loop's one signature), even for one atom
         motion = np.concatenate([b.motion for b in present]).astype(np.int64, copy=False)
         score = np.concatenate([b.score for b in present]).astype(np.float64, copy=False)
         covered = np.concatenate([b.covered for b in present]).astype(np.int64, copy=False)
-        atom = np.repeat(np.arange(len(present)), [len(b.motion) for b in present])
+        ends = [0]
+        for b in present:
+            ends.append(ends[-1] + len(b.motion))
+        starts = np.array(ends, dtype=np.int64)
     else:
-        motion = covered = atom = np.zeros(0, dtype=np.int64)
-        score = np.zeros(0)
-    # each atom's motions are ascending and unique: (motion, atom) orders the rows by motion,
-    # each motion's rows in atom order
-    order = np.argsort(motion * len(present) + atom) if len(present) > 1 else np.arange(len(motion))
+        motion, score, covered = np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0, dtype=np.int64)
+        starts = np.zeros(1, dtype=np.int64)
     kf = np.zeros(0, dtype=np.int64) if keyframes is None else np.asarray(keyframes, dtype=np.int64)
-    median = max(float(np.median(kf)), 1.0) if len(kf) and len(motion) else 1.0
-    ids, hits, best_atom, matched, length, value, rounded, exact = _fuse_rows(
-        motion, score, covered, atom, order, n_atoms, kf, median, float(alpha))
-    if not exact.all():  # next to a rounding midpoint: Python's own round decides
-        for g in np.flatnonzero(~exact).tolist():
-            rounded[g] = round(float(value[g]), 6)
-    if (length >= 0).any():
-        unknown = np.where(length >= 0, length, _UNKNOWN_LENGTH)
-        rank = np.lexsort((ids, -matched, unknown, -hits, -rounded))
-    else:  # lengths unknown: matched keyframes alone would favour long motions
-        rank = np.lexsort((ids, -hits, -rounded))
-    return {"motion": ids[rank], "score": rounded[rank], "hits": hits[rank], "length": length[rank],
-            "covered": matched[rank], "best_atom": best_atom[rank]}
+    median = max(_median(kf), 1.0) if len(kf) and len(motion) else 1.0
+    ints, floats, ok = _rank_rows(motion, score, covered, starts, n_atoms, kf, median, float(alpha))
+    ids, hits, best_atom, matched, length, exact = ints
+    rounded = floats[0]
+    if not ok:  # a score out of the compiled rounding's range: Python's own round, and lexsort ranks
+        for g in np.flatnonzero(exact == 0).tolist():
+            rounded[g] = round(float(floats[1, g]), 6)
+        if (length >= 0).any():
+            unknown = np.where(length >= 0, length, _UNKNOWN_LENGTH)
+            rank = np.lexsort((ids, -matched, unknown, -hits, -rounded))
+        else:  # lengths unknown: matched keyframes alone would favour long motions
+            rank = np.lexsort((ids, -hits, -rounded))
+        ids, hits, best_atom, matched, length, rounded = (x[rank] for x in (ids, hits, best_atom, matched, length,
+                                                                            rounded))
+    return {"motion": ids, "score": rounded, "hits": hits, "length": length, "covered": matched,
+            "best_atom": best_atom}
 
 
 def warm() -> None:
@@ -297,18 +399,36 @@ def fuse_best(bests: Sequence["MotionBest | None"], *, limit: int = 100, keyfram
     atoms' whole ranked lists; ``Result``s are built only for the motions returned.
     ``ranking``, when a dict, receives :func:`rank_best`'s arrays: the whole ranking, of
     which the results are the first ``limit``."""
+    build = _fuse_best_lazy(bests, limit, keyframes, alpha, rank_keys, ranking)
+    return build()
+
+
+def _fuse_best_lazy(bests: Sequence["MotionBest | None"], limit: int, keyframes: np.ndarray | None, alpha: float,
+                    rank_keys: list | None, ranking: dict | None) -> Callable[[], list[Result]]:
+    """:func:`fuse_best` with the page's ``Result``s left to be made: the ranking (and
+    ``rank_keys``, ``ranking``) now, ``build()`` the results later (``SearchPage.lazy``: a
+    caller that reads only the ranking, as a benchmark scoring it does, never pays for them;
+    gathering the atoms' Results and moving their element paths was half the fusion)."""
     ranked = rank_best(bests, keyframes=keyframes, alpha=alpha)
     if ranking is not None:
         ranking.update(ranked)
     top = max(int(limit), 0)
-    motions = ranked["motion"][:top]
-    if rank_keys is not None:
+    if rank_keys is not None and top:
         lengths = [None if k < 0 else k for k in ranked["length"][:top].tolist()]
         rank_keys.extend(zip(ranked["score"][:top].tolist(), ranked["hits"][:top].tolist(), lengths,
                              ranked["covered"][:top].tolist()))
-    if not len(motions):
-        return []
-    # the Results of the page's motions only: one gather per atom, in page order
+    if not top or not len(ranked["motion"]):
+        return list
+    # copies of the page's rows: the caller may do what it likes with the whole ranking
+    motions, scores = ranked["motion"][:top].copy(), ranked["score"][:top].copy()
+    best_atoms = ranked["best_atom"][:top].copy()
+    return lambda: _best_results(bests, motions, scores, best_atoms)
+
+
+def _best_results(bests: Sequence["MotionBest | None"], motions: np.ndarray, scores: np.ndarray,
+                  best_atoms: np.ndarray) -> list[Result]:
+    """The fused ``Result``s of the page's ``motions`` (in that order; their fused ``scores``
+    and ``best_atoms``, :func:`rank_best`'s): one gather per atom, in page order."""
     present = [(i, b) for i, b in enumerate(bests) if b is not None and len(b.motion)]
     got: list[list] = [[] for _ in range(len(motions))]
     for atom, b in present:
@@ -318,10 +438,10 @@ def fuse_best(bests: Sequence["MotionBest | None"], *, limit: int = 100, keyfram
         if len(hit):
             for i, r in zip(hit.tolist(), b.results(at[hit])):
                 got[i].append((atom, r))
-    best_atom = [present[a][0] for a in ranked["best_atom"][:top].tolist()]
+    best_atom = [present[a][0] for a in best_atoms.tolist()]
     out, paths = [], {}
     mk = make_result
-    for pairs, score, best_at in zip(got, ranked["score"][:top].tolist(), best_atom):
+    for pairs, score, best_at in zip(got, scores.tolist(), best_atom):
         if len(pairs) == 1:  # most page motions: one atom matched
             atom, best = pairs[0]
             matches = _atom_matches(atom, best, paths)
@@ -398,7 +518,8 @@ def fuse_search(searcher: Searcher, atoms: Sequence[Any], *, limit: int = 100,
     per atom: exactly :func:`search_atoms`. ``keyframes`` (see :func:`motion_keyframes`; None = no
     length discount) and ``alpha`` as for :func:`fuse_results`. ``time_budget_s`` is shared by
     all atoms: each gets what the ones before it left. ``elapsed_ms`` is the wall time of the
-    whole call, fusion included. An atom's error is raised as :class:`AtomError` naming it
+    whole call, fusion included; on the per-motion path the page's ``Result``s are built when
+    first read (``SearchPage.lazy``), not in it. An atom's error is raised as :class:`AtomError` naming it
     (its ``cause`` is the engine's error); a budget spent before an atom starts raises the
     searcher's timeout through the atom's own search with a tiny budget. ``ranking`` (per-motion
     path only): ``stats["ranking"]`` holds :func:`rank_best`'s arrays, the whole ranking of
@@ -427,11 +548,13 @@ def fuse_search(searcher: Searcher, atoms: Sequence[Any], *, limit: int = 100,
     else:
         keys: list = []
         ranked: dict = {}
-        fused = fuse_best(bests, limit=limit, keyframes=keyframes, alpha=alpha, rank_keys=keys, ranking=ranked)
+        build = _fuse_best_lazy(bests, limit, keyframes, alpha, keys, ranked)
         stats = {"atoms": len(atoms), "atom_totals": [b.total for b in bests], "atom_ms": times,
                  "rank_keys": keys, "per_motion": True}
         if ranking:
             stats["ranking"] = ranked
-        # made once, with its time (dataclasses.replace afterwards cost a tenth of the fusion)
-        return SearchPage(tuple(fused), len(ranked["motion"]), 0, (time.perf_counter() - t0) * 1000.0, stats)
+        # made once, with its time (dataclasses.replace afterwards cost a tenth of the fusion);
+        # the page's Results when first read (SearchPage.lazy: a reply or a printout reads
+        # them, a benchmark scoring the ranking does not)
+        return SearchPage.lazy(build, len(ranked["motion"]), 0, (time.perf_counter() - t0) * 1000.0, stats)
     return replace(page, elapsed_ms=(time.perf_counter() - t0) * 1000.0)

@@ -244,6 +244,88 @@ def test_ranked_scores_are_rounded_as_python_rounds(scores):
     assert dict(zip(got["motion"].tolist(), got["score"].tolist())) == {i: round(s, 6) for i, s in enumerate(scores)}
 
 
+def test_scores_next_to_a_rounding_midpoint_are_rounded_as_python_rounds():
+    """The compiled rounding decides by the exact binary value (Python's round) where a score
+    lies within a hair of a 6th-decimal midpoint: the means of two or three rounded scores
+    (half a unit or a third apart), odd multiples of 1/128 (exact midpoints: half to even),
+    exact decimals and their neighbouring doubles."""
+    from index.fuse import rank_best
+
+    rng = np.random.default_rng(5)
+    n = 20_000
+    r = [np.round(rng.random(n), 6) for _ in range(3)]
+    k = rng.integers(0, 2_000_000, n)
+    values = np.concatenate([(r[0] + r[1]) / 2, (r[0] + r[1] + r[2]) / 3, (k + 0.5) / 1e6, k / 1e6,
+                             np.arange(1, 2 * n, 2) / 128, rng.random(n) * 1e3, [0.0, 5e-7, 0.9999995, 1e-300]])
+    values = np.concatenate([values, np.nextafter(values, 0.0), np.nextafter(values, 2e3)])
+    ms = np.arange(len(values), dtype=np.int64)
+    got = rank_best([MotionBest(ms, values, ms, ms, np.ones(len(ms), dtype=np.int64), len(ms))])
+    rounded = np.empty(len(values))
+    rounded[got["motion"]] = got["score"]
+    assert rounded.tolist() == [round(v, 6) for v in values.tolist()]
+
+
+@st.composite
+def many_bests(draw):
+    """Up to 6 atoms' per-motion best matches (some None) over up to 400 motions, scores on a
+    coarse grid (many ties) or rounded to 6 places, and keyframes per motion for all of them,
+    some or none."""
+    rng = np.random.default_rng(draw(st.integers(0, 2 ** 32 - 1)))
+    motions, grid = draw(st.integers(1, 400)), draw(st.booleans())
+    bests = []
+    for _ in range(draw(st.integers(1, 6))):
+        if rng.random() < 0.15:
+            bests.append(None)
+            continue
+        ms = np.flatnonzero(rng.random(motions) < rng.random()).astype(np.int64)
+        score = rng.integers(0, 5, len(ms)) / 4 if grid else np.round(rng.random(len(ms)), 6)
+        covered = rng.integers(1, 4, len(ms)).astype(np.int64)
+        bests.append(MotionBest(ms, score, ms, ms, covered, len(ms)))
+    known = draw(st.sampled_from([0, motions // 2, motions]))
+    keyframes = rng.integers(1, 6, known).astype(np.int64) * 10 if known else None
+    return bests, keyframes
+
+
+@settings(max_examples=120, deadline=None)
+@given(many_bests())
+def test_the_compiled_ranking_of_many_motions_is_the_dictionary_ranking(case):
+    """rank_best (one compiled merge, sum, rounding and sort) ranks as the per-motion
+    dictionaries of fuse_results do (index.fuse._rank), hundreds of motions with many ties."""
+    from index.fuse import _rank, rank_best
+
+    bests, keyframes = case
+    per_atom = [{} if b is None else dict(zip(b.motion.tolist(), b.score.tolist())) for b in bests]
+    covered: dict = {}
+    for b in bests:
+        for m, c in zip([] if b is None else b.motion.tolist(), [] if b is None else b.covered.tolist()):
+            covered[m] = covered.get(m, 0) + c
+    keys: list = []
+    order, score, best = _rank(per_atom, covered, 10 ** 6, keyframes, LENGTH_ALPHA, keys)
+    got = rank_best(bests, keyframes=keyframes)
+    assert got["motion"].tolist() == order
+    assert got["score"].tolist() == [score[m] for m in order]
+    lengths = [None if k < 0 else k for k in got["length"].tolist()]
+    assert list(zip(got["score"].tolist(), got["hits"].tolist(), lengths, got["covered"].tolist())) == keys
+    present = [i for i, b in enumerate(bests) if b is not None and len(b.motion)]
+    assert [present[a] for a in got["best_atom"].tolist()] == [best[m] for m in order]
+
+
+def test_the_fused_page_is_built_when_first_read(small):
+    """fuse_search ranks now and makes the page's Results on their first read (a caller that
+    reads only the ranking never pays for them): the same Results, pickled and compared alike."""
+    import pickle
+
+    idx, _ = small
+    kf = motion_keyframes(idx)
+    page = fuse_search(idx, ATOMS, limit=7, keyframes=kf)
+    assert "results" not in page.__dict__
+    copy = pickle.loads(pickle.dumps(page))  # builds them first
+    eager = fuse_best([idx.motion_best(a) for a in ATOMS], limit=7, keyframes=kf)
+    assert page.results == tuple(eager) and len(eager) == 7 and copy == page
+    empty = fuse_search(idx, ATOMS[:1], limit=0, keyframes=kf)
+    assert empty.results == () and empty.total > 0
+
+
 @settings(max_examples=150, deadline=None)
 @given(result_lists(), st.integers(0, 12), st.booleans())
 def test_the_whole_ranking_begins_with_the_page(lists, limit, discount):
@@ -282,16 +364,16 @@ def test_warm_compiles_the_ranking_every_real_fusion_uses():
 import numpy as np
 from index import fuse
 from index.query.evaluate import MotionBest
-assert not fuse._fuse_rows.signatures
+assert not fuse._rank_rows.signatures
 fuse.warm()
-signatures = list(fuse._fuse_rows.signatures)
+signatures = list(fuse._rank_rows.signatures)
 assert len(signatures) == 1, signatures
 ms = np.array([1, 4, 7], dtype=np.int64)
 b = MotionBest(ms, np.array([0.5, 1.0, 0.25]), ms, ms + 2, np.full(3, 3, dtype=np.int64), 3)
 one = fuse.rank_best([b])
 fuse.rank_best([b, None, MotionBest(ms[1:], np.array([0.9, 0.1]), ms[1:], ms[1:], np.ones(2, np.int64), 2)],
                keyframes=np.arange(10, dtype=np.int32))
-assert list(fuse._fuse_rows.signatures) == signatures, (signatures, fuse._fuse_rows.signatures)
+assert list(fuse._rank_rows.signatures) == signatures, (signatures, fuse._rank_rows.signatures)
 assert one["motion"].tolist() == [4, 1, 7], one
 print("ok")
 """
