@@ -414,17 +414,21 @@ def _candidate_runs(ra: RunArrays, motions: np.ndarray) -> int:
     return int((ra.run_offsets[motions + 1] - ra.run_offsets[motions]).sum()) - len(motions)
 
 
-#: a chain whose first piece's run factor occurs at most this often in the key is started
+#: a chain of one piece whose run factor occurs at most this often in the key is started
 #: from those occurrences (``starts_from_index``) instead of from the candidate motions' runs
 FROM_INDEX_MAX = 1 << 15
 
 
 def starts_from_index(spec: ChainSpec, ra: RunArrays) -> bool:
     """Whether ``match_chain(spec, ra, None)`` (every motion) starts ``spec`` from the
-    suffix index's occurrences of its first piece's run factor: the piece is made of single
+    suffix index's occurrences of its run factor: ``spec`` is one piece, made of single
     values (``Piece.run_factor``), the run arrays have ``occurrences``, and the factor occurs at most
     ``FROM_INDEX_MAX`` times. Then no candidate motions are needed: the occurrences are
     where a match can start, found with one trie walk, and nothing else is scanned."""
+    if len(spec.pieces) != 1:
+        # (several pieces: the candidate motions, which need every piece, are fewer than a
+        # first piece's occurrences, and each start would be walked on to the end of its motion)
+        return False
     f = spec.pieces[0].run_factor
     return f is not None and ra.occurrences is not None and ra.anchor_count(f) <= FROM_INDEX_MAX
 
@@ -439,13 +443,21 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray | None, mask: 
     stretch), else every keyframe of the set. (The motions come with ``walk.set_runs``' pass
     over the candidate motions' runs; only anchors' are searched, ``RunArrays.motion_of``.)"""
     e0 = piece.elements[0]
-    if motions is None:
-        # every motion: the piece starts in the first run of an occurrence of its run
-        # factor, which the suffix index lists (``starts_from_index``); every other start
-        # fails the walk, so these are the starts below restricted to where a match can be
-        runs, mo = ra.occurrences(piece.run_factor)
-        order = np.argsort(runs)
-        runs, mo = runs[order].astype(np.int64), mo[order].astype(np.int64)
+    f = piece.run_factor
+    nruns = None if motions is None else _candidate_runs(ra, motions)
+    if f is not None and ra.anchors is not None and (
+            motions is None or (nruns > ANCHOR_MIN_RUNS and ra.anchor_count(f) <= nruns)):
+        # single values: the piece starts in the first run of an occurrence of its run
+        # factor, which the suffix index lists (in every motion: ``starts_from_index``);
+        # every other start fails the walk, so these are the starts below restricted to
+        # where a match can be
+        if motions is None:
+            runs, mo = ra.occurrences(f)
+            order = np.argsort(runs)
+            runs, mo = runs[order].astype(np.int64), mo[order].astype(np.int64)
+        else:
+            runs = np.sort(ra.anchors(f, _motion_mask(ra, motions) if mask is None else mask)).astype(np.int64)
+            mo = ra.motion_of(runs)
         if e0.unbounded:
             return ra.run_start(runs), runs, mo
         pos, runs, mo = run_keyframes(ra.start, runs, mo, *piece.lead_span)
@@ -453,7 +465,6 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray | None, mask: 
             keep = pos - ra.offsets[mo] >= before
             pos, runs, mo = pos[keep], runs[keep], mo[keep]
         return pos, runs, mo
-    nruns = _candidate_runs(ra, motions)
     runs = None
     if ra.anchors is not None and e0.unbounded and nruns > ANCHOR_MIN_RUNS:
         runs = _anchored_starts(piece, ra, _motion_mask(ra, motions) if mask is None else mask, nruns)
