@@ -1,0 +1,251 @@
+"""The compile's short cuts give what the long ways give: the per-token reader of plain
+queries (``parse._plain_query``) the parser's trees, ``compile._is_chain`` chain.py's
+``is_chain``, the atoms compiled from ``validate``'s facts the atoms compiled without them,
+``CompiledAtomic.run_factors``/``runs_imply_factors`` index/engine.py's functions, and
+``simplify`` (which keeps unchanged nodes) the copying rewrite it replaced."""
+from __future__ import annotations
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from keys.alphabet import Alphabet
+
+from index.query import ast, compile_query, parse
+from index.query.chain import is_chain
+from index.query.compile import CompiledAtomic, _is_chain
+from index.query.errors import QueryError
+from index.query.parse import _Parser, _plain_query
+from index.query.simplify import simplify
+from index.query.validate import symbol_set, validate
+from tests.test_query_match import SMALL, _pat
+
+# ---------------------------------------------------------------- plain queries
+
+_KEYS = ["k", "support", "disp.left_hand"]
+_BAD_KEYS = ["AND", "WITHIN", "_k", "k2 k"]
+_ELS = ["4", "12", "BF", "RF", "a.b", "x-1", "ANDY", "(3~1)", "( 3 ~ 1 )", "_"]
+_BAD_ELS = ["[4]", "4..5", "4.5", "4a", "(3~1", "AND", "OR", "NOT", "(", ")", "|", "~1", ":", "::", "_a", "-1"]
+_QUANTS = ["", "", "+", "+", "*", "?"]
+_BAD_QUANTS = ["++", "{2}", " +", "+?"]
+_TAGS = ["", "", "", " $t", " @$t", " @$u", " @#3", " @0.5s", " @250ms", "  $t @$u"]
+_BAD_TAGS = [" @3", " @#3.5", " $AND", " $t $u", " @$t $t", " # c", " $", " @", "$t", " $ t", " @#3s"]
+_SEPS = [" ", " ", "  ", "\t", "\n"]
+_BAD_SEPS = ["", ":"]
+_JOINS = [" AND ", " AND ", "\nAND\t"]
+_BAD_JOINS = [" OR ", " ", " AND", "AND ", " AND NOT ", " WITHIN 1s AND "]
+_TAILS = ["", "", " WITHIN 10s", " WITHIN 500ms", " WITHIN 0.5s "]
+_BAD_TAILS = [" WITHIN 1", " WITHIN 1s 2", " WITHIN", " ~1", " WITHIN 1s WITHIN 2s", " AND"]
+
+
+def _mostly(good: list, bad: list):
+    """Mostly one of ``good``, else a near miss from ``bad``."""
+    return st.sampled_from(good * (3 * len(bad) // len(good) + 3) + bad)
+
+
+@st.composite
+def _soup(draw) -> str:
+    """Query-like text: mostly plain queries, with near misses in every position."""
+    atoms = []
+    for _ in range(draw(st.integers(1, 3))):
+        key = draw(_mostly(_KEYS, _BAD_KEYS)) + draw(_mostly([":", " : "], ["::", ""]))
+        els = draw(st.lists(st.tuples(_mostly(_ELS, _BAD_ELS), _mostly(_QUANTS, _BAD_QUANTS), _mostly(_TAGS, _BAD_TAGS),
+                                      _mostly(_SEPS, _BAD_SEPS)), min_size=1, max_size=4))
+        atoms.append(key + " " + "".join(e + q + t + s for e, q, t, s in els))
+    text = atoms[0]
+    for a in atoms[1:]:
+        text += draw(_mostly(_JOINS, _BAD_JOINS)) + a
+    return draw(st.sampled_from(["", " ", "\n"])) + text + draw(_mostly(_TAILS, _BAD_TAILS))
+
+
+@settings(max_examples=1500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(_soup())
+def test_plain_query_is_the_parsers_tree(text):
+    """The per-token reader returns the parser's tree or None; where the parser refuses the
+    text it always returns None, so ``parse`` raises the parser's error."""
+    try:
+        want = _Parser(text).query()
+    except QueryError as exc:
+        assert _plain_query(text) is None, text
+        with pytest.raises(type(exc)) as err:
+            parse(text)
+        assert str(err.value) == str(exc)
+        return
+    fast = _plain_query(text)
+    assert fast is None or fast == want, text
+    assert parse(text) == want
+
+
+_GOOD_ELS = ["4", "12", "BF", "a.b", "x-1", "(3~1)", "( 3 ~ 1 )", "_"]
+
+
+@st.composite
+def _plain(draw) -> str:
+    atoms = []
+    for _ in range(draw(st.integers(1, 4))):
+        els = draw(st.lists(st.tuples(st.sampled_from(_GOOD_ELS), st.sampled_from(["", "+", "*", "?"]),
+                                      st.sampled_from(["", " $t", " @$t", " @#3", " @0.5s", " $a @$b", " @1s @$c"]),
+                                      st.sampled_from([" ", "  ", "\t"])), min_size=1, max_size=6))
+        atoms.append(draw(st.sampled_from(_KEYS[:3])) + ": " + "".join(e + q + t + s for e, q, t, s in els))
+    within = draw(st.sampled_from(["", "WITHIN 2s", "WITHIN 300ms", "WITHIN 0.25s"]))
+    return " AND ".join(atoms) + within
+
+
+@settings(max_examples=400, deadline=None)
+@given(_plain())
+def test_plain_queries_take_the_per_token_reader(text):
+    fast = _plain_query(text)
+    assert fast is not None, text
+    assert fast == _Parser(text).query(), text
+
+
+# ---------------------------------------------------------------- compiled atoms
+
+_RUNNY = st.lists(st.sampled_from(["0+", "1+", "2+", "3+", "[1]+", "[1 2]+", "(2~0)+", "(1~1)+", "1{2,}", "1{2,3}",
+                                   "1", "[^1]", "_", "_*", "_+", "_{2,}", "_{1,2}", "0+ $a", "2+ @#1", "1 @$a",
+                                   "(1 2)+", "(1 | 2)", "1?", "1*", "_* $b"]),
+                  min_size=1, max_size=7).map(" ".join)
+_PATTERNS = st.one_of(_pat, _RUNNY)
+
+
+def _compiled(pattern: str):
+    try:
+        return compile_query(f"k: {pattern}", SMALL).atoms[0]
+    except QueryError:
+        return None
+
+
+@settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(_PATTERNS)
+def test_is_chain_is_chain_pys(pattern):
+    atom = _compiled(pattern)
+    if atom is None:
+        return
+    items = atom._split_args[0] if not atom.edits else None
+    if items is not None:
+        assert _is_chain(items) == is_chain(items), pattern
+        assert atom.is_chain == is_chain(items)
+
+
+@settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(_PATTERNS, st.sampled_from(["", " ~1"]))
+def test_atoms_compiled_from_validates_facts_are_the_atoms_compiled_alone(pattern, edits):
+    """``compile_query`` hands each atom ``validate``'s symbol sets and labels; an atom that
+    resolves its own (``CompiledAtomic`` without them) is the same in every field read."""
+    try:
+        q = compile_query(f"k: {pattern}{edits}", SMALL)
+    except QueryError:
+        return
+    fast = q.atoms[0]
+    tree = q.tree
+    alone = CompiledAtomic(ast.atoms(tree)[0], SMALL["k"], 0, frozenset(_labels(ast.atoms(tree)[0].pattern)))
+    assert fast._local_labels == alone._local_labels
+    assert fast._sets == alone._sets
+    for node_id, s in fast._sets.items():
+        assert isinstance(s, frozenset)
+    assert (fast.open_left, fast.open_right, fast._after) == (alone.open_left, alone.open_right, alone._after)
+    assert fast.factors == alone.factors and fast.factor_choices == alone.factor_choices
+    assert fast.regex_text == alone.regex_text and fast.re2_text == alone.re2_text
+    assert fast.is_chain == alone.is_chain and fast.run_factors == alone.run_factors
+
+
+def _labels(p) -> set:
+    out = set()
+    if isinstance(p, ast.Tagged) and p.label is not None:
+        out.add(p.label)
+    for c in ast.children(p):
+        out |= _labels(c)
+    return out
+
+
+@settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(_PATTERNS)
+def test_validate_resolves_every_single_keyframe_node(pattern):
+    try:
+        tree = simplify(parse(f"k: {pattern}"))
+        facts: list = []
+        validate(tree, SMALL, facts)
+    except QueryError:
+        return
+    want = {}
+    stack = [tree.expr.pattern]
+    while stack:
+        p = stack.pop()
+        if isinstance(p, (ast.Value, ast.Range, ast.Tolerance, ast.Set, ast.Any)):
+            want[id(p)] = symbol_set(p, SMALL["k"], "k")
+        stack.extend(ast.children(p))
+    assert facts[0].sets == want
+    assert facts[0].labels == frozenset(_labels(tree.expr.pattern))
+
+
+@settings(max_examples=800, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(_PATTERNS, st.sampled_from(["", "", " ~1"]))
+def test_run_factors_are_the_engines(pattern, edits):
+    from index.engine import run_factors, runs_imply_factors
+
+    atom = _compiled(pattern + edits)
+    if atom is None:
+        return
+    assert atom.run_factors == tuple(run_factors(atom)), pattern
+    assert atom.runs_imply_factors == runs_imply_factors(atom), pattern
+
+
+def test_run_factors_examples():
+    def runs(p):
+        return [[sorted(s) for s in f] for f in compile_query(f"k: {p}", SMALL).atoms[0].run_factors]
+
+    assert runs("1+ 2+ 3+") == [[[1], [2], [3]]]
+    assert runs("(2~1)+ (3~0)+ _* 1 2") == [[[1, 2, 3], []], [[1], [2]]]
+    assert runs("1 2 ~1") == [] and runs("1") == []
+    atom = compile_query("k: 1+ 2+ _* 3+ 0+", SMALL).atoms[0]
+    assert atom.runs_imply_factors and not compile_query("k: 1 2", SMALL).atoms[0].runs_imply_factors
+
+
+# ---------------------------------------------------------------- simplify
+
+
+def _simplify_copying(p):
+    """The rewrite ``simplify._pattern`` was before it kept unchanged nodes (the oracle)."""
+    if isinstance(p, ast.Seq):
+        items: list = []
+        for it in p.items:
+            it = _simplify_copying(it)
+            items.extend(it.items if isinstance(it, ast.Seq) else (it,))
+        return items[0] if len(items) == 1 else ast.Seq(tuple(items))
+    if isinstance(p, ast.Alt):
+        opts: list = []
+        for o in p.options:
+            o = _simplify_copying(o)
+            for x in o.options if isinstance(o, ast.Alt) else (o,):
+                if x not in opts:
+                    opts.append(x)
+        return opts[0] if len(opts) == 1 else ast.Alt(tuple(opts))
+    if isinstance(p, ast.Repeat):
+        item = _simplify_copying(p.item)
+        return item if p.min == 1 and p.max == 1 else ast.Repeat(item, p.min, p.max)
+    if isinstance(p, ast.Tagged):
+        return ast.Tagged(_simplify_copying(p.item), p.label, p.at)
+    if isinstance(p, ast.Set) and not p.negated and len(p.items) == 1 and isinstance(p.items[0], ast.Value):
+        return p.items[0]
+    return p
+
+
+_NESTY = st.recursive(
+    st.sampled_from([ast.Value(1), ast.Value("BF"), ast.Any(), ast.Set((ast.Value(2),)), ast.Set((ast.Value(2),), True),
+                     ast.Range(1, 2), ast.Tolerance(2, 1)]),
+    lambda c: st.one_of(
+        st.lists(c, min_size=1, max_size=3).map(lambda xs: ast.Seq(tuple(xs))),
+        st.lists(c, min_size=1, max_size=3).map(lambda xs: ast.Alt(tuple(xs))),
+        st.tuples(c, st.sampled_from([(1, 1), (1, None), (0, 1), (2, 3)])).map(lambda t: ast.Repeat(t[0], *t[1])),
+        c.map(lambda x: ast.Tagged(x, "a")),
+    ),
+    max_leaves=8,
+)
+
+
+@settings(max_examples=500, deadline=None)
+@given(_NESTY)
+def test_simplify_is_the_copying_rewrite(p):
+    got = simplify(p)
+    assert got == _simplify_copying(p)
+    assert simplify(got) is got  # a simplified tree is kept as it is
