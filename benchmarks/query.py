@@ -28,9 +28,9 @@ Index time ("p50"/"p99") is ``Index.search(q, limit=100)`` from the query text t
 up to 100 ranked matches (parse, compile, candidates, exact match, ranking) WITHOUT the page's
 ``Result`` objects, which are made when first read: "+read" is what reading them adds (p50).
 "json" is the complete answer a server sends: ``Index.search_json(q, limit=100)``, the page
-as JSON documents, run after the first search with the compile and candidate caches emptied
-(a chain's memoised trie ranges and the CPU caches stay warm, so it can come out below "p50");
-"json ratio" is re2 against it. "cold" is a query's first run, "warm" its second (compile and
+as JSON documents, run after the first search with every cache of the index emptied
+(``Index.clear_caches``: compiled queries, factor lookups, memoised trie ranges; the CPU
+caches stay warm, so it can come out below "p50"); "json ratio" is re2 against it. "cold" is a query's first run, "warm" its second (compile and
 candidate caches hit); "lookup" is the index's own part alone (trie walks and candidate sets,
 uncached), the rest is the query package's compile and exact matcher, whose cost follows the
 results. Baseline: each atom's google-re2 pattern (``CompiledAtomic.re2_text``, gaps kept
@@ -363,10 +363,9 @@ def bench(hours: float, base: dict, alphabets: dict, queries, workdir: Path, see
 
 
 def clear_caches(ix) -> None:
-    """Empty ``ix``'s compiled-query memo and candidate cache: the next query runs cold."""
-    ix._compiled.clear()
-    ix.source._cache.clear()
-    ix.source._cache_bytes = 0
+    """Empty ``ix``'s compiled-query memo, candidate cache and memoised trie ranges
+    (``Index.clear_caches``): the next query runs cold."""
+    ix.clear_caches()
 
 
 def report(r: dict) -> None:

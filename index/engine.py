@@ -174,6 +174,7 @@ class IndexSource:
         self._symbols = {k: np.asarray(ka.symbols).view(np.ndarray) for k, ka in files.keys.items()}
         self._texts: dict[str, tuple[str, list[int]]] = {}
         self._runs: dict[str, Any] = {}
+        self._ranges: dict[str, OrderedDict] = {}  # per key: a factor's trie ranges, memoised
         self._sound: set[str] = set()  # keys whose arrays passed check_key_bounds
 
     def ensure_sound(self, key: str) -> None:
@@ -189,6 +190,13 @@ class IndexSource:
                 raise IndexFormatError(f"{self.files.path}: key {key}: {why} (a damaged index: "
                                        f"`motionkeys index verify {self.files.path}` lists what is wrong)")
         self._sound.add(key)
+
+    def clear_caches(self) -> None:
+        """Forget every factor lookup and memoised trie range (``Index.clear_caches``)."""
+        self._cache.clear()
+        self._cache_bytes = 0
+        for found in self._ranges.values():
+            found.clear()
 
     def motion_ids(self) -> np.ndarray:
         return self._all
@@ -306,7 +314,7 @@ class IndexSource:
         stats, max_states = self.stats, self.max_states
         sa = np.asarray(suffix.sa).view(np.ndarray)
         sa_motion = np.asarray(suffix.sa_motion).view(np.ndarray)
-        found: OrderedDict[tuple, list] = OrderedDict()
+        found: OrderedDict[tuple, list] = self._ranges.setdefault(key, OrderedDict())
 
         def ranges(factor) -> list:
             f = tuple(factor)
@@ -618,11 +626,17 @@ class Index:
                 for k, ka in f.keys.items()}
         return MotionKeys(mt["name"], mt["duration"], mt["fps"], seqs, mt.get("source", ""))
 
+    def clear_caches(self) -> None:
+        """Forget compiled queries, factor lookups and memoised trie ranges: the next query
+        runs as a fresh process's would after ``warm`` (benchmarks time cold queries so)."""
+        self._compiled.clear()
+        self.source.clear_caches()
+
     def close(self) -> None:
         """Drop the memory maps (the object must not be used afterwards)."""
         self._compiled.clear()
         if self.source is not None:  # what a query built per key, freed now by reference counts
-            for d in (self.source._runs, self.source._texts, self.source._cache):
+            for d in (self.source._runs, self.source._texts, self.source._cache, self.source._ranges):
                 d.clear()
         self.source = None  # type: ignore[assignment]
         self.files = None  # type: ignore[assignment]

@@ -110,6 +110,8 @@ def chain_mode(request, monkeypatch):
     monkeypatch.setattr(evaluate, "CHAIN_MIN_MOTIONS", least)
     monkeypatch.setattr(evaluate, "CHAIN_MIN_MOTIONS_ALONE", least)
     monkeypatch.setattr(chain, "ANCHOR_MIN_RUNS", 0)  # suffix-index anchors at any size
+    # a one-piece chain of single values starts from the index's occurrences (arrays), or never
+    monkeypatch.setattr(chain, "FROM_INDEX_MAX", 10 ** 9 if request.param == "arrays" else -1)
     return request.param
 
 
@@ -160,6 +162,27 @@ def test_candidates_prune_but_results_match(databases):
     page = index.search(q)
     assert page.results == oracle.search(q).results
     assert page.stats["sequences"] < len(oracle.motion_keys)  # the index skipped motions
+
+
+def test_a_chain_of_single_values_starts_from_the_index_and_caches_clear(databases, chain_mode):
+    """``support: BF+ RF+`` is one piece of single values: with chains as arrays it starts
+    from the suffix index's occurrences of the runs BF RF (no candidate motions, no motion's
+    sequence read), memoising the factor's trie ranges, which ``clear_caches`` forgets along
+    with compiled queries and factor lookups; the answers stay the oracle's."""
+    index, oracle = databases[0]
+    index.clear_caches()
+    for q in ("support: BF+ RF+", "support: RF BF BF", "support: BF{1,2} RF+ LF"):
+        page = index.search(q)
+        assert page.results == oracle.search(q).results, q
+        if chain_mode == "arrays":
+            assert page.stats["candidates"] == 0 and page.stats["sequences"] == 0, q
+    ranges = index.source._ranges["support"]
+    bf, rf = (ALPH["support"].names.index(n) for n in ("BF", "RF"))
+    assert (frozenset({bf}), frozenset({rf})) in ranges
+    assert index._compiled
+    index.clear_caches()
+    assert not ranges and not index._compiled and not index.source._cache
+    assert index.search("support: BF+ RF+").results == oracle.search("support: BF+ RF+").results
 
 
 def test_paging_and_limits(databases):

@@ -434,17 +434,19 @@ def starts_from_index(spec: ChainSpec, ra: RunArrays) -> bool:
 
 
 def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray | None, mask: np.ndarray | None, first: bool,
-                 before: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 before: int, nruns: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Candidate starts of ``piece`` in ``motions`` (``mask``: bool ``[M]`` of the same, or
     None: made here if the anchors need it; ``motions`` None: every motion, from the suffix
     index's occurrences of ``piece.run_factor``, which must not be None),
     sorted: (keyframes, their runs, their motions). For an unbounded first element these are
     the starts of its set's stretches (the piece matches alike from every later place of the
     stretch), else every keyframe of the set. (The motions come with ``walk.set_runs``' pass
-    over the candidate motions' runs; only anchors' are searched, ``RunArrays.motion_of``.)"""
+    over the candidate motions' runs; only anchors' are searched, ``RunArrays.motion_of``.)
+    nruns: ``_candidate_runs(ra, motions)`` when the caller has it."""
     e0 = piece.elements[0]
     f = piece.run_factor
-    nruns = None if motions is None else _candidate_runs(ra, motions)
+    if motions is not None and nruns is None:
+        nruns = _candidate_runs(ra, motions)
     if f is not None and ra.anchors is not None and (
             motions is None or (nruns > ANCHOR_MIN_RUNS and ra.anchor_count(f) <= nruns)):
         # single values: the piece starts in the first run of an occurrence of its run
@@ -553,11 +555,11 @@ def match_chain(spec: ChainSpec, ra: RunArrays, motions: np.ndarray, key: str = 
 
     check_time()
     # (with few runs to walk, an impossible chain is found as fast by walking them)
-    if motions is not None and ra.anchor_count is not None and _candidate_runs(ra, motions) > ANCHOR_MIN_RUNS \
-            and _impossible(spec, ra):
+    nruns = None if motions is None else _candidate_runs(ra, motions)
+    if nruns is not None and ra.anchor_count is not None and nruns > ANCHOR_MIN_RUNS and _impossible(spec, ra):
         lo = runs = m_of = np.zeros(0, dtype=np.int64)
     else:
-        lo, runs, m_of = piece_starts(spec.pieces[0], ra, motions, None, True, spec.before)
+        lo, runs, m_of = piece_starts(spec.pieces[0], ra, motions, None, True, spec.before, nruns)
     if len(lo) <= BLOCK_STARTS:
         out = _match_block(spec, ra, lo, runs, m_of, local_labels)
         check_time()
