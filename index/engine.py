@@ -36,7 +36,9 @@ CANDIDATE_CACHE_BYTES = 64 << 20
 
 def run_factors(atom) -> list[tuple[frozenset[int], ...]]:
     """Necessary factors of an atom *over runs*, which the run-level suffix index can use
-    and keyframe-level factors cannot express.
+    and keyframe-level factors cannot express. (The reference implementation:
+    ``CompiledAtomic.run_factors`` computes the same in the compile's walk, and is what
+    ``IndexSource.atom_hits`` reads; tests/test_compile_fast.py holds the two equal.)
 
     ``BF+ RF+ LF+`` needs the runs BF, RF, LF one after the other; as keyframes it only
     implies ``BF RF`` and ``RF LF`` (the RF run may be long). In a maximal chunk of the
@@ -107,7 +109,8 @@ def run_factors(atom) -> list[tuple[frozenset[int], ...]]:
 
 
 def runs_imply_factors(atom) -> bool:
-    """True when ``atom``'s run factors imply every keyframe factor it can have (``_implied``):
+    """True when ``atom``'s run factors imply every keyframe factor it can have (``_implied``;
+    the reference of ``CompiledAtomic.runs_imply_factors``, which the index reads):
     its pattern is pieces of two or more runs ``V+`` of single values (``BF+ RF+ BF+``),
     consecutive values different, between unbounded gaps. Every keyframe factor is then one
     value or two consecutive ones of a piece, and the piece is a run factor
@@ -256,10 +259,12 @@ class IndexSource:
             if any(len(c) == len(self._all) for c in per_choice):
                 return []
             return [unique_ids(np.concatenate(per_choice), len(self._all))]
-        runs = run_factors(atom)
+        # (the compiled atom works both out in one walk; this module's functions of the same
+        # names are the reference it is held to, tests/test_compile_fast.py)
+        runs = list(atom.run_factors)
         # (runs of single values, as most atoms: the run factors imply every keyframe factor,
         # which then need not even be derived)
-        keyframe_factors = [] if runs_imply_factors(atom) else [
+        keyframe_factors = [] if atom.runs_imply_factors else [
             tuple(f) for f in atom.factors if len(f) and not _implied(f, runs)]
         # a keyframe factor's hits are a subset of the same factor's run-level hits (the same
         # walk, then a check of run lengths): the run factor adds nothing
