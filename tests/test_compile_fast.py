@@ -5,13 +5,15 @@ queries (``parse._plain_query``) the parser's trees, ``compile._is_chain`` chain
 ``simplify`` (which keeps unchanged nodes) the copying rewrite it replaced."""
 from __future__ import annotations
 
+import math
+
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from keys.alphabet import Alphabet
 
-from index.query import ast, compile_query, parse
+from index.query import ast, compile_query, factors, parse
 from index.query.chain import is_chain
 from index.query.compile import CompiledAtomic, _is_chain
 from index.query.errors import QueryError
@@ -249,3 +251,59 @@ def test_simplify_is_the_copying_rewrite(p):
     got = simplify(p)
     assert got == _simplify_copying(p)
     assert simplify(got) is got  # a simplified tree is kept as it is
+
+
+# ---------------------------------------------------------------- necessary factors
+
+
+def _ranked_reference(fs: list, size: int) -> list:
+    """``factors._ranked`` before it memoised its cuts and logs (the oracle)."""
+    def split_full(f):
+        out, cur = [], []
+        for s in f:
+            if len(s) >= size:
+                if cur:
+                    out.append(tuple(cur))
+                cur = []
+            else:
+                cur.append(s)
+        if cur:
+            out.append(tuple(cur))
+        return out
+
+    seen, out = set(), []
+    for f in fs:
+        for g in split_full(tuple(f)):
+            if g not in seen:
+                seen.add(g)
+                out.append(g)
+    out.sort(key=lambda g: (sum(math.log(max(len(s), 1) / size) for s in g), -len(g)))
+    return out
+
+
+def _necessary_factors_reference(core, sets: dict, size: int) -> tuple:
+    i = factors.info(core, sets, size)
+    ranked = _ranked_reference([*i.factors, i.prefix, i.suffix] + ([i.fixed] if i.fixed else []), size)
+    kept: list = []
+    for f in ranked:
+        if not any(any(all(k[o + j] <= f[j] for j in range(len(f))) for o in range(len(k) - len(f) + 1)) for k in kept):
+            kept.append(f)
+        if len(kept) == factors.MAX_FACTORS:
+            break
+    return tuple(kept)
+
+
+_VALUES = st.lists(st.sampled_from(["0", "1", "2", "3", "[1 2]", "[0 1 2 3]", "[^1]", "(2~1)", "1..3", "_"]),
+                   min_size=2, max_size=30).map(" ".join)
+
+
+@settings(max_examples=800, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(st.one_of(_PATTERNS, _VALUES), st.sampled_from(["", "", " ~1"]))
+def test_necessary_factors_are_the_reference_algebras(pattern, edits):
+    """The memoised ranking and the short cut for single keyframes one after the other
+    give the factors the plain algebra gives."""
+    atom = _compiled(pattern + edits)
+    if atom is None:
+        return
+    assert factors.necessary_factors(atom._core, atom._sets, atom._size) == \
+        _necessary_factors_reference(atom._core, atom._sets, atom._size), pattern

@@ -108,22 +108,26 @@ def _repeat(x: _Info, lo: int, hi: int | None) -> _Info:
     return _mk(None, prefix, suffix[-MAX_FACTOR_LEN:], x.factors + extra, x.min_len * lo)
 
 
+_LEAF_TYPES = frozenset((ast.Value, ast.Range, ast.Tolerance, ast.Set, ast.Any))
+
+
 def info(p: object, sets: dict, size: int) -> _Info:
     """Factor information of pattern node ``p``; ``sets`` maps single-keyframe nodes (by id)
     to their symbol sets."""
-    if isinstance(p, (ast.Value, ast.Range, ast.Tolerance, ast.Set, ast.Any)):
+    t = type(p)
+    if t in _LEAF_TYPES:
         return _leaf(sets[id(p)])
-    if isinstance(p, ast.Tagged):
-        return info(p.item, sets, size)
-    if isinstance(p, ast.Seq):
+    if t is ast.Repeat:
+        return _repeat(info(p.item, sets, size), p.min, p.max)
+    if t is ast.Seq:
         out = _EMPTY
         for it in p.items:
-            out = _concat(out, info(it, sets, size))
+            out = _concat(out, _leaf(sets[id(it)]) if type(it) in _LEAF_TYPES else info(it, sets, size))
         return out
-    if isinstance(p, ast.Alt):
+    if t is ast.Tagged:
+        return info(p.item, sets, size)
+    if t is ast.Alt:
         return _alt([info(o, sets, size) for o in p.options], size)
-    if isinstance(p, ast.Repeat):
-        return _repeat(info(p.item, sets, size), p.min, p.max)
     raise TypeError(p)
 
 
@@ -148,33 +152,77 @@ def _split_full(f: Factor, size: int) -> list:
     return out
 
 
+class _Logs(dict):
+    """symbol set -> ``_cost``'s term for it, worked out on first look-up."""
+
+    def __init__(self, size: int):
+        super().__init__()
+        self.size = size
+
+    def __missing__(self, s: frozenset) -> float:
+        out = self[s] = math.log(max(len(s), 1) / self.size)
+        return out
+
+
 def _ranked(fs: list, size: int) -> list:
-    seen, out = set(), []
+    """The factors ``fs`` cut at their full positions (``_split_full``), each once, most
+    selective first (``_cost``, then longer; ties in the order first seen). A query's
+    candidates repeat (a prefix is often the suffix and the fixed part) and share their sets,
+    so each candidate is cut once and each set's log is taken once."""
+    logs = _Logs(size)
+    cost = logs.__getitem__
+    tried, seen, out, keys = set(), set(), [], []
     for f in fs:
-        for g in _split_full(tuple(f), size):
+        f = tuple(f)
+        if not f or f in tried:
+            continue
+        tried.add(f)
+        for g in (_split_full(f, size) if max(map(len, f)) >= size else (f,)):
             if g not in seen:
                 seen.add(g)
                 out.append(g)
-    out.sort(key=lambda g: (_cost(g, size), -len(g)))
-    return out
+                keys.append((sum(map(cost, g)), -len(g)))  # ``_cost``'s terms, summed in the same order
+    order = sorted(range(len(out)), key=keys.__getitem__)
+    return [out[k] for k in order]
 
 
 def necessary_factors(core: object, sets: dict, size: int) -> tuple:
     """Up to ``MAX_FACTORS`` necessary factors of ``core``, most selective first."""
+    if type(core) is ast.Seq and len(core.items) <= MAX_FACTOR_LEN and all(type(x) in _LEAF_TYPES for x in core.items):
+        # single keyframes one after the other: the candidates are the sequence's prefixes
+        # and the sequence itself, which is the most selective (every set allows some
+        # symbol less than all, so each adds a negative cost) and holds them all
+        whole = tuple(sets[id(x)] for x in core.items)
+        if max(map(len, whole)) < size:
+            return (whole,)
+    return _general(core, sets, size)
+
+
+def _general(core: object, sets: dict, size: int) -> tuple:
+    """``necessary_factors`` by the algebra of ``info`` (the module docstring)."""
     i = info(core, sets, size)
     cands = [*i.factors, i.prefix, i.suffix] + ([i.fixed] if i.fixed else [])
     ranked = _ranked(cands, size)
     # drop factors contained in a kept one (a kept factor implies them)
     kept: list = []
     for f in ranked:
-        if not any(_contains(k, f) for k in kept):
+        for k in kept:
+            if _contains(k, f):
+                break
+        else:
             kept.append(f)
-        if len(kept) == MAX_FACTORS:
-            break
+            if len(kept) == MAX_FACTORS:
+                break
     return tuple(kept)
 
 
 def _contains(big: Factor, small: Factor) -> bool:
     """True when every occurrence of ``big`` holds an occurrence of ``small``."""
-    n, m = len(big), len(small)
-    return any(all(big[o + j] <= small[j] for j in range(m)) for o in range(n - m + 1))
+    m = len(small)
+    for o in range(len(big) - m + 1):
+        for j in range(m):
+            if not big[o + j] <= small[j]:
+                break
+        else:
+            return True
+    return False

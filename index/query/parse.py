@@ -351,96 +351,86 @@ class _Parser:
 #: the commonest queries, atoms ``KEY: e1 e2 ...`` joined by AND, maybe ``WITHIN t``, each
 #: element a value (a name or a whole number), a tolerance ``(c~e)`` or ``_``, maybe with one
 #: of ``+ * ?``, maybe followed by tags (``$a``, ``@$a``, ``@#3``, ``@0.5s``): read by
-#: ``_plain_query`` with one regex match per token and no recursive descent (the general
-#: parser was half of a short query's compile). Anything else, errors included, goes through
-#: the parser. Each alternative is one outer group (``lastgroup`` names the token).
+#: ``_plain_query`` from one ``findall`` and no recursive descent (the general parser was half
+#: of a short query's compile). Anything else, errors included, goes through the parser.
+#: Every token ends where the tokenizer would end it; the last alternative takes any other
+#: character, so the tokens cover the text (but trailing white space) and a text that is not
+#: plain shows one.
 _WORD = r"(?!(?:AND|OR|NOT|WITHIN)(?![A-Za-z0-9_.\-]))[A-Za-z][A-Za-z0-9_.\-]*"  # an identifier, not a keyword
-_ENDS = r"(?=[\s(]|\Z)"  # where the tokenizer would end the token too
+_ENDS = r"(?=[\s(]|\Z)"
 _FAST_TOKEN = re.compile(
-    rf"\s*(?:(?P<key>(?P<kname>{_WORD})\s*:(?!:))"
-    rf"|(?P<el>(?:(?P<name>{_WORD})|(?P<num>\d+)|\(\s*(?P<center>\d+)\s*~\s*(?P<eps>\d+)\s*\)|(?P<gap>_)(?![A-Za-z0-9]))"
-    rf"(?P<quant>[+*?]?){_ENDS})"
-    rf"|(?P<tag>(?P<sigil>\$|@\$)(?P<label>{_WORD}){_ENDS}|@\#(?P<kf>\d+){_ENDS}"
-    rf"|@(?P<t>\d+(?:\.\d+)?)(?P<tunit>ms|s){_ENDS})"
-    rf"|(?P<and>AND(?=\s))"
-    rf"|(?P<within>WITHIN\s+(?P<w>\d+(?:\.\d+)?)(?P<wunit>ms|s){_ENDS}))")
-_TRAILING = re.compile(r"\s*")
-_QUANT = {"": None, "+": (1, None), "*": (0, None), "?": (0, 1)}
+    rf"\s*(?:({_WORD})\s*:(?!:)"  # a key (first: a name followed by ':' is one)
+    rf"|(?:({_WORD})|(\d+)|\(\s*(\d+)\s*~\s*(\d+)\s*\)|(_)(?![A-Za-z0-9]))([+*?]?){_ENDS}"  # an element
+    rf"|(\$|@\$)({_WORD}){_ENDS}|@\#(\d+){_ENDS}|@(\d+(?:\.\d+)?)(ms|s){_ENDS}"  # tags
+    rf"|(AND)(?=\s)|WITHIN\s+(\d+(?:\.\d+)?)(ms|s){_ENDS}"
+    rf"|(\S))")
+_QUANT = {"+": (1, None), "*": (0, None), "?": (0, 1)}
 
 
 def _plain_query(text: str) -> ast.Query | None:
     """The tree of ``text`` when it is a plain query (see ``_FAST_TOKEN``), the same as the
-    parser's (tests/test_query_parse.py holds the two equal on random texts); None otherwise."""
+    parser's (tests/test_compile_fast.py holds the two equal on random texts); None otherwise.
+    Equal elements of the query share one node (nodes are values; ``validate`` and
+    ``compile`` key what they learn of a node by atom)."""
     atoms: list = []
-    key = None  # the current atom's key token, its items, the last item's tags
+    key = None  # the current atom's key, its items, the last item's tags
     items: list = []
     label, at = None, []
     within = None
-    pos, n = 0, len(text)
-    match, fast_match = _TRAILING.match, _FAST_TOKEN.match
-
-    def close_item():
-        if label is not None or at:
-            items[-1] = ast.Tagged(items[-1], label, tuple(at))
-
-    while True:
-        m = fast_match(text, pos)
-        if m is None:
-            if match(text, pos).end() != n:
+    nodes: dict = {}  # element token -> its node
+    for (kname, name, num, center, eps, gap, quant, sigil, lname, kf, t, tunit, and_, w, wunit,
+         other) in _FAST_TOKEN.findall(text):
+        if name or num or gap or center:  # an element
+            if key is None:
                 return None
-            break
-        pos = m.end()
-        kind = m.lastgroup
-        if kind == "el":
-            if key is None or within is not None:
-                return None
-            if items:
-                close_item()
+            if label is not None or at:
+                items[-1] = ast.Tagged(items[-1], label, tuple(at))
                 label, at = None, []
-            g = m.group
-            if g("name") is not None:
-                node = ast.Value(g("name"))
-            elif g("num") is not None:
-                node = ast.Value(int(g("num")))
-            elif g("gap") is not None:
-                node = ast.Any()
-            else:
-                node = ast.Tolerance(int(g("center")), int(g("eps")))
-            q = _QUANT[g("quant")]
-            items.append(node if q is None else ast.Repeat(node, *q))
-        elif kind == "tag":
-            if key is None or not items or within is not None:
+            tok = (name, num, center, eps, gap, quant)
+            node = nodes.get(tok)
+            if node is None:
+                node = (ast.Value(name) if name else ast.Value(int(num)) if num else ast.Any() if gap
+                        else ast.Tolerance(int(center), int(eps)))
+                if quant:
+                    node = ast.Repeat(node, *_QUANT[quant])
+                nodes[tok] = node
+            items.append(node)
+        elif sigil or kf or t:  # a tag of the last element
+            if key is None or not items:
                 return None
-            g = m.group
-            if g("sigil") == "$":
+            if sigil == "$":
                 if label is not None:
                     return None  # the parser's error: at most one label
-                label = g("label")
-            elif g("sigil") is not None:
-                at.append(ast.AtLabel(g("label")))
-            elif g("kf") is not None:
-                at.append(ast.AtKeyframe(int(g("kf"))))
+                label = lname
+            elif sigil:
+                at.append(ast.AtLabel(lname))
+            elif kf:
+                at.append(ast.AtKeyframe(int(kf)))
             else:
-                v = float(g("t"))
-                at.append(ast.AtTime(v / 1000.0 if g("tunit") == "ms" else v))
-        elif kind == "key":
+                v = float(t)
+                at.append(ast.AtTime(v / 1000.0 if tunit == "ms" else v))
+        elif kname:
             if key is not None or within is not None:
                 return None  # two atoms without AND between them, or one after WITHIN
-            key, items = m.group("kname"), []
-        else:  # AND or WITHIN: the atom so far is complete
-            if key is None or not items or within is not None:
+            key, items = kname, []
+        elif and_ or w:  # the atom so far is complete
+            if key is None or not items:
                 return None
-            close_item()
-            label, at = None, []
+            if label is not None or at:
+                items[-1] = ast.Tagged(items[-1], label, tuple(at))
+                label, at = None, []
             atoms.append(ast.Atom(key, items[0] if len(items) == 1 else ast.Seq(tuple(items)), 0))
             key = None
-            if kind == "within":
-                v = float(m.group("w"))
-                within = v / 1000.0 if m.group("wunit") == "ms" else v
+            if w:
+                v = float(w)
+                within = v / 1000.0 if wunit == "ms" else v
+        else:
+            return None  # ``other``: not a plain query
     if within is None:
         if key is None or not items:
             return None
-        close_item()
+        if label is not None or at:
+            items[-1] = ast.Tagged(items[-1], label, tuple(at))
         atoms.append(ast.Atom(key, items[0] if len(items) == 1 else ast.Seq(tuple(items)), 0))
     return ast.Query(atoms[0] if len(atoms) == 1 else ast.And(tuple(atoms)), within)
 
