@@ -418,3 +418,35 @@ def test_motion_of_is_a_search_of_the_run_offsets(sizes, picks, ordered):
     if ordered:
         pos = np.sort(pos)
     assert np.array_equal(motion_of(run_offsets, pos), np.searchsorted(run_offsets, pos, side="right") - 1)
+
+
+@settings(deadline=None, max_examples=80)
+@given(_runs, st.integers(1, 4), st.sampled_from([-1, 1, 2, 3, 5]), st.data())
+def test_run_keyframes_are_the_places_that_end_with_their_run(runs, least, most, data):
+    """``walk.run_keyframes``: of each run given, the keyframes from which at least ``least``
+    and at most ``most`` keyframes are left in the run, in order (a plain loop's answer)."""
+    from index.query.walk import run_keyframes
+
+    symbols = np.array([v for v, n in runs for _ in range(n)], dtype=np.int16)
+    ra = RunArrays.from_symbols(symbols, np.array([0, len(symbols)]), np.zeros(len(symbols)), SIZE)
+    n_runs = len(ra.sym) - 1  # (the last position is the motion's separator)
+    picked = np.array(sorted(data.draw(st.sets(st.integers(0, n_runs - 1)))), dtype=np.int64)
+    pos, rr, mo = run_keyframes(ra.start, picked, picked * 0 + 7, least, most)
+    want = [(x, r) for r in picked.tolist() for x in range(int(ra.start[r]), int(ra.start[r + 1]))
+            if least <= int(ra.start[r + 1]) - x and (most < 0 or int(ra.start[r + 1]) - x <= most)]
+    assert list(zip(pos.tolist(), rr.tolist())) == want
+    assert (mo == 7).all()
+
+
+@pytest.mark.parametrize("query,factor,span", [
+    ("k: 1+ 2+ 3+", (1, 2, 3), (1, -1)),
+    ("k: 1 1 2 3 3", (1, 2, 3), (2, 2)),
+    ("k: 1{1,2} 1 2", (1, 2), (2, 3)),
+    ("k: 1 1+ 2", (1, 2), (2, -1)),
+    ("k: 2{2,3}", (2,), (1, -1)),  # one value: anywhere in its run
+    ("k: 1+ [1 2] 3", None, (1, -1)),  # a set of two values: not single values
+])
+def test_run_factor_and_lead_span_of_a_piece(query, factor, span):
+    piece = compile_query(query, SMALL).atoms[0].chain.pieces[0]
+    assert piece.run_factor == (None if factor is None else tuple(frozenset({v}) for v in factor))
+    assert piece.lead_span == span

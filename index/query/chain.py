@@ -124,10 +124,11 @@ class Piece:
         """(least, most) keyframes the elements of the first value take together when the
         piece goes on to another value (``run_factor`` of two runs or more): they must end
         where their run ends, so a match starts that many keyframes before the end of its
-        first run; most -1: unbounded (from the run's start). (0, -1) otherwise: anywhere."""
+        first run; most -1: unbounded (from the run's start). (1, -1) otherwise: anywhere in
+        the run."""
         f = self.run_factor
         if f is None or len(f) < 2:
-            return 0, -1
+            return 1, -1
         lo = hi = 0
         for e in self.elements:
             if e.symbols != f[0]:

@@ -493,7 +493,7 @@ def set_runs(run_offsets, sym, start, lut, motions, unbounded):  # pragma: no co
 @njit(cache=True, nogil=True)
 def run_keyframes(start, runs, motions, least, most):  # pragma: no cover - compiled
     """The keyframes of the runs ``runs`` (sorted int64, of ``motions``) that lie at least
-    ``least`` and at most ``most`` (-1: any number) keyframes before their run's end:
+    ``least`` (>= 1) and at most ``most`` (-1: any number) keyframes before their run's end:
     (keyframes, their runs, their motions), int64, in order; ``set_runs`` for a bounded
     first element, over the runs given instead of a set's runs in some motions, without the
     places from which the first value's elements cannot end with the run
@@ -623,7 +623,7 @@ def warm_up(kinds=None) -> None:
     one = np.zeros(1, dtype=np.int64)
     start = np.array([0, 1, 1], dtype=np.int32)
     greedy_rows(one, one, one, one)
-    run_keyframes(start, one, one, 0, -1)  # (run starts are built in memory: always int32, writable)
+    run_keyframes(start, one, one, 1, -1)  # (run starts are built in memory: always int32, writable)
     ro = np.zeros(1, dtype=np.int32)
     ro.flags.writeable = False  # a view of the memory-mapped suffix array
     for dt, sdt, writable in kinds:
