@@ -33,7 +33,10 @@ as JSON documents, run after the first search with every cache of the index empt
 caches stay warm, so it can come out below "p50"); "json ratio" is re2 against it. "cold" is a query's first run, "warm" its second (compile and
 candidate caches hit); "lookup" is the index's own part alone (trie walks and candidate sets,
 uncached), the rest is the query package's compile and exact matcher, whose cost follows the
-results. Baseline: each atom's google-re2 pattern (``CompiledAtomic.re2_text``, gaps kept
+results. Order: every query's index runs back to back (as a resident server answers queries), then
+every query's re2 scan (``--interleave``: each scan right after its query's index runs, which
+leaves the index's next query with cold CPU caches, ~0.1 ms more for the small classes).
+Baseline: each atom's google-re2 pattern (``CompiledAtomic.re2_text``, gaps kept
 inside a motion) scanned with ``finditer`` over the key's whole byte buffer (one byte per
 keyframe, 0xFF between motions), match positions mapped to motions; composites scan once
 per key and intersect the motion sets (a cheaper merge than the index's Eq. 19 join).
@@ -288,7 +291,8 @@ class Re2Baseline:
 
 # -- one size ------------------------------------------------------------------------------
 
-def bench(hours: float, base: dict, alphabets: dict, queries, workdir: Path, seed: int) -> dict:
+def bench(hours: float, base: dict, alphabets: dict, queries, workdir: Path, seed: int,
+          interleave: bool = False) -> dict:
     from index.build import build_index_arrays
     from index.engine import open_index, query_candidates
     from index.query import compile_query
@@ -327,7 +331,7 @@ def bench(hours: float, base: dict, alphabets: dict, queries, workdir: Path, see
             page = None
         return time.perf_counter() - t, page
 
-    for cls, q in queries:
+    def index_side(cls, q):
         cold, page = timed(ix.search, q)
         t = time.perf_counter()
         if page is not None:
@@ -341,21 +345,32 @@ def bench(hours: float, base: dict, alphabets: dict, queries, workdir: Path, see
         t = time.perf_counter()
         query_candidates(compiled, ix.source)
         lookup = time.perf_counter() - t
-        pats = baseline.compile(compiled)
-        t = time.perf_counter()
-        got = baseline.run(pats)
-        re2_s = time.perf_counter() - t
         d = times[cls]
         d["cold"].append(cold)
         d["read"].append(read)
         d["json"].append(as_json)
         d["warm"].append(warm)
         d["lookup"].append(lookup)
-        d["re2"].append(re2_s)
         d["timeouts"].append(page is None)
-        if page is not None:
-            d["total"].append(page.total)
-            d["agree"].append({r.motion_id for r in page.results} <= got)  # index motions are re2's too
+        return compiled, (None if page is None else (page.total, {r.motion_id for r in page.results}))
+
+    def re2_side(cls, compiled, answer):
+        pats = baseline.compile(compiled)
+        t = time.perf_counter()
+        got = baseline.run(pats)
+        d = times[cls]
+        d["re2"].append(time.perf_counter() - t)
+        if answer is not None:
+            d["total"].append(answer[0])
+            d["agree"].append(answer[1] <= got)  # index motions are re2's too
+
+    if interleave:  # each query's scan right after its index runs (evicting their working set)
+        for cls, q in queries:
+            re2_side(cls, *index_side(cls, q))
+    else:  # every index query back to back, as a server answers them; then every scan
+        done = [(cls, *index_side(cls, q)) for cls, q in queries]
+        for cls, compiled, answer in done:
+            re2_side(cls, compiled, answer)
     ix.close()
     return {"hours": real_h, "motions": n_motions, "keyframes": n_kf, "gen_s": gen_s, "build_s": build_s,
             "load_s": load_s, "warm_s": warm_s, "bytes_per_key": float(np.mean(per_key)), "shared_bytes": info["shared_bytes"],
@@ -376,7 +391,7 @@ def report(r: dict) -> None:
     print(f"   index {r['bytes_per_key'] / 1e6:.2f} MB per key = {r['bytes_per_key_per_35h'] / 1e6:.2f} MB per key "
           f"per 35 h (+ {r['shared_bytes'] / 1e6:.1f} MB keyframe times/frames shared by all keys)")
     print("   p50/p99: Index.search cold, the page's Result objects not made (+read: making them); "
-          "json: Index.search_json with compile and candidate caches emptied, the complete page as a server sends it")
+          "json: Index.search_json with every cache of the index emptied, the complete page as a server sends it")
     print(f"   {'class':8} {'n':>3} {'p50 ms':>8} {'p99 ms':>8} {'+read':>6} {'json p50':>8} {'json p99':>8} "
           f"{'warm p50':>9} {'lookup':>7} {'re2 p50':>8} {'re2 p99':>8} "
           f"{'ratio p50':>9} {'json ratio':>10} {'results p50':>11} {'subset':>6} {'timeouts':>8}")
@@ -402,6 +417,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--workdir", default=None, help="where to build the indexes (default: a temp dir, removed)")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    ap.add_argument("--interleave", action="store_true",
+                    help="scan each query with re2 right after its index runs (the order before Dec 14 2026; "
+                         "the scan evicts the index's working set from the CPU caches)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     if not DATA.is_dir():
@@ -421,7 +439,7 @@ def main(argv=None) -> int:
               f"{len(queries)} queries ({args.queries} per class); keys {', '.join(KEYS)}")
         results = []
         for h in hours:
-            r = bench(h, base, alphabets, queries, workdir, args.seed)
+            r = bench(h, base, alphabets, queries, workdir, args.seed, args.interleave)
             report(r)
             results.append(r)
             shutil.rmtree(workdir / f"idx-{h:g}h", ignore_errors=True)
