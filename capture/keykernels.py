@@ -72,17 +72,42 @@ def _bands_into(run_value, run_start, run_end, runs, tol, min_run, low, high, st
     return k
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _key_slice(offsets, p, first, last):  # pragma: no cover (compiled)
+    """Where key ``p``'s ``symbols[first:last + 1]`` lies in the packed symbols: ``(start, count)``
+    (Python's slice of a key shorter than the span)."""
+    size = offsets[p + 1] - offsets[p]
+    a = min(first, size)
+    return offsets[p] + a, max(min(last + 1, size) - a, 0)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _segment_buffers(width):  # pragma: no cover (compiled)
+    """Runs (value, start, end) and segments (low, high, start, end) of up to ``width`` keyframes."""
+    return (np.empty(width, dtype=np.int64), np.empty(width, dtype=np.int64), np.empty(width, dtype=np.int64),
+            np.empty(width, dtype=np.int64), np.empty(width, dtype=np.int64), np.empty(width, dtype=np.int64),
+            np.empty(width, dtype=np.int64))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _rarest_start(scores, segs, max_segments, cum):  # pragma: no cover (compiled)
+    """``capture.querybuild.choose_window``'s start over ``segs > max_segments`` scores: the
+    window with the largest sum (cumulated in ``cum``, ``[segs + 1]``), the earliest of equal ones."""
+    cum[0] = 0.0
+    for j in range(segs):
+        cum[j + 1] = cum[j] + scores[j]
+    best, w0 = cum[max_segments] - cum[0], 0
+    for j in range(1, segs - max_segments + 1):
+        v = cum[j + max_segments] - cum[j]
+        if v > best:
+            best, w0 = v, j
+    return w0
+
+
 @njit(cache=True, nogil=True)
 def _segment_arrays(symbols, tol, min_run):  # pragma: no cover (compiled; tested against the lists)
     m = len(symbols)
-    w = max(m, 1)
-    run_value = np.empty(w, dtype=np.int64)
-    run_start = np.empty(w, dtype=np.int64)
-    run_end = np.empty(w, dtype=np.int64)
-    low = np.empty(w, dtype=np.int64)
-    high = np.empty(w, dtype=np.int64)
-    start = np.empty(w, dtype=np.int64)
-    end = np.empty(w, dtype=np.int64)
+    run_value, run_start, run_end, low, high, start, end = _segment_buffers(max(m, 1))
     runs = _runs_into(symbols, 0, m, run_value, run_start, run_end)
     segs = _bands_into(run_value, run_start, run_end, runs, tol, min_run, low, high, start, end)
     return low[:segs], high[:segs], start[:segs], end[:segs]
@@ -108,26 +133,17 @@ def score_packed(symbols, offsets, rows, first, last, tolerance, robust, bits_of
     out_bits = np.zeros(n)
     out_segs = np.zeros(n, dtype=np.int64)
     width = max(last + 1 - first, 1)
-    run_value = np.empty(width, dtype=np.int64)
-    run_start = np.empty(width, dtype=np.int64)
-    run_end = np.empty(width, dtype=np.int64)
-    low = np.empty(width, dtype=np.int64)
-    high = np.empty(width, dtype=np.int64)
-    start = np.empty(width, dtype=np.int64)
-    end = np.empty(width, dtype=np.int64)
+    run_value, run_start, run_end, low, high, start, end = _segment_buffers(width)
     seg_bits = np.empty(width)
     cum = np.empty(width + 1)
     for p in range(n):
         r = rows[p]
         if r < 0:
             continue
-        base = offsets[p]
-        size = offsets[p + 1] - base
-        a = min(first, size)
-        m = max(min(last + 1, size) - a, 0)  # symbols[first:last + 1]
+        at, m = _key_slice(offsets, p, first, last)
         if m == 0:
             continue
-        runs = _runs_into(symbols, base + a, m, run_value, run_start, run_end)
+        runs = _runs_into(symbols, at, m, run_value, run_start, run_end)
         out_segs[p] = runs
         if runs < min_segments and not single:
             continue
@@ -158,15 +174,8 @@ def score_packed(symbols, offsets, rows, first, last, tolerance, robust, bits_of
             else:
                 seg_bits[j] = 1.0
         w0, w1 = 0, segs
-        if segs > max_segments:  # choose_window: the largest sum, the earliest of equal ones
-            cum[0] = 0.0
-            for j in range(segs):
-                cum[j + 1] = cum[j] + seg_bits[j]
-            best = cum[max_segments] - cum[0]
-            for j in range(1, segs - max_segments + 1):
-                v = cum[j + max_segments] - cum[j]
-                if v > best:
-                    best, w0 = v, j
+        if segs > max_segments:  # choose_window
+            w0 = _rarest_start(seg_bits, segs, max_segments, cum)
             w1 = w0 + max_segments
         info = 0.0
         if rarest and has_stats:
@@ -193,13 +202,10 @@ def pick_packed(symbols, offsets, candidates, first, last, n_keys,
     for c in candidates:
         if count >= n_keys:
             break
-        ca = offsets[c] + min(first, offsets[c + 1] - offsets[c])
-        cm = max(min(last + 1, offsets[c + 1] - offsets[c]) - min(first, offsets[c + 1] - offsets[c]), 0)
+        ca, cm = _key_slice(offsets, c, first, last)
         redundant = False
         for j in range(count):
-            d = chosen[j]
-            da = offsets[d] + min(first, offsets[d + 1] - offsets[d])
-            dm = max(min(last + 1, offsets[d + 1] - offsets[d]) - min(first, offsets[d + 1] - offsets[d]), 0)
+            da, dm = _key_slice(offsets, chosen[j], first, last)
             union = 0
             both = 0
             for i in range(1, min(cm, dm)):
@@ -214,3 +220,236 @@ def pick_packed(symbols, offsets, candidates, first, last, n_keys,
             chosen[count] = c
             count += 1
     return chosen[:count]
+
+
+@njit(cache=True, nogil=True)
+def packed_span(symbols, offsets, stillness):  # pragma: no cover (compiled; tested through active_span)
+    """``capture.querybuild.active_span`` over packed symbols: ``(first, last)``."""
+    keys = len(offsets) - 1
+    present, n = 0, -1
+    for k in range(keys):
+        size = offsets[k + 1] - offsets[k]
+        if size > 0:
+            present += 1
+            if n < 0 or size < n:
+                n = size
+    if present == 0:
+        return 0, -1
+    if n < 2:
+        return 0, n - 1
+    first, last = -1, -1
+    for i in range(1, n):
+        changed = 0
+        for k in range(keys):
+            a = offsets[k]
+            if offsets[k + 1] > a and symbols[a + i] != symbols[a + i - 1]:
+                changed += 1
+        # the share as numpy's mean of booleans computes it (an exact count over the key count)
+        if changed / present >= stillness:
+            if first < 0:
+                first = i - 1
+            last = i - 1
+    if first < 0:
+        return 0, n - 1
+    return first, last + 1
+
+
+@njit(cache=True, nogil=True)
+def typical_start(centres, scores, max_segments):  # pragma: no cover (compiled; tested against typical_window)
+    """``capture.querybuild.typical_window``'s start over ``n > max_segments`` segments: the
+    most frequent window of centres, then the rarer one (larger sum of scores), then the
+    earliest."""
+    n = len(centres)
+    grams = n - max_segments + 1
+    cum = np.zeros(n + 1)
+    for i in range(n):
+        cum[i + 1] = cum[i] + scores[i]
+    best, best_count, best_sum = 0, -1, 0.0
+    for i in range(grams):
+        count = 0
+        for j in range(grams):
+            same = True
+            for t in range(max_segments):
+                if centres[i + t] != centres[j + t]:
+                    same = False
+                    break
+            count += same
+        total = cum[i + max_segments] - cum[i]
+        # the most frequent window, then the rarer one, then the earliest (typical_window's key)
+        if count > best_count or (count == best_count and total > best_sum):
+            best, best_count, best_sum = i, count, total
+    return best
+
+
+@njit(cache=True, nogil=True)
+def plan_packed(symbols, offsets, rows, stillness, key_ints, robust, tables, table_offsets, min_segments,
+                single, single_bits, select_min_run, min_run, max_segments, has_stats, rarest, n_keys,
+                max_overlap, min_share, typical, one_sided):  # pragma: no cover (compiled; tested against the plain path)
+    """The whole of ``capture.querybuild.plan_performance``'s key selection and atom
+    segmentation in one call, over packed symbols (``pack_symbols``; position ``p`` has table
+    row ``rows[p]``, -1 without an alphabet): the active span (:func:`packed_span`), the key
+    scores (:func:`score_packed`, again with ``min_run`` alone when nothing lasting varies),
+    their order (score down, then name: ``key_ints[r, 1]``), the redundancy test
+    (:func:`pick_packed`), the fill-up and the ``min_share`` cut of ``select_keys``; then per
+    chosen key its segments (``min_run``), their rarity (``tables[2]``: the atom's table), the
+    one-segment test, the window (typical or the rarest) and its one-sided mirror.
+
+    Per row ``r``: ``key_ints[r]`` = (tolerance, name rank, mirror row, own row, still symbol;
+    mirror row -1: no mirror test, -2: the plain ``one_sided_mirror`` decides); ``robust[r]``;
+    ``tables[0..2]`` (window bits, single-band bits, atom rarities) at
+    ``table_offsets[r]:table_offsets[r + 1]``.
+
+    Returns ``(out, first, last, ok)``: ``ok`` False where only the plain path applies (a
+    symbol outside its table while scoring); else int64 ``out[chosen, 4 + 2 * max_segments]``
+    per chosen key, best first: its position, status (0: no atom, 1: an atom, 2: build it the
+    plain way), the window's segment count, the mirror's position (-1 none), then the
+    window's lows and highs."""
+    first, last = packed_span(symbols, offsets, stillness)
+    n = len(rows)
+    tol = np.ascontiguousarray(key_ints[:, 0])
+    width = 4 + 2 * max_segments
+    bits, segments, ok = score_packed(symbols, offsets, rows, first, last, tol, robust, table_offsets, tables[0],
+                                      tables[1], min_segments, single, single_bits, max(min_run, select_min_run),
+                                      max_segments, has_stats, rarest)
+    if not ok:
+        return np.zeros((0, width), dtype=np.int64), first, last, False
+    if select_min_run > 1:
+        any_bits = False
+        for p in range(n):
+            if bits[p] > 0:
+                any_bits = True
+        if not any_bits:  # no key varies over lasting segments: every segment counts
+            bits, segments, ok = score_packed(symbols, offsets, rows, first, last, tol, robust, table_offsets,
+                                              tables[0], tables[1], min_segments, single, single_bits,
+                                              max(min_run, 1), max_segments, has_stats, rarest)
+            if not ok:
+                return np.zeros((0, width), dtype=np.int64), first, last, False
+    # the scored positions, best first (ties: name order); insertion sort, a few dozen keys
+    order = np.empty(n, dtype=np.int64)
+    scored = 0
+    for p in range(n):
+        if rows[p] < 0:
+            continue
+        j = scored
+        while j > 0:
+            q = order[j - 1]
+            if bits[q] > bits[p] or (bits[q] == bits[p] and key_ints[rows[q], 1] < key_ints[rows[p], 1]):
+                break
+            order[j] = q
+            j -= 1
+        order[j] = p
+        scored += 1
+    useful_n = 0
+    for i in range(scored):
+        if bits[order[i]] > 0:
+            useful_n += 1
+    if useful_n > 0:
+        useful = np.empty(useful_n, dtype=np.int64)
+        k = 0
+        for i in range(scored):
+            if bits[order[i]] > 0:
+                useful[k] = order[i]
+                k += 1
+    else:
+        useful = order[:min(max(n_keys, 0), scored)].copy()
+    picked = pick_packed(symbols, offsets, useful, first, last, n_keys, max_overlap)
+    chosen = np.empty(max(min(n_keys, len(useful)), len(picked)), dtype=np.int64)
+    count = len(picked)
+    chosen[:count] = picked
+    for cand in useful:  # fill up when redundancy removed too many
+        if count == n_keys:
+            break
+        seen = False
+        for j in range(count):
+            if chosen[j] == cand:
+                seen = True
+        if not seen:
+            chosen[count] = cand
+            count += 1
+    kept = min(count, 2)
+    if count > 2:
+        best = bits[chosen[0]]
+        for j in range(2, count):
+            if bits[chosen[j]] >= min_share * best:
+                chosen[kept] = chosen[j]
+                kept += 1
+    out = np.zeros((kept, width), dtype=np.int64)
+    pos_of_row = np.full(len(robust), -1, dtype=np.int64)
+    for p in range(n):
+        if rows[p] >= 0:
+            pos_of_row[rows[p]] = p
+    span_w = max(last + 1 - first, 1)
+    run_value, run_start, run_end, low, high, start, end = _segment_buffers(span_w)
+    scores = np.empty(span_w)
+    for i in range(kept):
+        p = chosen[i]
+        r = rows[p]
+        out[i, 0] = p
+        out[i, 3] = -1
+        at, m = _key_slice(offsets, p, first, last)
+        if m == 0:
+            continue  # no atom
+        t = key_ints[r, 0]
+        runs = _runs_into(symbols, at, m, run_value, run_start, run_end)
+        segs = _bands_into(run_value, run_start, run_end, runs, t, min_run, low, high, start, end)
+        t0 = table_offsets[r]
+        t_size = table_offsets[r + 1] - t0
+        inside = True
+        for j in range(segs):
+            if has_stats:
+                c = (low[j] + high[j]) // 2
+                if c < 0 or c >= t_size:
+                    inside = False
+                    break
+                scores[j] = tables[2, t0 + c]
+            else:
+                scores[j] = 1.0
+        if not inside:  # a symbol outside its alphabet: the plain build_atom
+            out[i, 1] = 2
+            continue
+        if segs < min_segments and not (segs == 1 and has_stats and min_segments > 1 and scores[0] >= single_bits):
+            continue  # no atom
+        w0, w1 = 0, segs
+        if segs > max_segments:
+            if typical:
+                centres = np.empty(segs, dtype=np.int64)
+                for j in range(segs):
+                    centres[j] = (low[j] + high[j]) // 2
+                w0 = typical_start(centres, scores[:segs], max_segments)
+            else:  # choose_window
+                w0 = _rarest_start(scores, segs, max_segments, np.empty(segs + 1))
+            w1 = w0 + max_segments
+        out[i, 1] = 1
+        out[i, 2] = w1 - w0
+        for j in range(w0, w1):
+            out[i, 4 + j - w0] = low[j]
+            out[i, 4 + max_segments + j - w0] = high[j]
+        if not one_sided:
+            continue
+        mr = key_ints[r, 2]
+        if mr == -2:  # the plain one_sided_mirror decides
+            out[i, 1] = 2
+            continue
+        if mr < 0:
+            continue
+        mp, op = pos_of_row[mr], pos_of_row[key_ints[r, 3]]
+        if mp < 0 or op < 0:
+            continue
+        still = key_ints[r, 4]
+        ma, mm = _key_slice(offsets, mp, first, last)
+        oa, om = _key_slice(offsets, op, first, last)
+        if mm == 0:
+            continue
+        all_still = True
+        for j in range(mm):
+            if symbols[ma + j] != still:
+                all_still = False
+                break
+        own_moves = False
+        for j in range(om):
+            if symbols[oa + j] != still:
+                own_moves = True
+                break
+        if all_still and own_moves:
+            out[i, 3] = mp
+    return out, first, last, True

@@ -21,13 +21,16 @@ i.e. the keys that vary most win. ``motionkeys perform`` calls :func:`select_key
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
 
-from capture.keykernels import pick_packed, score_packed
+from capture.keykernels import pick_packed, plan_packed, score_packed
 from capture.querybuild import (
+    _LIMB,
+    STILL,
     QueryParams,
     active_span,
     pack_symbols,
@@ -336,7 +339,11 @@ class _SelectTable:
     (ties in score go to the name). bits, single_bits: float64, per key its
     ``KeyStats.centre_surprisals`` for a window's segments (all at once, as the plain loop
     computes them) and for a single band (one by one, likewise); ones without statistics;
-    key ``r`` at ``[offsets[r]:offsets[r + 1]]``."""
+    key ``r`` at ``[offsets[r]:offsets[r + 1]]``. For the compiled plan
+    (``capture.keykernels.plan_packed``): plan_ints, int64 ``[keys, 5]``, per key its
+    tolerance, rank, one-sided mirror (:func:`_mirror_rows`: mirror row, own row, still
+    symbol); plan_tables, float64 ``[3, total]``: bits, single_bits and the atoms' segment
+    rarities (``capture.querybuild._segment_rarities``' table)."""
 
     alphabets: dict
     row: dict[str, int]
@@ -346,6 +353,8 @@ class _SelectTable:
     offsets: np.ndarray
     bits: np.ndarray
     single_bits: np.ndarray
+    plan_ints: np.ndarray
+    plan_tables: np.ndarray
     rows_of: dict = field(default_factory=dict, compare=False, repr=False)
 
     def rows(self, names: tuple[str, ...]) -> np.ndarray:
@@ -384,13 +393,74 @@ def _select_table(alphabets: dict[str, Alphabet], stats: KeyStats | None, tolera
     np.cumsum(sizes, out=offsets[1:])
     rank = np.empty(len(keys), dtype=np.int64)
     rank[sorted(range(len(keys)), key=keys.__getitem__)] = np.arange(len(keys))
-    table = _SelectTable(alphabets, {k: i for i, k in enumerate(keys)}, np.asarray(tols, dtype=np.int64),
+    if stats is None:
+        atoms = tables
+    else:
+        atoms = [stats.centre_surprisals(k, t, n, clamp=True, one_by_one=True) for k, t, n in zip(keys, tols, sizes)]
+    row = {k: i for i, k in enumerate(keys)}
+    bits = np.concatenate(tables) if tables else np.zeros(0)
+    single_bits = np.concatenate(singles) if singles else np.zeros(0)
+    plan_ints = np.zeros((len(keys), 5), dtype=np.int64)
+    plan_ints[:, 0] = tols
+    plan_ints[:, 1] = rank
+    plan_ints[:, 2:] = [_mirror_rows(k, alphabets, row) for k in keys] if keys else np.zeros((0, 3))
+    plan_tables = np.stack([bits, single_bits, np.concatenate(atoms) if atoms else np.zeros(0)])
+    table = _SelectTable(alphabets, row, np.asarray(tols, dtype=np.int64),
                          np.array([robustness(stats, k) for k in keys], dtype=np.float64), rank, offsets,
-                         np.concatenate(tables) if tables else np.zeros(0),
-                         np.concatenate(singles) if singles else np.zeros(0))
+                         bits, single_bits, plan_ints, plan_tables)
     if stats is not None:
         stats._memo[memo_key] = table
     return table
+
+
+def _mirror_rows(key: str, alphabets: dict[str, Alphabet], row: dict[str, int]) -> tuple[int, int, int]:
+    """``(mirror row, own row, still symbol)`` of ``capture.querybuild.one_sided_mirror``'s test
+    for ``key``, from its name and the alphabets alone: mirror row -1 where it can never hold
+    (not a limb's key, no such mirror key, no still symbol), -2 where the plain test must
+    decide (the own action key has no alphabet, yet a performance may hold it)."""
+    _, _, rest = key.partition(".")
+    side, _, part = rest.partition("_")
+    limb = _LIMB.get(part.split(".")[0]) if side in ("left", "right") else None
+    if limb is None:
+        return -1, -1, -1
+    other = "right" if side == "left" else "left"
+    mirror, own = f"action.{other}_{limb}", f"action.{side}_{limb}"
+    names = alphabets[mirror].names if mirror in alphabets else None
+    if names is None or STILL not in names:
+        return -1, -1, -1
+    if own not in row:
+        return -2, -1, -1
+    return row[mirror], row[own], names.index(STILL)
+
+
+def plan_keys(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet], *,
+              stats: KeyStats | None = None, params: QueryParams | None = None, n_keys: int = 3,
+              packed: tuple[np.ndarray, np.ndarray] | None = None):
+    """``capture.querybuild.plan_performance``'s compiled half with automatic keys (one call of
+    ``capture.keykernels.plan_packed``): :func:`select_keys` with its defaults over the active
+    span, then per chosen key its atom's segments, window and one-sided mirror.
+
+    Returns ``(names, planned, span)``: ``names`` the sequences' keys (dict order),
+    ``planned`` the kernel's int64 rows (``plan_packed``), ``span`` the active span; None where
+    only the step-by-step path applies (fewer than one key asked, no window, a symbol outside
+    its table while scoring, or debug logging on: the plain path logs its choice)."""
+    p = params or QueryParams()
+    if n_keys < 1 or p.max_segments < 1 or log.isEnabledFor(logging.DEBUG):
+        return None
+    if packed is None:
+        packed = pack_symbols(sequences)
+    table = _select_table(alphabets, stats, p.tolerance)
+    names = tuple(sequences)
+    single = stats is not None and p.min_segments > 1 and math.isfinite(p.single_bits)
+    symbols, offsets = packed
+    planned, first, last, ok = plan_packed(
+        symbols, offsets, table.rows(names), float(p.stillness), table.plan_ints, table.robust, table.plan_tables,
+        table.offsets, int(p.min_segments), single, float(p.single_bits), SELECT_MIN_RUN, int(p.min_run),
+        int(p.max_segments), stats is not None, True, int(n_keys), MAX_OVERLAP, MIN_SHARE, p.window == "typical",
+        bool(p.one_sided))
+    if not ok:
+        return None
+    return names, planned, (int(first), int(last))
 
 
 def _scores(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet], stats: KeyStats | None,
@@ -427,10 +497,13 @@ def _changes(seq: KeySequence, span: tuple[int, int]) -> np.ndarray:
 #: keys after the first two join only with at least this share of the best key's information
 MIN_SHARE = 0.7
 
+#: a candidate whose symbol changes coincide with a chosen key's for more than this share is redundant
+MAX_OVERLAP = 0.8
+
 
 def select_keys(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet], *,
                 stats: KeyStats | None = None, params: QueryParams | None = None,
-                n_keys: int = 3, max_overlap: float = 0.8, method: str = "rarest",
+                n_keys: int = 3, max_overlap: float = MAX_OVERLAP, method: str = "rarest",
                 select_min_run: int = SELECT_MIN_RUN, min_share: float = MIN_SHARE,
                 span: tuple[int, int] | None = None,
                 packed: tuple[np.ndarray, np.ndarray] | None = None) -> list[str]:
@@ -482,7 +555,7 @@ def select_keys(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet
 
 def _select_keys_python(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet], *,
                         stats: KeyStats | None = None, params: QueryParams | None = None,
-                        n_keys: int = 3, max_overlap: float = 0.8, method: str = "rarest",
+                        n_keys: int = 3, max_overlap: float = MAX_OVERLAP, method: str = "rarest",
                         select_min_run: int = SELECT_MIN_RUN, min_share: float = MIN_SHARE,
                         span: tuple[int, int] | None = None) -> list[str]:
     """:func:`select_keys` as plain loops over :func:`_score_keys_python` (the "kl" method, odd

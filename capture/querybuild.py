@@ -30,9 +30,10 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-from numba import njit
 
+from capture.keykernels import packed_span as _packed_span
 from capture.keykernels import segment_arrays
+from capture.keykernels import typical_start as _typical_window
 from index import fuse as _fuse
 from index.fuse import LENGTH_ALPHA, fuse_results  # noqa: F401  (re-exported: the fusion lives in index.fuse)
 from keys.alphabet import Alphabet
@@ -175,37 +176,6 @@ def pack_symbols(sequences: dict[str, KeySequence]) -> tuple[np.ndarray, np.ndar
     return np.concatenate(seqs), offsets
 
 
-@njit(cache=True, nogil=True)
-def _packed_span(symbols, offsets, stillness):  # pragma: no cover (compiled; tested through active_span)
-    keys = len(offsets) - 1
-    present, n = 0, -1
-    for k in range(keys):
-        size = offsets[k + 1] - offsets[k]
-        if size > 0:
-            present += 1
-            if n < 0 or size < n:
-                n = size
-    if present == 0:
-        return 0, -1
-    if n < 2:
-        return 0, n - 1
-    first, last = -1, -1
-    for i in range(1, n):
-        changed = 0
-        for k in range(keys):
-            a = offsets[k]
-            if offsets[k + 1] > a and symbols[a + i] != symbols[a + i - 1]:
-                changed += 1
-        # the share as numpy's mean of booleans computes it (an exact count over the key count)
-        if changed / present >= stillness:
-            if first < 0:
-                first = i - 1
-            last = i - 1
-    if first < 0:
-        return 0, n - 1
-    return first, last + 1
-
-
 def active_span(sequences: dict[str, KeySequence], stillness: float = 0.05, *,
                 packed: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[int, int]:
     """Keyframe span ``(first, last)`` (inclusive) of the performance once stillness at both
@@ -277,30 +247,6 @@ def typical_window(segments: list[Segment], scores: list[float], max_segments: i
     return best, best + max_segments
 
 
-@njit(cache=True, nogil=True)
-def _typical_window(centres, scores, max_segments):  # pragma: no cover (compiled; tested against typical_window)
-    n = len(centres)
-    grams = n - max_segments + 1
-    cum = np.zeros(n + 1)
-    for i in range(n):
-        cum[i + 1] = cum[i] + scores[i]
-    best, best_count, best_sum = 0, -1, 0.0
-    for i in range(grams):
-        count = 0
-        for j in range(grams):
-            same = True
-            for t in range(max_segments):
-                if centres[i + t] != centres[j + t]:
-                    same = False
-                    break
-            count += same
-        total = cum[i + max_segments] - cum[i]
-        # the most frequent window, then the rarer one, then the earliest (typical_window's key)
-        if count > best_count or (count == best_count and total > best_sum):
-            best, best_count, best_sum = i, count, total
-    return best
-
-
 def typical_window_arrays(centres: np.ndarray, scores: np.ndarray, max_segments: int) -> tuple[int, int]:
     """:func:`typical_window` over the segments' centres (int64 ``[n]``) and scores (float64
     ``[n]``), compiled."""
@@ -319,13 +265,18 @@ def single_is_rare(bits: float, params: QueryParams, stats: "KeyStats | None") -
 
 
 def _format_segment(seg: Segment, alphabet: Alphabet, tolerance: int) -> str:
+    return _format_band(seg.low, seg.high, alphabet, tolerance)
+
+
+def _format_band(low: int, high: int, alphabet: Alphabet, tolerance: int) -> str:
+    """One segment's run: ``v+``, ``(lo..hi)+``, ``(c~t)+`` or categorical names."""
     if alphabet.names is not None:
         # categorical: a band of several names is an alternation of those names
-        names = [alphabet.label(v) for v in range(seg.low, seg.high + 1)]
+        names = [alphabet.label(v) for v in range(low, high + 1)]
         return (names[0] if len(names) == 1 else "(" + "|".join(names) + ")") + "+"
     if tolerance <= 0 or alphabet.size <= 1:
-        return f"{seg.centre}+" if seg.low == seg.high else f"({seg.low}..{seg.high})+"
-    return f"({seg.centre}~{tolerance})+"
+        return f"{low}+" if low == high else f"({low}..{high})+"
+    return f"({(low + high) // 2}~{tolerance})+"
 
 
 #: the limb a joint or segment name in a key belongs to (for :func:`one_sided_mirror`)
@@ -384,13 +335,20 @@ def build_atom(key: str, sequence: KeySequence, alphabet: Alphabet, span: tuple[
         start, stop = typical_window_arrays((low + high) // 2, scores, params.max_segments)
     else:
         start, stop = choose_window(scores, params.max_segments)
-    segments = [Segment(int(low[i]), int(high[i]), int(starts[i]), int(ends[i])) for i in range(start, stop)]
-    runs = [_format_segment(g, alphabet, tol) for g in segments]
+    return _atom_text(key, low[start:stop].tolist(), high[start:stop].tolist(), alphabet, tol, params,
+                      still_mirror, label)
+
+
+def _atom_text(key: str, lows: list[int], highs: list[int], alphabet: Alphabet, tol: int, params: QueryParams,
+               still_mirror: str | None, label: str) -> str:
+    """:func:`build_atom`'s text from its window's segments (their value bands
+    ``lows[i]..highs[i]``; ``tol`` 0 for a categorical key)."""
+    runs = [_format_band(lo, hi, alphabet, tol) for lo, hi in zip(lows, highs)]
     if still_mirror is not None:
         runs[len(runs) // 2] += f" ${label}"
     body = " ".join(runs)
     # the language allows at most MAX_EDITS, and fewer than the pattern's minimum length
-    k = min(int(math.floor(params.edits * len(segments))), MAX_EDITS, len(segments) - 1)
+    k = min(int(math.floor(params.edits * len(runs))), MAX_EDITS, len(runs) - 1)
     if params.open_ends or params.combine == "soft" or still_mirror is not None:
         body = f"_* {body} _*"
     atom = f"{key}: {body}" + (f" ~{k}" if k > 0 else "")
@@ -463,9 +421,27 @@ def plan_performance(sequences: dict[str, KeySequence], keys: list[str] | None, 
     """``(keys, atoms)`` of the fused search: the keys (``keys``, or up to ``n_keys`` chosen by
     ``capture.keyselect.select_keys`` when None) and one atomic query per key that varies.
     Raises MotionkeysError when no key yields an atom (a still performance) or a key is missing.
-    The active span is found once for key selection and every atom."""
+    The active span is found once for key selection and every atom. With ``keys`` None the
+    span, the selection and every chosen key's segments and window are one compiled call
+    (``capture.keyselect.plan_keys``; Python only writes the texts), equal to the step-by-step
+    :func:`_plan_performance` (property tests), which runs wherever the compiled plan does not
+    apply."""
     p = params or QueryParams(max_segments=FUSED_MAX_SEGMENTS)
     packed = pack_symbols(sequences)
+    if keys is None:
+        from capture.keyselect import plan_keys  # local: keyselect imports this module
+
+        planned = plan_keys(sequences, alphabets, stats=stats, params=p, n_keys=n_keys, packed=packed)
+        if planned is not None:
+            return _planned_atoms(sequences, alphabets, p, stats, *planned)
+    return _plan_performance(sequences, keys, alphabets, p, stats, n_keys, packed)
+
+
+def _plan_performance(sequences: dict[str, KeySequence], keys: list[str] | None, alphabets: dict[str, Alphabet],
+                      p: QueryParams, stats: "KeyStats | None", n_keys: int,
+                      packed: tuple[np.ndarray, np.ndarray]) -> tuple[list[str], list[str]]:
+    """:func:`plan_performance` step by step (``select_keys``, then :func:`build_atoms`): given
+    keys, and what the compiled plan cannot do; the oracle the compiled plan is tested against."""
     span = active_span(sequences, p.stillness, packed=packed)
     if keys is None:
         from capture.keyselect import select_keys  # local: keyselect imports this module
@@ -476,9 +452,40 @@ def plan_performance(sequences: dict[str, KeySequence], keys: list[str] | None, 
         raise MotionkeysError(f"performance has no key(s) {', '.join(missing)} (known: {len(sequences)} keys)")
     atoms = build_atoms(sequences, keys, alphabets, params=p, stats=stats, span=span)
     if not atoms:
-        raise MotionkeysError(f"the performance does not vary in any of the keys {', '.join(keys)}: nothing to "
-                              f"query (keyframes {span[0]}..{span[1]})")
+        _nothing_to_query(keys, span)
     return list(keys), atoms
+
+
+def _nothing_to_query(keys: list[str], span: tuple[int, int]):
+    raise MotionkeysError(f"the performance does not vary in any of the keys {', '.join(keys)}: nothing to "
+                          f"query (keyframes {span[0]}..{span[1]})")
+
+
+def _planned_atoms(sequences: dict[str, KeySequence], alphabets: dict[str, Alphabet], p: QueryParams,
+                   stats: "KeyStats | None", names: tuple[str, ...], planned: np.ndarray,
+                   span: tuple[int, int]) -> tuple[list[str], list[str]]:
+    """``(keys, atoms)`` from the compiled plan (``capture.keyselect.plan_keys``: per chosen key
+    its position in ``names``, whether it makes an atom, its window's value bands and its
+    one-sided mirror), written as :func:`build_atom` writes them; a key the compiled plan
+    left to the plain way (status 2) is built by :func:`build_atom` itself."""
+    ms = p.max_segments
+    keys, atoms = [], []
+    for i, (pos, status, count, mirror, *bands) in enumerate(planned.tolist()):
+        key = names[pos]
+        keys.append(key)
+        if status == 1:
+            alphabet = alphabets[key]
+            atoms.append(_atom_text(key, bands[:count], bands[ms:ms + count], alphabet,
+                                    0 if alphabet.names is not None else int(p.tolerance), p,
+                                    None if mirror < 0 else names[mirror], f"one{i}"))
+        elif status == 2:
+            still = one_sided_mirror(key, sequences, alphabets, span) if p.one_sided else None
+            atom = build_atom(key, sequences[key], alphabets[key], span, p, stats, still_mirror=still, label=f"one{i}")
+            if atom is not None:
+                atoms.append(atom)
+    if not atoms:
+        _nothing_to_query(keys, span)
+    return keys, atoms
 
 
 def search_atoms(search, atoms: list[str], *, stats: "KeyStats | None" = None, limit: int = 100,

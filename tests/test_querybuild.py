@@ -403,3 +403,129 @@ def test_segment_rarities_from_the_table_equal_one_count_per_segment(counts, bou
     want = [_segment_rarity("k", Segment(int(a), int(b), 0, 0), NUMERIC, tol, stats) for a, b in zip(low, high)]
     assert got.tolist() == want
     assert _segment_rarities("k", low, high, NUMERIC, tol, None).tolist() == [1.0] * len(low)
+
+
+# ----------------------------------------------------------------------------- the compiled plan
+
+#: key names the compiled plan treats apart: limbs with their action keys (one-sided mirrors)
+PLAN_KEYS = ["closest.right_hand", "closest.left_hand", "action.right_arm", "action.left_arm", "disp.left_foot",
+             "action.right_leg", "support", "com_disp", "shape.right_leg"]
+
+
+@st.composite
+def plan_cases(draw):
+    """(sequences, alphabets, stats or None): 1-9 of PLAN_KEYS (dict order random) on the same
+    keyframes or not, numeric or categorical alphabets (action keys with ``still``), half of
+    them a one-sided performance (the left arm still throughout), now and then a key without
+    an alphabet or a symbol past its alphabet, statistics with noise."""
+    from capture.keyselect import KeyStats
+
+    names = draw(st.lists(st.sampled_from(PLAN_KEYS), min_size=1, max_size=7, unique=True))
+    one_sided = draw(st.booleans())  # a right hand moving, the left arm still throughout
+    if one_sided:
+        wave = ["closest.right_hand", "action.right_arm", "action.left_arm"]
+        names = [k for k in names if k not in wave] + wave
+        names = draw(st.permutations(names))
+    n = draw(st.integers(0, 30))
+    equal = draw(st.booleans())
+    seqs, alphabets = {}, {}
+    for name in names:
+        alphabet = ACTION if name.startswith("action.") else draw(st.sampled_from([NUMERIC, SUPPORT, CLOSEST]))
+        length = n if equal else draw(st.integers(0, 30))
+        top = alphabet.size - 1 + (1 if draw(st.integers(0, 11)) == 0 else 0)
+        if one_sided and name == "action.left_arm" or name.startswith("action.") and draw(st.booleans()):  # still
+            sym = np.zeros(length, np.int64) + ACTION.names.index("still")
+        else:
+            runs = draw(st.lists(st.tuples(st.integers(0, top), st.integers(1, 5)), max_size=length))
+            sym = np.repeat([v for v, _ in runs], [r for _, r in runs])[:length].astype(np.int64)
+            sym = np.concatenate([sym, np.full(length - len(sym), sym[-1] if len(sym) else 0, np.int64)])
+        f = np.arange(length)
+        seqs[name] = KeySequence(name, f, f / 30.0, sym.astype(np.int16))
+        if draw(st.integers(0, 7)) or one_sided and name in wave[1:] and draw(st.integers(0, 3)):
+            alphabets[name] = alphabet
+    stats = None
+    if draw(st.booleans()):
+        counts = {k: np.asarray(draw(st.lists(st.integers(0, 50), min_size=a.size, max_size=a.size)), np.int64)
+                  for k, a in alphabets.items() if draw(st.integers(0, 5))}
+        noise = {k: draw(st.floats(0.0, 0.4)) for k in alphabets if draw(st.booleans())}
+        stats = KeyStats(counts, 3, noise)
+    return seqs, alphabets, stats
+
+
+plan_params = st.builds(
+    QueryParams, tolerance=st.integers(0, 2), edits=st.sampled_from([0.0, 0.5]), min_run=st.integers(1, 3),
+    max_segments=st.integers(1, 5), min_segments=st.integers(1, 3),
+    single_bits=st.sampled_from([0.5, 2.0, 4.0, float("inf")]), stillness=st.sampled_from([0.0, 0.05, 0.3]),
+    one_sided=st.booleans(), combine=st.sampled_from(["or", "soft"]), window=st.sampled_from(["typical", "rarest"]),
+    open_ends=st.booleans())
+
+
+def _plan_or_error(fn):
+    """The plan, or its error (a symbol past a categorical alphabet fails in writing its name)."""
+    try:
+        return fn()
+    except (MotionkeysError, IndexError) as exc:
+        return type(exc).__name__, str(exc)
+
+
+@given(plan_cases(), plan_params, st.integers(1, 4))
+@settings(max_examples=400, deadline=None)
+def test_the_compiled_plan_equals_the_step_by_step_plan(case, params, n_keys):
+    """plan_performance with automatic keys (one compiled call: span, selection, each chosen
+    key's segments, window and mirror) gives the keys, atoms and errors of select_keys then
+    build_atoms."""
+    from capture.querybuild import _plan_performance, pack_symbols, plan_performance
+
+    sequences, alphabets, stats = case
+    got = _plan_or_error(lambda: plan_performance(sequences, None, alphabets, params=params, stats=stats,
+                                                  n_keys=n_keys))
+    want = _plan_or_error(lambda: _plan_performance(sequences, None, alphabets, params, stats, n_keys,
+                                                    pack_symbols(sequences)))
+    assert got == want
+
+
+def test_the_compiled_plan_leaves_what_it_cannot_test_to_the_plain_way():
+    """A symbol past its alphabet in a chosen key's segments, or an own action key without an
+    alphabet (the mirror test then reads the performance), are built by build_atom; the
+    compiled plan still answers, and as the step-by-step plan does."""
+    from capture.keyselect import KeyStats, plan_keys
+    from capture.querybuild import _plan_performance, pack_symbols, plan_performance
+
+    still = ACTION.names.index("still")
+    moving = [i for i, n in enumerate(ACTION.names) if n != "still"][0]
+    perf = seqs(**{"closest.right_hand": [0, 0, 1, 1, 2, 2, 1, 1, 0, 0],
+                   "action.right_arm": [still] + [moving] * 8 + [still],
+                   "action.left_arm": [still] * 10})
+    alphabets = {"closest.right_hand": CLOSEST, "action.left_arm": ACTION}  # own arm: no alphabet
+    stats = KeyStats({k: np.ones(a.size, dtype=np.int64) for k, a in alphabets.items()}, 1)
+    p = QueryParams(tolerance=0, stillness=0.0, max_segments=3)
+    names, planned, span = plan_keys(perf, alphabets, stats=stats, params=p)
+    assert names[planned[0, 0]] == "closest.right_hand" and planned[0, 1] == 2  # the plain mirror test
+    keys, atoms = plan_performance(perf, None, alphabets, params=p, stats=stats)
+    assert (keys, atoms) == _plan_performance(perf, None, alphabets, p, stats, 3, pack_symbols(perf))
+    assert "AND action.left_arm: _* still+" in atoms[0]
+
+
+def test_the_compiled_plan_on_bandai_clips_equals_the_step_by_step_plan(shared_data):
+    """Every 6th Bandai clip with the database's own statistics, with and without them, at
+    perform's and the fused search's parameters (one-sided waves among them)."""
+    from capture.keyselect import KeyStats
+    from capture.querybuild import _plan_performance, pack_symbols, plan_performance
+    from keys.extract import extract
+    from keys.io import load_motion
+    from keys.registry import default_registry
+
+    registry = default_registry()
+    files = sorted((shared_data / "bandai1" / "bvh").glob("*.bvh"))[::6]
+    mks = [extract(load_motion(f), registry) for f in files]
+    alphabets = registry.alphabets()
+    stats = KeyStats.from_motion_keys(mks, alphabets)
+    mirrors = 0
+    for p in (QueryParams(tolerance=1, max_segments=3), QueryParams()):
+        for st_ in (stats, None):
+            for mk in mks:
+                s = mk.sequences
+                got = _plan_or_error(lambda: plan_performance(s, None, alphabets, params=p, stats=st_))
+                assert got == _plan_or_error(lambda: _plan_performance(s, None, alphabets, p, st_, 3, pack_symbols(s)))
+                mirrors += "still+ @$one" in str(got)
+    assert mirrors
