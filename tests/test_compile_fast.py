@@ -17,7 +17,7 @@ from index.query import ast, compile_query, factors, parse
 from index.query.chain import is_chain
 from index.query.compile import CompiledAtomic, _is_chain
 from index.query.errors import QueryError
-from index.query.parse import _Parser, _plain_query
+from index.query.parse import _Parser, _plain_query, parse_simplified
 from index.query.simplify import simplify
 from index.query.validate import symbol_set, validate
 from tests.test_query_match import SMALL, _pat
@@ -75,7 +75,7 @@ def test_plain_query_is_the_parsers_tree(text):
         return
     fast = _plain_query(text)
     assert fast is None or fast == want, text
-    assert parse(text) == want
+    assert parse(text) == want and parse_simplified(text) == simplify(want)
 
 
 _GOOD_ELS = ["4", "12", "BF", "a.b", "x-1", "(3~1)", "( 3 ~ 1 )", "_"]
@@ -99,6 +99,7 @@ def test_plain_queries_take_the_per_token_reader(text):
     fast = _plain_query(text)
     assert fast is not None, text
     assert fast == _Parser(text).query(), text
+    assert simplify(fast) == fast and parse_simplified(text) == fast  # simplified as read
 
 
 # ---------------------------------------------------------------- compiled atoms

@@ -34,7 +34,7 @@ from index.query.chain import chain_spec
 from index.query.errors import QueryLimitError, QueryTimeout, QueryValueError
 from index.query.factors import necessary_factors
 from index.query.jsonform import from_json
-from index.query.parse import parse
+from index.query.parse import parse_simplified
 from index.query.regexgen import Emitter, encode, is_gap, min_len, safe_for_re, split_at_gaps, unbounded_gap
 from index.query.simplify import simplify
 from index.query.validate import check_key, symbol_set, validate
@@ -823,13 +823,12 @@ def _labels_of(p) -> set:
 def compile_atoms(query: ast.Query, alphabets: dict[str, Alphabet], facts: list | None = None) -> list[CompiledAtomic]:
     """One ``CompiledAtomic`` per atom of a validated query, in order (``facts``: the
     ``validate.AtomFacts`` of each atom, which spare the walks for its sets and labels)."""
+    if facts is not None:
+        return [CompiledAtomic(f.atom, alphabets[f.atom.key], i, f.labels, f.sets) for i, f in enumerate(facts)]
     out = []
     for i, a in enumerate(ast.atoms(query)):
         alphabet = check_key(a.key, alphabets)
-        if facts is not None:
-            out.append(CompiledAtomic(a, alphabet, i, facts[i].labels, facts[i].sets))
-        else:
-            out.append(CompiledAtomic(a, alphabet, i, frozenset(_labels_of(a.pattern))))
+        out.append(CompiledAtomic(a, alphabet, i, frozenset(_labels_of(a.pattern))))
     return out
 
 
@@ -842,16 +841,15 @@ def compile_query(query, alphabets: dict[str, Alphabet], *, within: float | None
     from index.query.evaluate import CompiledQuery  # evaluate imports this module
 
     if isinstance(query, str):
-        tree = parse(query)
+        tree = parse_simplified(query)
     elif isinstance(query, dict):
-        tree = from_json(query)
+        tree = simplify(from_json(query))
     elif isinstance(query, ast.Query):
-        tree = query
+        tree = simplify(query)
     elif isinstance(query, ast.EXPR_TYPES):
-        tree = ast.Query(query)
+        tree = simplify(ast.Query(query))
     else:
         raise QueryValueError(f"a query must be text, a JSON object or a tree, got {type(query).__name__}")
-    tree = simplify(tree)
     facts: list = []
     validate(tree, alphabets, facts)
     if within is not None:

@@ -11,6 +11,7 @@ from typing import NamedTuple
 
 from index.query import ast
 from index.query.errors import QueryLimitError, QuerySyntaxError
+from index.query.simplify import simplify
 
 MAX_QUERY_CHARS = 20_000
 MAX_DEPTH = 32  # nesting of parentheses, composite or pattern
@@ -445,3 +446,14 @@ def parse(text: str) -> ast.Query:
         if tree is not None:
             return tree
     return _Parser(text).query()
+
+
+def parse_simplified(text: str) -> ast.Query:
+    """``simplify(parse(text))``. A plain query's tree (``_plain_query``) is simplified as it
+    is read (no nested sequences, sets, alternatives or ``{1}``; tests/test_compile_fast.py
+    checks), so it skips the rewrite's walk."""
+    if isinstance(text, str) and len(text) <= MAX_QUERY_CHARS:
+        tree = _plain_query(text)
+        if tree is not None:
+            return tree
+    return simplify(parse(text))

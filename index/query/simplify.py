@@ -46,6 +46,10 @@ def _pattern(p: object) -> object:
         items: list = []
         changed = False
         for it in p.items:
+            ti = type(it)
+            if ti in _LEAVES or (ti is ast.Repeat and type(it.item) in _LEAVES and (it.min != 1 or it.max != 1)):
+                items.append(it)  # a value or a run of one: kept (``_pattern`` without the call)
+                continue
             new = _pattern(it)
             if type(new) is ast.Seq:
                 items.extend(new.items)

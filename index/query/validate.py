@@ -96,6 +96,7 @@ class AtomFacts(NamedTuple):
 
     sets: dict
     labels: frozenset
+    atom: ast.Atom  # the atom (``ast.atoms`` order)
 
 
 def validate(query: ast.Query, alphabets: dict[str, Alphabet], facts: list | None = None) -> None:
@@ -125,6 +126,7 @@ def validate(query: ast.Query, alphabets: dict[str, Alphabet], facts: list | Non
 
 
 _LEAVES = (ast.Value, ast.Range, ast.Tolerance, ast.Set, ast.Any)
+_LEAF_TYPES = frozenset(_LEAVES)
 
 
 def _walk(atom: ast.Atom, alphabet: Alphabet, defined: dict, referenced: set, ai: int) -> AtomFacts:
@@ -145,15 +147,23 @@ def _walk(atom: ast.Atom, alphabet: Alphabet, defined: dict, referenced: set, ai
         if nodes > MAX_PATTERN_NODES:
             raise QueryLimitError(f"{key}: pattern has more than {MAX_PATTERN_NODES} elements")
         t = type(p)
-        if t is ast.Value:
-            v = p.value
-            # the common values inline; anything else (and every error) through ``_symbol``
-            if names is None and type(v) is int and 0 <= v < size:
-                sets[id(p)] = frozenset((v,))
-            elif names is not None and type(v) is str and v in names:
-                sets[id(p)] = frozenset((names.index(v),))
+        if t in _LEAF_TYPES:
+            i = id(p)
+            if i in sets:
+                continue  # a node the query uses twice (``parse`` shares equal elements)
+            if t is ast.Value:
+                v = p.value
+                # the common values inline; anything else (and every error) through ``symbol_set``
+                if names is None and type(v) is int and 0 <= v < size:
+                    sets[i] = frozenset((v,))
+                elif names is not None and type(v) is str and v in names:
+                    sets[i] = frozenset((names.index(v),))
+                else:
+                    sets[i] = symbol_set(p, alphabet, key)
+            elif t is ast.Tolerance and names is None and 0 <= p.center < size and 0 <= p.eps <= MAX_REPEAT:
+                sets[i] = frozenset(range(max(0, p.center - p.eps), min(size - 1, p.center + p.eps) + 1))
             else:
-                sets[id(p)] = frozenset((_symbol(v, alphabet, key),))
+                sets[i] = symbol_set(p, alphabet, key)
         elif t is ast.Repeat:
             top = p.max if p.max is not None else p.min
             if top > MAX_REPEAT:
@@ -186,11 +196,11 @@ def _walk(atom: ast.Atom, alphabet: Alphabet, defined: dict, referenced: set, ai
                 elif isinstance(c, ast.AtKeyframe) and not (0 <= c.index < 10**9):
                     raise QueryValueError(f"{key}: @#{c.index} is not a keyframe index")
             push((p.item, repeated))
-        elif isinstance(p, _LEAVES):
+        elif isinstance(p, _LEAVES):  # (a subclass of a leaf)
             sets[id(p)] = symbol_set(p, alphabet, key)
         else:
             raise QueryValueError(f"{key}: not a pattern element: {p!r}")
-    return AtomFacts(sets, frozenset(labels))
+    return AtomFacts(sets, frozenset(labels), atom)
 
 
 def _check_not_labels(e, under_not: bool) -> None:
