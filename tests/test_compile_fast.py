@@ -296,13 +296,16 @@ def _necessary_factors_reference(core, sets: dict, size: int) -> tuple:
 
 _VALUES = st.lists(st.sampled_from(["0", "1", "2", "3", "[1 2]", "[0 1 2 3]", "[^1]", "(2~1)", "1..3", "_"]),
                    min_size=2, max_size=30).map(" ".join)
+_RUNS = st.lists(st.sampled_from(["0+", "1+", "(2~1)+", "(1~0)+", "[1 2]+", "[0 1 2 3]+", "_+", "3{1,4}", "2{1,}",
+                                  "1+ $a", "2+ @#3", "3{2,}", "1{1}", "1*", "[^0]+"]),
+                 min_size=2, max_size=26).map(" ".join)
 
 
 @settings(max_examples=800, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
-@given(st.one_of(_PATTERNS, _VALUES), st.sampled_from(["", "", " ~1"]))
+@given(st.one_of(_PATTERNS, _VALUES, _RUNS), st.sampled_from(["", "", " ~1"]))
 def test_necessary_factors_are_the_reference_algebras(pattern, edits):
-    """The memoised ranking and the short cut for single keyframes one after the other
-    give the factors the plain algebra gives."""
+    """The memoised ranking and the short cuts for single keyframes and for runs one after
+    the other give the factors the plain algebra gives."""
     atom = _compiled(pattern + edits)
     if atom is None:
         return

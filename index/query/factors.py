@@ -188,24 +188,46 @@ def _ranked(fs: list, size: int) -> list:
 
 def necessary_factors(core: object, sets: dict, size: int) -> tuple:
     """Up to ``MAX_FACTORS`` necessary factors of ``core``, most selective first."""
-    if type(core) is ast.Seq and len(core.items) <= MAX_FACTOR_LEN and all(type(x) in _LEAF_TYPES for x in core.items):
-        # single keyframes one after the other: the candidates are the sequence's prefixes
-        # and the sequence itself, which is the most selective (every set allows some
-        # symbol less than all, so each adds a negative cost) and holds them all
-        whole = tuple(sets[id(x)] for x in core.items)
-        if max(map(len, whole)) < size:
-            return (whole,)
-    return _general(core, sets, size)
-
-
-def _general(core: object, sets: dict, size: int) -> tuple:
-    """``necessary_factors`` by the algebra of ``info`` (the module docstring)."""
+    if type(core) is ast.Seq and len(core.items) <= MAX_FACTOR_LEN:
+        shape = _flat_shape(core.items)
+        if shape == "values":
+            # single keyframes one after the other: the candidates are the sequence's
+            # prefixes and the sequence itself, which is the most selective (when every set
+            # allows some symbol less than all, each adds a negative cost) and holds them all
+            whole = tuple(sets[id(x)] for x in core.items)
+            if max(map(len, whole)) < size:
+                return (whole,)
+        elif shape == "runs":
+            # runs ``S+`` one after the other: what ``info`` finds is the first set, every
+            # two consecutive sets, and the first and last set (prefix and suffix)
+            ss = [sets[id(_untagged(x).item)] for x in core.items]
+            return _select([(ss[0],), *zip(ss, ss[1:]), (ss[0],), (ss[-1],)], size)
     i = info(core, sets, size)
-    cands = [*i.factors, i.prefix, i.suffix] + ([i.fixed] if i.fixed else [])
-    ranked = _ranked(cands, size)
-    # drop factors contained in a kept one (a kept factor implies them)
+    return _select([*i.factors, i.prefix, i.suffix] + ([i.fixed] if i.fixed else []), size)
+
+
+def _untagged(p):
+    while type(p) is ast.Tagged:
+        p = p.item
+    return p
+
+
+def _flat_shape(items: tuple) -> str | None:
+    """"values" when every item is a single-keyframe node, "runs" when every item is a
+    (maybe tagged) repetition ``x{1,n}`` (n > 1 or unbounded) of one, else None."""
+    if all(type(x) in _LEAF_TYPES for x in items):
+        return "values"
+    for x in items:
+        x = _untagged(x)
+        if not (type(x) is ast.Repeat and type(x.item) in _LEAF_TYPES and x.min == 1 and x.max != 1):
+            return None
+    return "runs"
+
+
+def _select(cands: list, size: int) -> tuple:
+    """The ranked candidates (``_ranked``) but those a kept one contains, up to ``MAX_FACTORS``."""
     kept: list = []
-    for f in ranked:
+    for f in _ranked(cands, size):
         for k in kept:
             if _contains(k, f):
                 break
