@@ -504,8 +504,11 @@ def run_fused(name, searcher, sequences_per_query, alphabets, queries, *, n_keys
     10000 results fused, and ``limit`` results built (the path before per-motion best
     matches). The fastest of ``repeats`` runs per query counts (each cold when ``cold``: the
     machine is shared, and the fastest run is the one the others disturbed least). The run's
-    ``split`` holds per query (plan, engine, rest) of that run in seconds: key selection and
-    atom texts, the searcher's own time over the atoms, and the fusion with its page."""
+    ``split`` holds per query (plan, engine, rest, page) of that run in seconds: key selection
+    and atom texts, the searcher's own time over the atoms, the fusion (the ranking; the
+    per-motion path makes the page's ``Result``s when first read, ``SearchPage.lazy``), and,
+    outside the timing, reading that page as perform does when it prints it (the engine's
+    Results of the page's matches and their element paths moved under each atom)."""
     from capture.querybuild import plan_performance
     from index.fuse import fuse_search
 
@@ -528,8 +531,11 @@ def run_fused(name, searcher, sequences_per_query, alphabets, queries, *, n_keys
             except MotionkeysError as exc:
                 log.debug("fused query %d failed: %s", q, exc)
             t2 = time.perf_counter()
+            if got is not None:
+                got.results  # noqa: B018 - perform's page, as perform reads it
+            t3 = time.perf_counter()
             if fastest is None or t2 - t0 < fastest[0]:
-                fastest = (t2 - t0, (t1 - t0, engine_s, max(t2 - t1 - engine_s, 0.0)))
+                fastest = (t2 - t0, (t1 - t0, engine_s, max(t2 - t1 - engine_s, 0.0), t3 - t2))
         seconds.append(fastest[0])
         split.append(fastest[1])
         ids, sc = ranked_from_page(got, q, limit)
@@ -801,9 +807,10 @@ def main(argv: list[str] | None = None) -> int:
     what = "pages" if args.page_fusion else f"per-motion best matches, a page of {args.page} + the whole ranking"
     for r, how in ((run, f"cold: every query's atoms compiled anew; fastest of {args.repeats}"),
                    (warm, "compiled queries kept between queries, as a server keeps them; one run each")):
-        plan, engine_s, rest = np.median(np.array(r.split), axis=0) * 1000
+        plan, engine_s, rest, page_s = np.median(np.array(r.split), axis=0) * 1000
         print(f"fused search per query ({what}; {how}), medians: {1000 * np.median(r.seconds):.3f} ms = "
-              f"plan {plan:.3f} + engine {engine_s:.3f} + fusion {rest:.3f}")
+              f"plan {plan:.3f} + engine {engine_s:.3f} + fusion {rest:.3f}; reading the page of "
+              f"{args.page} Results afterwards, as perform prints them: {page_s:.3f} ms more")
     if warm.ranked != run.ranked:
         log.warning("the fused rankings differ between the cold and the warm run")
 
@@ -863,11 +870,14 @@ def main(argv: list[str] | None = None) -> int:
     print("\n" + HEADER)
     for name, s, _ in runs:
         print(fmt_row(name, s))
-    fused_ms = next(s["ms/query"] for name, s, _ in runs if name == "fused search + statistics")
+    fused_run = next(r for name, _, r in runs if name == "fused search + statistics")
+    fused_ms = 1000 * float(np.median(fused_run.seconds))
+    paged_ms = 1000 * float(np.median([t + sp[3] for t, sp in zip(fused_run.seconds, fused_run.split)]))
     warm_ms = 1000 * float(np.median(warm.seconds))
     for name, s, _ in runs:
         if name.startswith("subsequence DTW") and fused_ms > 0:
             print(f"time ratio {name} / fused search: {s['ms/query'] / fused_ms:.1f}x (median per query, cold; "
+                  f"{s['ms/query'] / paged_ms:.1f}x with perform's page of {args.page} Results read; "
                   f"{s['ms/query'] / warm_ms:.1f}x with compiled queries kept)")
     print(f"failed or empty-built queries (motion keys): {getattr(main_run, 'failures', 0)}")
 

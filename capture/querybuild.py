@@ -24,6 +24,7 @@ fuses the results per motion (:func:`fuse_results`, from ``index.fuse``, where t
 """
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 from dataclasses import dataclass
@@ -169,11 +170,9 @@ def pack_symbols(sequences: dict[str, KeySequence]) -> tuple[np.ndarray, np.ndar
     sequences' own type) ``[total keyframes]`` and int64 ``[keys + 1]`` (key ``i`` is ``symbols[offsets[i]:offsets[i + 1]]``),
     the layout the compiled span and key selection loops read."""
     seqs = [q.symbols for q in sequences.values()]
-    offsets = np.zeros(len(seqs) + 1, dtype=np.int64)
     if not seqs:
-        return np.zeros(0, dtype=np.int16), offsets
-    np.cumsum(np.fromiter(map(len, seqs), np.int64, len(seqs)), out=offsets[1:])
-    return np.concatenate(seqs), offsets
+        return np.zeros(0, dtype=np.int16), np.zeros(1, dtype=np.int64)
+    return np.concatenate(seqs), np.fromiter(itertools.accumulate(map(len, seqs), initial=0), np.int64, len(seqs) + 1)
 
 
 def active_span(sequences: dict[str, KeySequence], stillness: float = 0.05, *,
