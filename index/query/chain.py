@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -47,9 +47,10 @@ GAP_WEIGHT = 0.5
 TOLERANCE_WEIGHT = 0.5
 
 
-@dataclass(frozen=True)
-class Element:
+class Element(NamedTuple):
     """One element of a chain: ``min..max`` keyframes (possessive) of the set ``lut``.
+    (A named tuple: a query's chain makes one per element, at a third of a frozen
+    dataclass's cost; never compared or hashed, as its table is an array.)
 
     lut: bool ``[lut_width(size)]``, indexed by a run value of the key's run text (the
     entries from ``size`` on are False: the separator, the dtype's maximum, stands for "past
@@ -92,11 +93,10 @@ class Piece:
     def __post_init__(self):
         els = self.elements
         luts = self.luts if self.luts is not None else np.stack([e.lut for e in els])
-        object.__setattr__(self, "kernel", (
-            luts,
-            np.array([e.min for e in els], dtype=np.int64),
-            np.array([-1 if e.max is None else e.max for e in els], dtype=np.int64),
-            np.array([e.tol[0] if e.tol is not None else -1 for e in els], dtype=np.int64)))
+        # (one array for the three integer rows: each row is a C-contiguous int64 vector)
+        ints = np.array([[e.min for e in els], [-1 if e.max is None else e.max for e in els],
+                         [e.tol[0] if e.tol is not None else -1 for e in els]], dtype=np.int64)
+        object.__setattr__(self, "kernel", (luts, ints[0], ints[1], ints[2]))
         object.__setattr__(self, "tol_eps", np.array([e.tol[1] if e.tol is not None else 0 for e in els],
                                                      dtype=np.float64))
         object.__setattr__(self, "plain", all(e.label is None and not e.at for e in els))
@@ -204,15 +204,19 @@ def is_chain(items: list) -> bool:
     return all(chunk and all(_shape(it) is not None for _, it in chunk) for chunk in pieces)
 
 
-def _element(path: str, node, sets: dict, size: int, lut: np.ndarray) -> Element | None:
-    """The chain element of ``node``, its table ``lut`` (zeros, a row of its piece's
-    table) filled in; None when ``node`` is not one."""
+def _element(path: str, node, sets: dict, size: int, lut: np.ndarray, cells: tuple[list, list],
+             row: int) -> Element | None:
+    """The chain element of ``node`` (row ``row`` of its piece's table; ``lut`` that row,
+    whose cells the caller sets: the element's symbols are added to ``cells``, (rows,
+    columns)); None when ``node`` is not one."""
     shape = _shape(node)
     if shape is None:
         return None
     label, at, item, lo, hi = shape
     s = sets[id(item)]
-    lut[[x for x in s if 0 <= x < size]] = True
+    cols = [x for x in s if 0 <= x < size]
+    cells[0].extend([row] * len(cols))
+    cells[1].extend(cols)
     tol = (item.center, item.eps) if isinstance(item, ast.Tolerance) and item.eps > 0 else None
     return Element(lut, frozenset(s), lo, hi, path or None, tol, label, tuple(at))
 
@@ -229,9 +233,11 @@ def chain_spec(items: list, sets: dict, size: int, before: int, after: int) -> C
         if not chunk:
             return None
         luts = np.zeros((len(chunk), width), dtype=bool)  # one table per piece, a row per element
-        els = [_element(path, it, sets, size, luts[i]) for i, (path, it) in enumerate(chunk)]
+        cells: tuple[list, list] = ([], [])
+        els = [_element(path, it, sets, size, luts[i], cells, i) for i, (path, it) in enumerate(chunk)]
         if any(e is None for e in els):
             return None
+        luts[cells] = True  # (every element's symbols at once: one assignment per piece)
         out.append(Piece(tuple(els), gmin, gpath, luts))
     return ChainSpec(tuple(out), before, after, size)
 
@@ -339,6 +345,9 @@ class ChainMatches:
     elements: list
     labels: list
     refs: list
+    #: optional (starts, ends) int64 ``[len(elements), n]`` whose rows are ``elements``' arrays,
+    #: in order (a page gathers every element in two steps)
+    grid: tuple | None = None
 
 
 def _walk_piece(piece: Piece, ra: RunArrays, p, r):
@@ -740,7 +749,7 @@ def _match_plain(piece: Piece, ra: RunArrays, lo: np.ndarray, runs: np.ndarray, 
                                             np.asarray(runs, dtype=np.int64), np.asarray(motion, dtype=np.int64),
                                             GAP_WEIGHT, TOLERANCE_WEIGHT)
     elements = [(el.path, es[k], ee[k]) for k, el in enumerate(piece.elements) if el.path is not None]
-    return ChainMatches(m, st, en, score, elements, [], [])
+    return ChainMatches(m, st, en, score, elements, [], [], (es, ee) if len(elements) == len(es) else None)
 
 
 def _match_plain_chain(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.ndarray,

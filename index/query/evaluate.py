@@ -619,8 +619,11 @@ class _ChainPage:
         mids = self.mids = cm.motion[rows]
         kf = self.kf = np.empty((2 + 2 * len(cm.elements), len(rows)), dtype=np.int64)
         kf[0], kf[1] = cm.start[rows], cm.end[rows]
-        for j, (_, a, b) in enumerate(cm.elements, 1):
-            kf[2 * j], kf[2 * j + 1] = a[rows], b[rows]
+        if cm.grid is not None and len(cm.elements):  # every element's row in one step
+            kf[2::2], kf[3::2] = cm.grid[0][:, rows], cm.grid[1][:, rows]
+        else:
+            for j, (_, a, b) in enumerate(cm.elements, 1):
+                kf[2 * j], kf[2 * j + 1] = a[rows], b[rows]
         self.times = ch.ra.times[ch.ra.offsets[mids] + np.maximum(kf, 0)]
         self.scores = cm.score[rows]
 
