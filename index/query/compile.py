@@ -136,7 +136,7 @@ class CompiledAtomic:
         self._size = alphabet.size
         self._local_labels = local_labels
         core, before, after, self.open_left, self.open_right, items = self._strip(atom.pattern)
-        length = sum(map(_min_len, items))
+        length, chain = _top_facts(items)
         if length == 0:
             raise QueryValueError(f"{self.key}: the pattern can match zero keyframes; give it at least one value")
         if self.edits and self.edits >= length:
@@ -163,7 +163,7 @@ class CompiledAtomic:
             self._re2_args = (items, look_b, look_a)
             # the chain form's arrays are built on first use (``chain``): a composite's atoms
             # with few candidates are matched by their regexes instead
-            self._chain_args = (items, before, after) if _is_chain(items) else None
+            self._chain_args = (items, before, after) if chain else None
         self._after = after  # keyframes the trailing open gap needs after the match
 
     @cached_property
@@ -308,7 +308,8 @@ class CompiledAtomic:
             return p, 0, 0, False, False, [("", p)]
         items = p.items
         if items and not (is_gap(items[0]) or is_gap(items[-1])):  # the common case: nothing to strip
-            return p, 0, 0, False, False, [(str(i), it) for i, it in enumerate(items)]
+            return p, 0, 0, False, False, list(zip(_PATHS, items)) if len(items) <= len(_PATHS) else \
+                [(str(i), it) for i, it in enumerate(items)]
 
         def take(seq):
             n, mins, unbounded = 0, 0, False
@@ -717,6 +718,25 @@ def _min_len(item: tuple) -> int:
     if t is ast.Repeat and type(p.item) in _KEYFRAME:
         return p.min
     return min_len(p)
+
+
+#: the tree paths of the first top-level items ("0", "1", ...)
+_PATHS = tuple(str(i) for i in range(64))
+
+
+def _top_facts(items: list) -> tuple[int, bool]:
+    """(``min_len`` of the core, ``_is_chain(items)``) of its top-level ``(path, node)`` items
+    in one loop over the commonest items (values and runs of them), else by those functions."""
+    length = 0
+    for _, p in items:
+        t = type(p)
+        if t is ast.Repeat and type(p.item) in _CHAIN_LEAF and p.min >= 1 and (p.max is None or p.max >= p.min):
+            length += p.min
+        elif t in _CHAIN_LEAF:
+            length += 1
+        else:
+            return sum(map(_min_len, items)), _is_chain(items)
+    return length, True  # one piece of chain elements
 
 
 def _is_chain(items: list) -> bool:

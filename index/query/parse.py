@@ -361,7 +361,7 @@ _WORD = r"(?!(?:AND|OR|NOT|WITHIN)(?![A-Za-z0-9_.\-]))[A-Za-z][A-Za-z0-9_.\-]*" 
 _ENDS = r"(?=[\s(]|\Z)"
 _FAST_TOKEN = re.compile(
     rf"\s*(?:({_WORD})\s*:(?!:)"  # a key (first: a name followed by ':' is one)
-    rf"|(?:({_WORD})|(\d+)|\(\s*(\d+)\s*~\s*(\d+)\s*\)|(_)(?![A-Za-z0-9]))([+*?]?){_ENDS}"  # an element
+    rf"|((?:({_WORD})|(\d+)|\(\s*(\d+)\s*~\s*(\d+)\s*\)|(_)(?![A-Za-z0-9]))([+*?]?)){_ENDS}"  # an element
     rf"|(\$|@\$)({_WORD}){_ENDS}|@\#(\d+){_ENDS}|@(\d+(?:\.\d+)?)(ms|s){_ENDS}"  # tags
     rf"|(AND)(?=\s)|WITHIN\s+(\d+(?:\.\d+)?)(ms|s){_ENDS}"
     rf"|(\S))")
@@ -379,22 +379,21 @@ def _plain_query(text: str) -> ast.Query | None:
     label, at = None, []
     within = None
     nodes: dict = {}  # element token -> its node
-    for (kname, name, num, center, eps, gap, quant, sigil, lname, kf, t, tunit, and_, w, wunit,
+    for (kname, el, name, num, center, eps, gap, quant, sigil, lname, kf, t, tunit, and_, w, wunit,
          other) in _FAST_TOKEN.findall(text):
-        if name or num or gap or center:  # an element
+        if el:  # an element
             if key is None:
                 return None
             if label is not None or at:
                 items[-1] = ast.Tagged(items[-1], label, tuple(at))
                 label, at = None, []
-            tok = (name, num, center, eps, gap, quant)
-            node = nodes.get(tok)
+            node = nodes.get(el)
             if node is None:
                 node = (ast.Value(name) if name else ast.Value(int(num)) if num else ast.Any() if gap
                         else ast.Tolerance(int(center), int(eps)))
                 if quant:
                     node = ast.Repeat(node, *_QUANT[quant])
-                nodes[tok] = node
+                nodes[el] = node
             items.append(node)
         elif sigil or kf or t:  # a tag of the last element
             if key is None or not items:
