@@ -340,14 +340,20 @@ class IndexSource:
                 return np.zeros(0, dtype=np.int32)
             return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
-        def occurrences(factor) -> tuple[np.ndarray, np.ndarray]:
-            # every suffix position of the factor and its motion, both as stored (suffix order)
+        def occurrences(factor, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+            # every suffix position of the factor and its motion, both as stored (suffix
+            # order), kept where the motion is in ``mask`` when one is given
             rs = ranges(factor)
             if len(rs) == 1:
                 (a, b), = rs
-                return sa[a:b], sa_motion[a:b]
-            return (np.concatenate([sa[a:b] for a, b in rs] or [sa[:0]]),
-                    np.concatenate([sa_motion[a:b] for a, b in rs] or [sa_motion[:0]]))
+                pos, mo = sa[a:b], sa_motion[a:b]
+            else:
+                pos = np.concatenate([sa[a:b] for a, b in rs] or [sa[:0]])
+                mo = np.concatenate([sa_motion[a:b] for a, b in rs] or [sa_motion[:0]])
+            if mask is not None:
+                keep = mask[mo]
+                pos, mo = pos[keep], mo[keep]
+            return pos, mo
 
         try:
             # the run text and run offsets are the suffix index's own (memory-mapped, shared

@@ -263,8 +263,9 @@ class RunArrays:
     a suffix index, whose motion per suffix filters them in suffix order, without a random
     access per position) and ``anchor_count`` (the factor's size over all motions, cheap) to
     choose between it and the candidate motions' runs; ``occurrences`` (optional, with
-    them): ``factor -> (positions, motions)``, every run position where a factor of run sets
-    starts and its motion, in any order (``starts_from_index``).
+    them): ``(factor, mask=None) -> (positions, motions)``, every run position where a factor
+    of run sets starts and its motion, in any order (``starts_from_index``), only those in
+    the motions of ``mask`` when given.
     """
 
     sym: np.ndarray
@@ -457,19 +458,18 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray | None, mask: 
     f = piece.run_factor
     if motions is not None and nruns is None:
         nruns = _candidate_runs(ra, motions)
-    if f is not None and ra.anchors is not None and (
+    if f is not None and ra.occurrences is not None and (
             motions is None or (nruns > ANCHOR_MIN_RUNS and ra.anchor_count(f) <= nruns)):
         # single values: the piece starts in the first run of an occurrence of its run
-        # factor, which the suffix index lists (in every motion: ``starts_from_index``);
-        # every other start fails the walk, so these are the starts below restricted to
-        # where a match can be
+        # factor, which the suffix index lists with its motion (in every motion:
+        # ``starts_from_index``); every other start fails the walk, so these are the starts
+        # below restricted to where a match can be
         if motions is None:
             runs, mo = ra.occurrences(f)
-            order = np.argsort(runs)
-            runs, mo = runs[order].astype(np.int64), mo[order].astype(np.int64)
         else:
-            runs = np.sort(ra.anchors(f, _motion_mask(ra, motions) if mask is None else mask)).astype(np.int64)
-            mo = ra.motion_of(runs)
+            runs, mo = ra.occurrences(f, _motion_mask(ra, motions) if mask is None else mask)
+        order = np.argsort(runs)
+        runs, mo = runs[order].astype(np.int64), mo[order].astype(np.int64)
         if e0.unbounded:
             return ra.run_start(runs), runs, mo
         pos, runs, mo = run_keyframes(ra.start, runs, mo, *piece.lead_span)
