@@ -1,8 +1,9 @@
 """The compile's short cuts give what the long ways give: the per-token reader of plain
-queries (``parse._plain_query``) the parser's trees, ``compile._is_chain`` chain.py's
-``is_chain``, the atoms compiled from ``validate``'s facts the atoms compiled without them,
-``CompiledAtomic.run_factors``/``runs_imply_factors`` index/engine.py's functions, and
-``simplify`` (which keeps unchanged nodes) the copying rewrite it replaced."""
+queries (``parse._plain_query``) the parser's trees, ``compile._top_facts`` ``min_len`` and
+chain.py's ``is_chain``, the atoms compiled from ``validate``'s facts the atoms compiled
+without them, ``CompiledAtomic.run_factors``/``runs_imply_factors`` index/engine.py's
+functions, ``simplify`` (which keeps unchanged nodes) the copying rewrite it replaced, and
+``necessary_factors``' short cuts the reference algebra."""
 from __future__ import annotations
 
 import math
@@ -11,13 +12,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from keys.alphabet import Alphabet
-
 from index.query import ast, compile_query, factors, parse
 from index.query.chain import is_chain
-from index.query.compile import CompiledAtomic, _is_chain
+from index.query.compile import CompiledAtomic, _top_facts
 from index.query.errors import QueryError
 from index.query.parse import _Parser, _plain_query, parse_simplified
+from index.query.regexgen import min_len
 from index.query.simplify import simplify
 from index.query.validate import symbol_set, validate
 from tests.test_query_match import SMALL, _pat
@@ -120,13 +120,13 @@ def _compiled(pattern: str):
 
 @settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 @given(_PATTERNS)
-def test_is_chain_is_chain_pys(pattern):
+def test_top_facts_are_min_len_and_is_chain(pattern):
     atom = _compiled(pattern)
     if atom is None:
         return
     items = atom._split_args[0] if not atom.edits else None
     if items is not None:
-        assert _is_chain(items) == is_chain(items), pattern
+        assert _top_facts(items) == (sum(min_len(it) for _, it in items), is_chain(items)), pattern
         assert atom.is_chain == is_chain(items)
 
 

@@ -705,19 +705,7 @@ class CompiledAtomic:
 
 
 _LEAVES = (ast.Value, ast.Range, ast.Tolerance, ast.Set, ast.Any)
-_KEYFRAME = frozenset((ast.Value, ast.Range, ast.Tolerance, ast.Set, ast.Any))  # one keyframe each
 _CHAIN_LEAF = frozenset((ast.Value, ast.Range, ast.Tolerance, ast.Set))  # chain.py's element leaves
-
-
-def _min_len(item: tuple) -> int:
-    """``min_len`` of a ``(path, node)`` item, the common nodes without its recursion."""
-    p = item[1]
-    t = type(p)
-    if t in _KEYFRAME:
-        return 1
-    if t is ast.Repeat and type(p.item) in _KEYFRAME:
-        return p.min
-    return min_len(p)
 
 
 #: the tree paths of the first top-level items ("0", "1", ...)
@@ -725,49 +713,39 @@ _PATHS = tuple(str(i) for i in range(64))
 
 
 def _top_facts(items: list) -> tuple[int, bool]:
-    """(``min_len`` of the core, ``_is_chain(items)``) of its top-level ``(path, node)`` items
-    in one loop over the commonest items (values and runs of them), else by those functions."""
+    """(the fewest keyframes the core matches, whether it is a chain) from its top-level
+    ``(path, node)`` items in one loop: ``min_len`` summed, and ``index.query.chain.is_chain``
+    (tests/test_compile_fast.py holds the two equal): cut at unbounded gaps as
+    ``regexgen.split_at_gaps`` (a gap right after one joins it), every piece not empty and
+    each of its elements a value set or a repetition of one at least once, maybe tagged."""
     length = 0
-    for _, p in items:
-        t = type(p)
-        if t is ast.Repeat and type(p.item) in _CHAIN_LEAF and p.min >= 1 and (p.max is None or p.max >= p.min):
-            length += p.min
-        elif t in _CHAIN_LEAF:
-            length += 1
-        else:
-            return sum(map(_min_len, items)), _is_chain(items)
-    return length, True  # one piece of chain elements
-
-
-def _is_chain(items: list) -> bool:
-    """``index.query.chain.is_chain(items)`` in one loop over the core's top-level
-    ``(path, node)`` items (tests/test_compile_fast.py holds the two equal): cut at unbounded
-    gaps as ``regexgen.split_at_gaps`` (a gap right after one joins it), every piece not empty
-    and each of its elements a possibly tagged value set or a repetition of one at least once."""
+    chain = True
     prev_gap = False
     empty = True  # the current piece has no element yet
-    for _, it in items:
-        t = type(it)
-        if t is ast.Any or (t is ast.Repeat and type(it.item) is ast.Any):
-            if not (prev_gap or (t is ast.Repeat and it.max is None)):
-                return False  # a bounded gap inside a piece is no chain element
-            if not prev_gap:  # a new piece begins: the one before must hold something
-                if empty:
-                    return False
-                empty = True
-            prev_gap = True
+    for _, p in items:
+        t = type(p)
+        if t is ast.Any or (t is ast.Repeat and type(p.item) is ast.Any):
+            length += 1 if t is ast.Any else p.min
+            if prev_gap or (t is ast.Repeat and p.max is None):
+                if not prev_gap:  # a new piece begins: the one before must hold something
+                    chain = chain and not empty
+                    empty = True
+                prev_gap = True
+            else:
+                chain = prev_gap = False  # a bounded gap inside a piece is no chain element
             continue
         prev_gap = False
-        if t is ast.Tagged:
-            it = it.item
-            t = type(it)
-        if t is ast.Repeat:
-            if type(it.item) not in _CHAIN_LEAF or it.min < 1 or (it.max is not None and it.max < it.min):
-                return False
-        elif t not in _CHAIN_LEAF:
-            return False
+        q = p.item if t is ast.Tagged else p
+        tq = type(q)
+        if tq is ast.Repeat and type(q.item) in _CHAIN_LEAF and q.min >= 1 and (q.max is None or q.max >= q.min):
+            length += q.min
+        elif tq in _CHAIN_LEAF:
+            length += 1
+        else:
+            chain = False
+            length += min_len(p)
         empty = False
-    return not empty
+    return length, chain and not empty
 
 
 def _run_walk(p, sets: dict, out: list) -> None:
