@@ -855,7 +855,10 @@ def compile_query(query, alphabets: dict[str, Alphabet], *, within: float | None
     atoms = compile_atoms(tree, alphabets, facts)
     # a chain atom's regex (made only if the regex path matches it) is one character class
     # per element, linear in the query's length (itself limited); the others are checked
-    total = sum(len(a.regex_text) for a in atoms if not a.is_chain)
+    total = 0
+    for a in atoms:
+        if a._chain_args is None:
+            total += len(a.regex_text)
     if total > 200_000:
         raise QueryLimitError(f"query compiles to {total} characters of regular expression; the limit is 200000")
     return CompiledQuery(tree, atoms)

@@ -103,7 +103,7 @@ def validate(query: ast.Query, alphabets: dict[str, Alphabet], facts: list | Non
     """Raise the first problem of ``query`` (see module docstring); return None if fine.
 
     facts: if given, filled with one ``AtomFacts`` per atom, in ``ast.atoms`` order."""
-    atoms = ast.atoms(query)
+    atoms = [query.expr] if type(query.expr) is ast.Atom else ast.atoms(query)
     if len(atoms) > MAX_ATOMS:
         raise QueryLimitError(f"query has {len(atoms)} atomic queries; the limit is {MAX_ATOMS}")
     if query.within is not None and not (0 <= query.within <= 3600):
@@ -111,16 +111,19 @@ def validate(query: ast.Query, alphabets: dict[str, Alphabet], facts: list | Non
     defined: dict[str, int] = {}
     referenced: set[str] = set()
     for ai, atom in enumerate(atoms):
-        alphabet = check_key(atom.key, alphabets)
+        alphabet = alphabets[atom.key] if atom.key in alphabets else check_key(atom.key, alphabets)
         if not 0 <= atom.edits <= MAX_EDITS:
             raise QueryLimitError(f"{atom.key}: ~{atom.edits} edits; the limit is {MAX_EDITS}")
         found = _walk(atom, alphabet, defined, referenced, ai)
         if facts is not None:
             facts.append(found)
-    _check_not_labels(query.expr, False)
-    missing = sorted(referenced - set(defined))
-    if missing:
-        raise QueryValueError(f"label ${missing[0]} is referenced (@${missing[0]}) but never defined (write $" f"{missing[0]} after an element)")
+    if type(query.expr) is not ast.Atom:  # (one atom has no NOT)
+        _check_not_labels(query.expr, False)
+    if referenced:
+        missing = sorted(referenced - set(defined))
+        if missing:
+            raise QueryValueError(f"label ${missing[0]} is referenced (@${missing[0]}) but never defined "
+                                  f"(write ${missing[0]} after an element)")
     if len(defined) > MAX_LABELS:
         raise QueryLimitError(f"query defines {len(defined)} labels; the limit is {MAX_LABELS}")
 
