@@ -122,6 +122,9 @@ class CompiledAtomic:
     google-re2 pattern (greedy, no lookarounds; a benchmark baseline, not the semantics),
     None for ``~k`` atoms.
     open_left/open_right: the pattern starts/ends with an unbounded gap (Eq. 19 join).
+    run_factors/runs_imply_factors: the factors over runs an index's run-level suffix index
+    narrows by, and whether they imply every keyframe factor (then ``factors`` is not needed).
+    Everything but the key, the open ends and the chain shape is worked out on first use.
     """
 
     def __init__(self, atom: ast.Atom, alphabet: Alphabet, index: int, local_labels: frozenset = frozenset(),
