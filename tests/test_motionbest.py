@@ -139,3 +139,25 @@ def test_errors_and_the_time_budget_as_in_search(databases):
     assert err.value.atom == 1 and isinstance(err.value.cause, UnknownKeyError)
     with pytest.raises(QueryTimeout):
         index.motion_best("support: _* BF _* RF _*", time_budget_s=-1.0)
+
+
+@settings(deadline=None, max_examples=150)
+@given(st.lists(st.tuples(st.integers(0, 4), st.integers(0, 20), st.integers(0, 6), st.sampled_from([0.0, -0.5, -1.0])),
+                min_size=1, max_size=40))
+def test_best_per_motion_is_the_lexsort_first(rows):
+    """``walk.best_per_motion`` over rows sorted by motion and start: per motion the row a
+    stable ``np.lexsort((start, start - end, neg, motion))`` puts first, and the keyframes
+    spanned summed (what ``motion_best`` took from a sort of every row)."""
+    from index.query.walk import best_per_motion
+
+    rows = sorted(rows, key=lambda r: (r[0], r[1]))
+    motion = np.array([r[0] for r in rows], dtype=np.int64)
+    start = np.array([r[1] for r in rows], dtype=np.int64)
+    end = start + np.array([r[2] for r in rows], dtype=np.int64)
+    neg = np.array([r[3] for r in rows], dtype=np.float64)
+    best, covered = best_per_motion(motion, start, end, neg)
+    order = np.lexsort((start, start - end, neg, motion))
+    first = order[np.r_[True, motion[order][1:] != motion[order][:-1]]]
+    assert best.tolist() == first.tolist()
+    want = [int((end - start + 1)[motion == m].sum()) for m in np.unique(motion)]
+    assert covered.tolist() == want

@@ -26,6 +26,7 @@ from index.query import ast
 from index.query.chain import match_chain
 from index.query.compile import CompiledAtomic
 from index.query.errors import QueryLimitError, QueryTimeout
+from index.query.walk import best_per_motion
 
 DEFAULT_WITHIN_S = 0.5
 MAX_RESULTS = 200_000
@@ -238,14 +239,12 @@ class CompiledQuery:
             cm = found.cm
             if len(cm.motion) > max_results:
                 raise QueryLimitError(f"query matches more than {max_results} sub-clips; make it more specific")
-            # within a motion, _chain_rows' ranking: score (rounded), longer, start; lexsort
-            # is stable, so full ties keep the row order there too
-            neg = -np.round(cm.score, 6)
-            order = np.lexsort((cm.start, cm.start - cm.end, neg, cm.motion))
-            motion, start, end = cm.motion[order], cm.start[order], cm.end[order]
-            score = [round(x, 6) for x in cm.score[order].tolist()]  # as the Results report it
-            return _motion_best(motion, np.asarray(score, dtype=np.float64), start, end, len(cm.motion),
-                                lambda rows: found.results(order[rows], source.motion_name))
+            # within a motion, _chain_rows' ranking: score (rounded), longer, start, full ties
+            # in row order (the rows are sorted by motion and start): one compiled pass
+            best, covered = best_per_motion(cm.motion, cm.start, cm.end, -np.round(cm.score, 6))
+            score = np.array([round(x, 6) for x in cm.score[best].tolist()], dtype=np.float64)  # as Results say
+            return MotionBest(cm.motion[best], score, cm.start[best], cm.end[best], covered, len(cm.motion),
+                              lambda rows: found.results(best[rows], source.motion_name))
         n = len(found)
         keys = _rank_keys(found)
         mids = np.fromiter((m for m, _ in found), dtype=np.int64, count=n)

@@ -491,6 +491,35 @@ def set_runs(run_offsets, sym, start, lut, motions, unbounded):  # pragma: no co
 
 
 @njit(cache=True, nogil=True)
+def best_per_motion(motion, start, end, neg):  # pragma: no cover - compiled
+    """Per motion of rows sorted by motion (int64 ``[n]`` each; ``neg``: float64 ranking
+    score, lower first): the row that ranks first there by (``neg``, longer, earlier start),
+    ties to the earlier row (a stable sort's first), and the keyframes all its rows span
+    (``end - start + 1`` summed). Returns (rows ``[m]``, covered ``[m]``), int64, in motion
+    order: what ``np.lexsort((start, start - end, neg, motion))`` and a sum per motion give,
+    in one pass."""
+    n = motion.shape[0]
+    m = 0
+    for i in range(n):
+        if i == 0 or motion[i] != motion[i - 1]:
+            m += 1
+    rows = np.empty(m, dtype=np.int64)
+    covered = np.zeros(m, dtype=np.int64)
+    g = -1
+    for i in range(n):
+        if i == 0 or motion[i] != motion[i - 1]:
+            g += 1
+            rows[g] = i
+        else:
+            b = rows[g]
+            if neg[i] < neg[b] or (neg[i] == neg[b] and (start[i] - end[i] < start[b] - end[b] or (
+                    start[i] - end[i] == start[b] - end[b] and start[i] < start[b]))):
+                rows[g] = i
+        covered[g] += end[i] - start[i] + 1
+    return rows, covered
+
+
+@njit(cache=True, nogil=True)
 def run_keyframes(start, runs, motions, least, most):  # pragma: no cover - compiled
     """The keyframes of the runs ``runs`` (sorted int64, of ``motions``) that lie at least
     ``least`` (>= 1) and at most ``most`` (-1: any number) keyframes before their run's end:
@@ -624,6 +653,7 @@ def warm_up(kinds=None) -> None:
     start = np.array([0, 1, 1], dtype=np.int32)
     greedy_rows(one, one, one, one)
     run_keyframes(start, one, one, 1, -1)  # (run starts are built in memory: always int32, writable)
+    best_per_motion(one, one, one, np.zeros(1))
     ro = np.zeros(1, dtype=np.int32)
     ro.flags.writeable = False  # a view of the memory-mapped suffix array
     for dt, sdt, writable in kinds:
