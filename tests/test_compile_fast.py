@@ -2,8 +2,9 @@
 queries (``parse._plain_query``) the parser's trees, ``compile._top_facts`` ``min_len`` and
 chain.py's ``is_chain``, the atoms compiled from ``validate``'s facts the atoms compiled
 without them, ``CompiledAtomic.run_factors``/``runs_imply_factors`` index/engine.py's
-functions, ``simplify`` (which keeps unchanged nodes) the copying rewrite it replaced, and
-``necessary_factors``' short cuts the reference algebra."""
+functions, ``simplify`` (which keeps unchanged nodes) the copying rewrite it replaced,
+``necessary_factors``' short cuts the reference algebra, and ``regexgen.chain_piece_texts``
+the Emitter's walk."""
 from __future__ import annotations
 
 import math
@@ -17,7 +18,7 @@ from index.query.chain import is_chain
 from index.query.compile import CompiledAtomic, _top_facts
 from index.query.errors import QueryError
 from index.query.parse import _Parser, _plain_query, parse_simplified
-from index.query.regexgen import min_len
+from index.query.regexgen import Emitter, chain_piece_texts, min_len, split_at_gaps
 from index.query.simplify import simplify
 from index.query.validate import symbol_set, validate
 from tests.test_query_match import SMALL, _pat
@@ -311,3 +312,37 @@ def test_necessary_factors_are_the_reference_algebras(pattern, edits):
         return
     assert factors.necessary_factors(atom._core, atom._sets, atom._size) == \
         _necessary_factors_reference(atom._core, atom._sets, atom._size), pattern
+
+
+# ---------------------------------------------------------------- regex text of chain pieces
+
+_CHAINY = st.lists(st.sampled_from(["0", "1+", "2{2,3}", "(2~1)", "(1~1)+", "(3~0)+", "[1 2]+", "[^0 1 2 3]+", "[^0 1 2 3]",
+                                    "1..2{1,}", "0+ $a", "(2~1)+ $b", "3 @#2", "[1 3] $c @$a", "(1~1) @0.5s", "1 2",
+                                    "_", "_*", "1*", "(1 2)+"]),
+                   min_size=1, max_size=6).map(" ".join)
+
+
+@settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(st.one_of(_CHAINY, _PATTERNS))
+def test_chain_piece_texts_are_the_emitters(pattern):
+    """A piece of chain elements gets the Emitter's regex texts and groups from one loop."""
+    atom = _compiled(pattern)
+    if atom is None or atom.edits:
+        return
+    chunks, _ = split_at_gaps(atom._split_args[0])
+    for chunk in chunks:
+        top = len(chunk) != 1
+        got = chain_piece_texts(chunk, atom._sets, top)
+        if got is None:
+            continue
+        em = Emitter(atom._sets)
+        cap = "".join(em.emit(it, path, top, "regex") for path, it in chunk)
+        bare = "".join(Emitter(atom._sets).emit(it, path, False, "regex", record=False) for path, it in chunk)
+        assert got == (cap, bare, em.groups), pattern
+
+
+def test_chain_piece_texts_take_the_chain_pieces():
+    atom = compile_query("k: 1+ (2~1)+ $a [^0 1 2 3] _* 3 @#2", SMALL).atoms[0]
+    chunks, _ = split_at_gaps(atom._split_args[0])
+    assert all(chain_piece_texts(c, atom._sets, True) is not None for c in chunks)
+    assert chain_piece_texts([("0", ast.Any())], atom._sets, False) is None

@@ -35,7 +35,8 @@ from index.query.errors import QueryLimitError, QueryTimeout, QueryValueError
 from index.query.factors import necessary_factors
 from index.query.jsonform import from_json
 from index.query.parse import parse_simplified
-from index.query.regexgen import Emitter, encode, is_gap, min_len, safe_for_re, split_at_gaps, unbounded_gap
+from index.query.regexgen import (Emitter, chain_piece_texts, encode, is_gap, min_len, safe_for_re, split_at_gaps,
+                                   unbounded_gap)
 from index.query.simplify import simplify
 from index.query.validate import check_key, symbol_set, validate
 
@@ -403,14 +404,19 @@ class CompiledAtomic:
             # placing the last of several pieces (its place is final too).
             la = look_a if len(chunks) == 1 else ""
             single = len(chunk) == 1
-            em = Emitter(self._sets)
-            cap = "".join(em.emit(it, path, not single, "regex") for path, it in chunk)
-            bare = "".join(self._bare[path] for path, _ in chunk)
+            texts = chain_piece_texts(chunk, self._sets, not single)  # (the commonest pieces in one loop)
+            if texts is not None:
+                cap, bare, groups = texts
+            else:
+                em = Emitter(self._sets)
+                cap = "".join(em.emit(it, path, not single, "regex") for path, it in chunk)
+                bare = "".join(self._bare[path] for path, _ in chunk)
+                groups = em.groups
             if la:
                 cap, bare = f"(?>{cap})", f"(?>{bare})"
             fast = safe_for_re([it for _, it in chunk])
             ctext = f"(?s){lb}{cap}{la}"
-            if fast and em.groups and not any(g.gap or g.tol is not None for g in em.groups):
+            if fast and groups and not any(g.gap or g.tol is not None for g in groups):
                 # ``re`` lacks only ``spans`` (every capture of a repeated group), which gap and
                 # tolerance groups need, and timeouts, which a re-safe piece does not; groups do
                 # not change what a pattern matches, so one compiled pattern scans and captures
@@ -419,9 +425,9 @@ class CompiledAtomic:
             else:
                 text = f"(?s){lb}{bare}{la}"
                 scan = re.compile(text) if fast else regex.compile(text)
-                capture = regex.compile(ctext) if em.groups else None
+                capture = regex.compile(ctext) if groups else None
             whole = chunk[0][0] if single and chunk[0][0] else None  # "" = the atom itself
-            pieces.append(_Piece(scan, not fast, capture, em.groups, whole, gmin, gpath))
+            pieces.append(_Piece(scan, not fast, capture, groups, whole, gmin, gpath))
         return pieces
 
     def _texts(self, items: list, look_b: str, look_a: str) -> str:

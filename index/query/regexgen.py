@@ -232,3 +232,52 @@ class Emitter:
         if atomic:
             parts.append(")")
         return "".join(parts)
+
+
+_CHAIN_LEAVES = frozenset((ast.Value, ast.Range, ast.Set, ast.Tolerance))
+
+
+def chain_piece_texts(chunk: list, sets: dict, top: bool) -> tuple[str, str, list] | None:
+    """For a piece whose elements are chain elements (a value set or a repetition of one,
+    maybe tagged once), in one loop: (``Emitter(sets).emit(node, path, top, "regex")``
+    joined over the piece's ``(path, node)`` items, the same with ``top=False,
+    record=False`` joined, the emitter's groups); None for any other piece (the Emitter's
+    walk then makes them; tests/test_compile_fast.py holds the two equal)."""
+    groups: list[Group] = []
+    cap: list[str] = []
+    bare: list[str] = []
+    for path, it in chunk:
+        tag = None
+        node = it
+        if type(node) is ast.Tagged:
+            tag, node = node, node.item
+        t = type(node)
+        if t is ast.Repeat:
+            leaf = node.item
+            lt = type(leaf)
+            if lt not in _CHAIN_LEAVES:
+                return None
+            run = char_class(sets[id(leaf)]) + Emitter._quant(node, "regex")
+            if lt is not ast.Tolerance and run.startswith("("):  # "(?!)": the empty set
+                run = "(?:" + run[:4] + ")" + run[4:]
+            b = "(?:" + run + ")"
+        elif t in _CHAIN_LEAVES:
+            leaf, lt = node, t
+            run = b = char_class(sets[id(node)])
+        else:
+            return None
+        path_of = path if (top and path and tag is None) else None  # what the element reports itself
+        if tag is not None:  # a group for the tag (the element's path, label, constraints), then the element's
+            groups.append(Group(len(groups) + 1, path=path if (top and path) else None, label=tag.label, at=tag.at))
+            b = "(?:" + b + ")"
+        if lt is ast.Tolerance:  # a group measures the tolerance (of the run, or the one keyframe)
+            groups.append(Group(len(groups) + 1, path=path_of, tol=(leaf.center, leaf.eps)))
+            c = "(" + run + ")"
+        elif path_of is not None:
+            groups.append(Group(len(groups) + 1, path=path_of))
+            c = "(" + run + ")"
+        else:
+            c = "(?:" + run + ")" if t is ast.Repeat else run
+        cap.append("(" + c + ")" if tag is not None else c)
+        bare.append(b)
+    return "".join(cap), "".join(bare), groups
