@@ -99,14 +99,18 @@ def _overlap(a0: int, a1: int, b0: int, b1: int) -> bool:
 
 
 def _resolve(refs: tuple, labels: tuple) -> tuple | None:
-    """Refs still unresolved after binding ``labels``, or None if one is violated."""
-    bound = {lab: (s, e) for lab, s, e in labels}
+    """Refs still unresolved after binding ``labels`` (the last binding of a label counts),
+    or None if one is violated. (A join calls this per pair of matches, with a label or two:
+    a scan, not a dictionary per call.)"""
+    if not refs:
+        return ()
     left = []
     for lab, s, e in refs:
-        if lab in bound:
-            ls, le = bound[lab]
-            if not _overlap(s, e, ls, le):
-                return None
+        for other, ls, le in reversed(labels):
+            if other == lab:
+                if not _overlap(s, e, ls, le):
+                    return None
+                break
         else:
             left.append((lab, s, e))
     return tuple(left)
@@ -134,7 +138,7 @@ def _hit_result(source, mid: int, h: _Hit, score: float) -> Result:
 
 def _named_result(motion_name, mid: int, h: _Hit, score: float) -> Result:
     """``_hit_result`` with the source's ``motion_name`` alone (what a lazy page keeps)."""
-    els = (e for x in h.elements for e in (x.expand() if isinstance(x, _Elements) else (x,)))
+    els = (e for x in h.elements for e in (x.expand() if isinstance(x, _Lazy) else (x,)))
     return make_result(mid, motion_name(mid), h.start, h.end, h.t0, h.t1, score,
                        tuple(make_element_match(*e) for e in els))
 
@@ -539,7 +543,17 @@ class CompiledQuery:
         return [h for i, h in enumerate(A) if i not in drop]
 
 
-class _Elements:
+class _Lazy:
+    """Elements of a ``_Hit`` worked out only if its result is reported: ``expand()`` gives
+    the ElementMatch field tuples they stand for (``_named_result``)."""
+
+    __slots__ = ()
+
+    def expand(self) -> tuple:
+        raise NotImplementedError
+
+
+class _Elements(_Lazy):
     """The elements of one match of a ``fast`` atom, worked out only if its result is
     reported (``expand``: the ElementMatch field tuples ``atom_hits`` would have made)."""
 
@@ -562,27 +576,31 @@ class _ChainHits:
     def __init__(self, ca: CompiledAtomic, cm, ra):
         self.ca, self.cm, self.ra = ca, cm, ra
 
-    def _fields(self, i: int, base: int, t) -> tuple:
-        """(start, end, t0, t1, elements, labels, refs) of row ``i`` (``t``: the key's times)."""
-        cm, key, top = self.cm, self.ca.key, str(self.ca.index)
+    def elements(self, i: int, base: int) -> tuple:
+        """The ElementMatch fields of row ``i`` (motion at keyframe ``base``): the whole match,
+        then its reported elements by start."""
+        cm, key, top, t = self.cm, self.ca.key, str(self.ca.index), self.ra.times
         s, e = int(cm.start[i]), int(cm.end[i])
         els = sorted((int(a[i]), int(b[i]), p) for p, a, b in cm.elements if a[i] >= 0)
-        elements = ((key, top, s, e, float(t[base + s]), float(t[base + e])),) + tuple(
+        return ((key, top, s, e, float(t[base + s]), float(t[base + e])),) + tuple(
             (key, f"{top}.{p}", a, b, float(t[base + a]), float(t[base + b])) for a, b, p in els)
-        labels = tuple((lab, int(a[i]), int(b[i])) for lab, a, b in cm.labels)
-        refs = tuple((lab, int(a[i]), int(b[i])) for lab, a, b in cm.refs)
-        return s, e, float(t[base + s]), float(t[base + e]), elements, labels, refs
 
     def hits(self, mid: int) -> list[_Hit]:
-        """The ``_Hit``s of motion ``mid``."""
+        """The ``_Hit``s of motion ``mid`` (their elements made only if reported: a join
+        pairs many hits and keeps few)."""
         cm = self.cm
         a, b = np.searchsorted(cm.motion, [mid, mid + 1]).tolist()
         base, t = int(self.ra.offsets[mid]), self.ra.times
         ca = self.ca
+        starts, ends = cm.start[a:b].tolist(), cm.end[a:b].tolist()
+        scores = cm.score[a:b].tolist()
+        labels = [[(lab, x, y) for x, y in zip(s[a:b].tolist(), e[a:b].tolist())] for lab, s, e in cm.labels]
+        refs = [[(lab, x, y) for x, y in zip(s[a:b].tolist(), e[a:b].tolist())] for lab, s, e in cm.refs]
         out = []
-        for i in range(a, b):
-            s, e, t0, t1, els, labels, refs = self._fields(i, base, t)
-            out.append(_Hit(s, e, t0, t1, ca.open_left, ca.open_right, float(cm.score[i]), 1, els, labels, refs))
+        for k, (s, e) in enumerate(zip(starts, ends)):
+            out.append(_Hit(s, e, float(t[base + s]), float(t[base + e]), ca.open_left, ca.open_right, scores[k], 1,
+                            (_RowElements(self, a + k, base),), tuple(x[k] for x in labels),
+                            tuple(x[k] for x in refs)))
         return out
 
     def page(self, rows: np.ndarray) -> "_ChainPage":
@@ -597,6 +615,19 @@ class _ChainHits:
     def documents(self, rows: np.ndarray, motion_name) -> list[dict]:
         """``[r.to_json() for r in self.results(rows, motion_name)]`` (see ``_ChainPage``)."""
         return self.page(rows).documents(motion_name)
+
+
+class _RowElements(_Lazy):
+    """The elements of row ``i`` of a chain atom's matches (``_ChainHits.elements``), made
+    when its result is reported."""
+
+    __slots__ = ("ch", "i", "base")
+
+    def __init__(self, ch: _ChainHits, i: int, base: int):
+        self.ch, self.i, self.base = ch, i, base
+
+    def expand(self) -> tuple:
+        return self.ch.elements(self.i, self.base)
 
 
 class _ChainPage:
