@@ -263,10 +263,6 @@ def single_is_rare(bits: float, params: QueryParams, stats: "KeyStats | None") -
     return stats is not None and params.min_segments > 1 and bits >= params.single_bits
 
 
-def _format_segment(seg: Segment, alphabet: Alphabet, tolerance: int) -> str:
-    return _format_band(seg.low, seg.high, alphabet, tolerance)
-
-
 def _format_band(low: int, high: int, alphabet: Alphabet, tolerance: int) -> str:
     """One segment's run: ``v+``, ``(lo..hi)+``, ``(c~t)+`` or categorical names."""
     if alphabet.names is not None:
@@ -326,7 +322,7 @@ def build_atom(key: str, sequence: KeySequence, alphabet: Alphabet, span: tuple[
         return None
     tol = 0 if alphabet.names is not None else int(params.tolerance)
 
-    low, high, starts, ends = segment_arrays(symbols, tol, params.min_run)
+    low, high, _, _ = segment_arrays(symbols, tol, params.min_run)
     scores = _segment_rarities(key, low, high, alphabet, tol, stats)
     if len(low) < params.min_segments and not (len(low) == 1 and single_is_rare(scores[0], params, stats)):
         return None
