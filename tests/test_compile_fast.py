@@ -35,8 +35,10 @@ _TAGS = ["", "", "", " $t", " @$t", " @$u", " @#3", " @0.5s", " @250ms", "  $t @
 _BAD_TAGS = [" @3", " @#3.5", " $AND", " $t $u", " @$t $t", " # c", " $", " @", "$t", " $ t", " @#3s"]
 _SEPS = [" ", " ", "  ", "\t", "\n"]
 _BAD_SEPS = ["", ":"]
-_JOINS = [" AND ", " AND ", "\nAND\t"]
-_BAD_JOINS = [" OR ", " ", " AND", "AND ", " AND NOT ", " WITHIN 1s AND "]
+_JOINS = [" AND ", " AND ", "\nAND\t", " OR "]
+_BAD_JOINS = [" ", " AND", "AND ", " AND NOT ", " WITHIN 1s AND ", " OR NOT "]
+_WRAPS = [("", ""), ("", ""), ("(", ")"), ("( ", " )")]
+_BAD_WRAPS = [("(", ""), ("", ")"), ("((", "))"), ("(", ") x")]
 _TAILS = ["", "", " WITHIN 10s", " WITHIN 500ms", " WITHIN 0.5s "]
 _BAD_TAILS = [" WITHIN 1", " WITHIN 1s 2", " WITHIN", " ~1", " WITHIN 1s WITHIN 2s", " AND"]
 
@@ -54,7 +56,8 @@ def _soup(draw) -> str:
         key = draw(_mostly(_KEYS, _BAD_KEYS)) + draw(_mostly([":", " : "], ["::", ""]))
         els = draw(st.lists(st.tuples(_mostly(_ELS, _BAD_ELS), _mostly(_QUANTS, _BAD_QUANTS), _mostly(_TAGS, _BAD_TAGS),
                                       _mostly(_SEPS, _BAD_SEPS)), min_size=1, max_size=4))
-        atoms.append(key + " " + "".join(e + q + t + s for e, q, t, s in els))
+        left, right = draw(_mostly(_WRAPS, _BAD_WRAPS))
+        atoms.append(left + key + " " + "".join(e + q + t + s for e, q, t, s in els) + right)
     text = atoms[0]
     for a in atoms[1:]:
         text += draw(_mostly(_JOINS, _BAD_JOINS)) + a
@@ -89,9 +92,10 @@ def _plain(draw) -> str:
         els = draw(st.lists(st.tuples(st.sampled_from(_GOOD_ELS), st.sampled_from(["", "+", "*", "?"]),
                                       st.sampled_from(["", " $t", " @$t", " @#3", " @0.5s", " $a @$b", " @1s @$c"]),
                                       st.sampled_from([" ", "  ", "\t"])), min_size=1, max_size=6))
-        atoms.append(draw(st.sampled_from(_KEYS[:3])) + ": " + "".join(e + q + t + s for e, q, t, s in els))
-    within = draw(st.sampled_from(["", "WITHIN 2s", "WITHIN 300ms", "WITHIN 0.25s"]))
-    return " AND ".join(atoms) + within
+        atom = draw(st.sampled_from(_KEYS[:3])) + ": " + "".join(e + q + t + s for e, q, t, s in els)
+        atoms.append("(" + atom + ")" if draw(st.booleans()) else atom)
+    within = draw(st.sampled_from(["", " WITHIN 2s", " WITHIN 300ms", " WITHIN 0.25s"]))
+    return draw(st.sampled_from([" AND ", " OR "])).join(atoms) + within
 
 
 @settings(max_examples=400, deadline=None)

@@ -567,10 +567,12 @@ def test_plain_querys_take_the_regex():
     from index.query.parse import _plain_query
 
     for text in ("support: BF+ RF+ BH", "disp.left_hand: (1~1)+ (4 ~ 1)+ 3 4+", " k :  4+  5 ", "k: ANDY+",
-                 "k: 4 AND j: 5", "k: _* 4", "k: 4+ $t 5 AND j: 6 @$t WITHIN 2s", "k: 4 @#3 @0.5s 5? 6*"):
+                 "k: 4 AND j: 5", "k: _* 4", "k: 4+ $t 5 AND j: 6 @$t WITHIN 2s", "k: 4 @#3 @0.5s 5? 6*",
+                 "(k: 4+ 5+) OR (j: (2~1)+)", "(k: 4) AND j: 5 WITHIN 1s"):
         assert _plain_query(text) is not None, text
-    for text in ("k: 4a", "k: AND", "k: 4 OR j: 5", "k: 4.5", "k: BF++", "k::4", "AND: 4", "k: 4 # c", "k: 4 ~1",
-                 "k: 4 $a $b", "k: 4 AND $t j: 5", "k: 4 WITHIN 1s AND j: 5", "k: [4]", "k: 4+$t"):
+    for text in ("k: 4a", "k: AND", "k: 4 OR j: 5 AND l: 6", "k: 4.5", "k: BF++", "k::4", "AND: 4", "k: 4 # c", "k: 4 ~1",
+                 "k: 4 $a $b", "k: 4 AND $t j: 5", "k: 4 WITHIN 1s AND j: 5", "k: [4]", "k: 4+$t", "((k: 4))",
+                 "(k: 4 AND j: 5)", "(k: 4", "k: 4)", "(k: 4) j: 5", "k: (4 5)+"):
         assert _plain_query(text) is None, text
 
 

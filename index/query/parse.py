@@ -349,22 +349,22 @@ class _Parser:
         return ast.Value(v)
 
 
-#: the commonest queries, atoms ``KEY: e1 e2 ...`` joined by AND, maybe ``WITHIN t``, each
-#: element a value (a name or a whole number), a tolerance ``(c~e)`` or ``_``, maybe with one
-#: of ``+ * ?``, maybe followed by tags (``$a``, ``@$a``, ``@#3``, ``@0.5s``): read by
-#: ``_plain_query`` from one ``findall`` and no recursive descent (the general parser was half
-#: of a short query's compile). Anything else, errors included, goes through the parser.
-#: Every token ends where the tokenizer would end it; the last alternative takes any other
-#: character, so the tokens cover the text (but trailing white space) and a text that is not
-#: plain shows one.
+#: the commonest queries, atoms ``KEY: e1 e2 ...`` (each maybe in parentheses) joined by
+#: AND or by OR, maybe ``WITHIN t``, each element a value (a name or a whole number), a
+#: tolerance ``(c~e)`` or ``_``, maybe with one of ``+ * ?``, maybe followed by tags (``$a``,
+#: ``@$a``, ``@#3``, ``@0.5s``): read by ``_plain_query`` from one ``findall`` and no recursive
+#: descent (the general parser was half of a short query's compile). Anything else, errors
+#: included, goes through the parser. Every token ends where the tokenizer would end it; the
+#: last alternative takes any other character, so the tokens cover the text (but trailing
+#: white space) and a text that is not plain shows one.
 _WORD = r"(?!(?:AND|OR|NOT|WITHIN)(?![A-Za-z0-9_.\-]))[A-Za-z][A-Za-z0-9_.\-]*"  # an identifier, not a keyword
-_ENDS = r"(?=[\s(]|\Z)"
+_ENDS = r"(?=[\s()]|\Z)"
 _FAST_TOKEN = re.compile(
     rf"\s*(?:({_WORD})\s*:(?!:)"  # a key (first: a name followed by ':' is one)
     rf"|((?:({_WORD})|(\d+)|\(\s*(\d+)\s*~\s*(\d+)\s*\)|(_)(?![A-Za-z0-9]))([+*?]?)){_ENDS}"  # an element
     rf"|(\$|@\$)({_WORD}){_ENDS}|@\#(\d+){_ENDS}|@(\d+(?:\.\d+)?)(ms|s){_ENDS}"  # tags
-    rf"|(AND)(?=\s)|WITHIN\s+(\d+(?:\.\d+)?)(ms|s){_ENDS}"
-    rf"|(\S))")
+    rf"|(AND|OR)(?=[\s(])|WITHIN\s+(\d+(?:\.\d+)?)(ms|s){_ENDS}"
+    rf"|(\()|(\))|(\S))")
 _QUANT = {"+": (1, None), "*": (0, None), "?": (0, 1)}
 
 
@@ -378,9 +378,18 @@ def _plain_query(text: str) -> ast.Query | None:
     items: list = []
     label, at = None, []
     within = None
+    join = None  # "AND" or "OR": the one the query joins its atoms with
+    need_atom = True  # at the start and after a join an atom (maybe in parentheses) comes next; None after WITHIN
+    paren = False  # inside the parentheses around an atom
     nodes: dict = {}  # element token -> its node
-    for (kname, el, name, num, center, eps, gap, quant, sigil, lname, kf, t, tunit, and_, w, wunit,
-         other) in _FAST_TOKEN.findall(text):
+
+    def close_atom():
+        if label is not None or at:
+            items[-1] = ast.Tagged(items[-1], label, tuple(at))
+        atoms.append(ast.Atom(key, items[0] if len(items) == 1 else ast.Seq(tuple(items)), 0))
+
+    for (kname, el, name, num, center, eps, gap, quant, sigil, lname, kf, t, tunit, conj, w, wunit,
+         opening, closing, other) in _FAST_TOKEN.findall(text):
         if el:  # an element
             if key is None:
                 return None
@@ -410,29 +419,40 @@ def _plain_query(text: str) -> ast.Query | None:
                 v = float(t)
                 at.append(ast.AtTime(v / 1000.0 if tunit == "ms" else v))
         elif kname:
-            if key is not None or within is not None:
-                return None  # two atoms without AND between them, or one after WITHIN
-            key, items = kname, []
-        elif and_ or w:  # the atom so far is complete
-            if key is None or not items:
-                return None
-            if label is not None or at:
-                items[-1] = ast.Tagged(items[-1], label, tuple(at))
-                label, at = None, []
-            atoms.append(ast.Atom(key, items[0] if len(items) == 1 else ast.Seq(tuple(items)), 0))
-            key = None
-            if w:
+            if not need_atom:
+                return None  # two atoms without a join between them, or one after WITHIN
+            key, items, need_atom = kname, [], False
+        elif conj or w or closing:  # the atom so far is complete (a join inside parentheses: the parser's)
+            if need_atom is not False or paren != bool(closing):
+                return None  # no atom before it, after WITHIN, or a join inside parentheses
+            if key is not None:  # (else the atom was closed by its ')')
+                if not items:
+                    return None
+                close_atom()
+                key, label, at = None, None, []
+            if closing:
+                paren = False
+            elif w:
                 v = float(w)
-                within = v / 1000.0 if wunit == "ms" else v
+                within, need_atom = (v / 1000.0 if wunit == "ms" else v), None
+            else:
+                if join is not None and conj != join:
+                    return None  # AND and OR together: the parser's precedence
+                join, need_atom = conj, True
+        elif opening:
+            if not need_atom or paren:
+                return None  # a group in a pattern, or parentheses in parentheses
+            paren = True
         else:
             return None  # ``other``: not a plain query
-    if within is None:
-        if key is None or not items:
+    if need_atom or paren:
+        return None
+    if key is not None:
+        if not items:
             return None
-        if label is not None or at:
-            items[-1] = ast.Tagged(items[-1], label, tuple(at))
-        atoms.append(ast.Atom(key, items[0] if len(items) == 1 else ast.Seq(tuple(items)), 0))
-    return ast.Query(atoms[0] if len(atoms) == 1 else ast.And(tuple(atoms)), within)
+        close_atom()
+    expr = atoms[0] if len(atoms) == 1 else ast.And(tuple(atoms)) if join == "AND" else ast.Or(tuple(atoms))
+    return ast.Query(expr, within)
 
 
 def parse(text: str) -> ast.Query:
