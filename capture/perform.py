@@ -420,7 +420,7 @@ class Performer:
     def warm(self, keyframes: int = 24, seed: int = 0) -> float:
         """Plan one made-up performance (random symbols of every key, ``keyframes`` long) the
         way :meth:`_end` plans a real one, and throw the plan away: the planner's compiled
-        loops (numba, cached on disk) load, or compile on a machine's first run (~3 s), here
+        loops (numba, cached on disk) load (~0.45 s), or compile on a machine's first run (~11 s), here
         instead of after the user's first performance (a fresh process's first plan took
         ~150 ms, later ones ~0.2). Returns the seconds it took."""
         from keys.errors import MotionkeysError
