@@ -219,8 +219,10 @@ def _wait_for_server(endpoint: str, proc: subprocess.Popen, timeout_s: float = S
     raise MotionkeysError(f"the index server at {endpoint} did not answer within {timeout_s:.0f} s")
 
 
-def _start_perform(cmd: list[str], timeout_s: float = 60.0) -> subprocess.Popen:
-    """Start ``motionkeys perform`` and return once it listens for pose frames.
+def _start_perform(cmd: list[str], timeout_s: float = SERVER_START_S) -> subprocess.Popen:
+    """Start ``motionkeys perform`` and return once it listens for pose frames (it plans a
+    made-up performance first, ``Performer.warm``: on a machine's first run that compiles
+    the query planner, ~11 s of CPU, longer on a busy machine; said after a few seconds).
 
     Its standard error is copied to ours by a thread; the first line there says it is subscribed,
     and a pose source started before that would publish into the void (ZeroMQ drops what a
@@ -239,8 +241,11 @@ def _start_perform(cmd: list[str], timeout_s: float = 60.0) -> subprocess.Popen:
         ready.set()
 
     threading.Thread(target=copy, daemon=True).start()
-    if not ready.wait(timeout_s):
-        raise MotionkeysError(f"perform did not start listening within {timeout_s:.0f} s")
+    if not ready.wait(min(SERVER_PATIENCE_S, timeout_s)):
+        _say("waiting for perform: its first start on this machine compiles the query planner "
+             "(once, cached after that)")
+        if not ready.wait(max(timeout_s - SERVER_PATIENCE_S, 0.0)):
+            raise MotionkeysError(f"perform did not start listening within {timeout_s:.0f} s")
     if not listening.is_set():  # its standard error ended: it exited (and said why there)
         raise MotionkeysError(f"perform exited with status {proc.wait(timeout_s)} before it listened")
     time.sleep(0.3)  # the subscription itself travels to the publisher asynchronously
