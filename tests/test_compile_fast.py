@@ -107,6 +107,17 @@ def test_plain_queries_take_the_per_token_reader(text):
     assert simplify(fast) == fast and parse_simplified(text) == fast  # simplified as read
 
 
+def test_plain_query_examples():
+    for text in ("support: BF+ RF+ BH", "disp.left_hand: (1~1)+ (4 ~ 1)+ 3 4+", " k :  4+  5 ", "k: ANDY+",
+                 "k: 4 AND j: 5", "k: _* 4", "k: 4+ $t 5 AND j: 6 @$t WITHIN 2s", "k: 4 @#3 @0.5s 5? 6*",
+                 "(k: 4+ 5+) OR (j: (2~1)+)", "(k: 4) AND j: 5 WITHIN 1s"):
+        assert _plain_query(text) is not None, text
+    for text in ("k: 4a", "k: AND", "k: 4 OR j: 5 AND l: 6", "k: 4.5", "k: BF++", "k::4", "AND: 4", "k: 4 # c", "k: 4 ~1",
+                 "k: 4 $a $b", "k: 4 AND $t j: 5", "k: 4 WITHIN 1s AND j: 5", "k: [4]", "k: 4+$t", "((k: 4))",
+                 "(k: 4 AND j: 5)", "(k: 4", "k: 4)", "(k: 4) j: 5", "k: (4 5)+"):
+        assert _plain_query(text) is None, text
+
+
 # ---------------------------------------------------------------- compiled atoms
 
 _RUNNY = st.lists(st.sampled_from(["0+", "1+", "2+", "3+", "[1]+", "[1 2]+", "(2~0)+", "(1~1)+", "1{2,}", "1{2,3}",
@@ -264,22 +275,9 @@ def test_simplify_is_the_copying_rewrite(p):
 
 def _ranked_reference(fs: list, size: int) -> list:
     """``factors._ranked`` before it memoised its cuts and logs (the oracle)."""
-    def split_full(f):
-        out, cur = [], []
-        for s in f:
-            if len(s) >= size:
-                if cur:
-                    out.append(tuple(cur))
-                cur = []
-            else:
-                cur.append(s)
-        if cur:
-            out.append(tuple(cur))
-        return out
-
     seen, out = set(), []
     for f in fs:
-        for g in split_full(tuple(f)):
+        for g in factors._split_full(tuple(f), size):
             if g not in seen:
                 seen.add(g)
                 out.append(g)

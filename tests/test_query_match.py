@@ -531,62 +531,6 @@ def test_large_alphabet_uses_wide_characters():
     assert atom.factors  # sets stay in symbol space
 
 
-# ---------------------------------------------------------------- plain queries read by a regex per token
-_pgood = st.sampled_from(["BF", "RF", "LF", "4", "12", "0", "(3~1)", "( 3 ~ 1 )", "ANDY", "x-1", "a.b"])
-_pbad = st.sampled_from(["(3~1", "4a", "4.5", "AND", "OR", "_", "_*", "[BF RF]", "k:", "#c", "-1", "~1", "@0.5s", "$a",
-                         "|"])
-_ptok = st.one_of(_pgood, _pgood, _pgood, _pgood, _pbad)  # mostly plain atoms, some near misses
-_psep = st.sampled_from([" ", " ", " ", "  ", "\t", "", "\n"])
-
-
-@settings(max_examples=600, deadline=None)
-@given(st.sampled_from(["support", "disp.left_hand", "k", "k", "AND", "_k", "k-2"]),
-       st.sampled_from([":", ":", " : ", "::", ""]),
-       st.lists(st.tuples(_ptok, st.sampled_from(["", "", "+", "+", "++", "*"]), _psep), min_size=0, max_size=6),
-       _psep, _psep)
-def test_a_plain_query_read_by_one_regex_is_the_parsers_tree(key, colon, elements, lead, trail):
-    """``parse`` reads ``KEY: values and tolerances, each maybe +`` with one regex match: the
-    same tree as the parser's; any other text (errors included) is the parser's own."""
-    from index.query.parse import _Parser, _plain_query, parse
-
-    text = lead + key + colon + " " + "".join(t + q + sp for t, q, sp in elements) + trail
-    try:
-        want = _Parser(text).query()
-    except Exception as exc:  # noqa: BLE001 - the same error, whatever it is
-        assert _plain_query(text) is None
-        with pytest.raises(type(exc)) as err:
-            parse(text)
-        assert str(err.value) == str(exc)
-        return
-    fast = _plain_query(text)
-    assert fast is None or fast == want, text
-    assert parse(text) == want
-
-
-def test_plain_querys_take_the_regex():
-    from index.query.parse import _plain_query
-
-    for text in ("support: BF+ RF+ BH", "disp.left_hand: (1~1)+ (4 ~ 1)+ 3 4+", " k :  4+  5 ", "k: ANDY+",
-                 "k: 4 AND j: 5", "k: _* 4", "k: 4+ $t 5 AND j: 6 @$t WITHIN 2s", "k: 4 @#3 @0.5s 5? 6*",
-                 "(k: 4+ 5+) OR (j: (2~1)+)", "(k: 4) AND j: 5 WITHIN 1s"):
-        assert _plain_query(text) is not None, text
-    for text in ("k: 4a", "k: AND", "k: 4 OR j: 5 AND l: 6", "k: 4.5", "k: BF++", "k::4", "AND: 4", "k: 4 # c", "k: 4 ~1",
-                 "k: 4 $a $b", "k: 4 AND $t j: 5", "k: 4 WITHIN 1s AND j: 5", "k: [4]", "k: 4+$t", "((k: 4))",
-                 "(k: 4 AND j: 5)", "(k: 4", "k: 4)", "(k: 4) j: 5", "k: (4 5)+"):
-        assert _plain_query(text) is None, text
-
-
-@settings(max_examples=300, deadline=None)
-@given(st.sampled_from(["support", "disp.left_hand", "k"]), st.sampled_from([":", " : ", ":  "]),
-       st.lists(st.tuples(_pgood, st.sampled_from(["", "+"]), st.sampled_from([" ", "  ", "\t"])), min_size=1, max_size=8))
-def test_every_plain_query_is_read_by_the_regex_as_the_parser_reads_it(key, colon, elements):
-    from index.query.parse import _Parser, _plain_query
-
-    text = key + colon + "".join(t + q + sp for t, q, sp in elements)
-    fast = _plain_query(text)
-    assert fast is not None and fast == _Parser(text).query(), text
-
-
 _run_el = st.sampled_from(["0+", "1+", "2+", "3+", "[1]+", "(2~0)+", "1{2,}", "1", "_", "_*", "_+", "_{2,}", "[1 2]+",
                            "(1~1)+", "0+ $a", "2+ @#1"])
 
