@@ -18,6 +18,7 @@ from __future__ import annotations
 import heapq
 import time
 from dataclasses import replace
+from functools import partial
 from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import numpy as np
@@ -428,7 +429,10 @@ def _fuse_best_lazy(bests: Sequence["MotionBest | None"], limit: int, keyframes:
 def _best_results(bests: Sequence["MotionBest | None"], motions: np.ndarray, scores: np.ndarray,
                   best_atoms: np.ndarray) -> list[Result]:
     """The fused ``Result``s of the page's ``motions`` (in that order; their fused ``scores``
-    and ``best_atoms``, :func:`rank_best`'s): one gather per atom, in page order."""
+    and ``best_atoms``, :func:`rank_best`'s): one gather per atom, in page order. Each atom's
+    rows come as fields (``MotionBest.fields``) with their element paths already under the
+    atom (:func:`_atom_path`), so every ``ElementMatch`` is made once and one ``Result`` per
+    motion (copying the atoms' Results to move their paths was 40% of reading the page)."""
     present = [(i, b) for i, b in enumerate(bests) if b is not None and len(b.motion)]
     got: list[list] = [[] for _ in range(len(motions))]
     for atom, b in present:
@@ -436,23 +440,22 @@ def _best_results(bests: Sequence["MotionBest | None"], motions: np.ndarray, sco
         at[at >= len(b.motion)] = 0
         hit = np.flatnonzero(b.motion[at] == motions)
         if len(hit):
-            for i, r in zip(hit.tolist(), b.results(at[hit])):
-                got[i].append((atom, r))
+            for i, f in zip(hit.tolist(), b.fields(at[hit], partial(_atom_path, atom))):
+                got[i].append((atom, f))
     best_atom = [present[a][0] for a in best_atoms.tolist()]
-    out, paths = [], {}
+    out = []
     mk = make_result
     for pairs, score, best_at in zip(got, scores.tolist(), best_atom):
         if len(pairs) == 1:  # most page motions: one atom matched
-            atom, best = pairs[0]
-            matches = _atom_matches(atom, best, paths)
+            best = pairs[0][1]
+            matches = best[7]
         else:
-            matches = []
-            for atom, r in pairs:
-                matches += _atom_matches(atom, r, paths)
+            matches = ()
+            for atom, f in pairs:
+                matches += f[7]
                 if atom == best_at:
-                    best = r
-        out.append(mk(best.motion_id, best.motion_name, best.start_keyframe, best.end_keyframe,
-                      best.start_time, best.end_time, score, tuple(matches)))
+                    best = f
+        out.append(mk(best[0], best[1], best[2], best[3], best[4], best[5], score, matches))
     return out
 
 

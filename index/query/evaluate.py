@@ -17,6 +17,7 @@ from __future__ import annotations
 import bisect
 import time
 from dataclasses import dataclass, field
+from itertools import starmap
 from typing import Callable, Protocol
 
 import numpy as np
@@ -136,6 +137,33 @@ def _hit_result(source, mid: int, h: _Hit, score: float) -> Result:
     return _named_result(source.motion_name, mid, h, score)
 
 
+class _Paths(dict):
+    """``path(p)`` per element path ``p``, each worked out once (a page's hits repeat the
+    same few paths): ``moved[p]``."""
+
+    __slots__ = ("path",)
+
+    def __init__(self, path: Callable[[str], str]):
+        super().__init__()
+        self.path = path
+
+    def __missing__(self, p: str) -> str:
+        q = self[p] = self.path(p)
+        return q
+
+
+def _hit_fields(motion_name, mid: int, h: _Hit, score: float, moved: "_Paths | None") -> tuple:
+    """``_named_result``'s fields (``MotionBest.fields``), its element paths ``p`` made
+    ``moved[p]`` (None: as they are)."""
+    els = (e for x in h.elements for e in (x.expand() if isinstance(x, _Lazy) else (x,)))
+    mk = make_element_match
+    if moved is None:
+        matches = tuple([mk(*e) for e in els])
+    else:
+        matches = tuple([mk(e[0], moved[e[1]], e[2], e[3], e[4], e[5]) for e in els])
+    return mid, motion_name(mid), h.start, h.end, h.t0, h.t1, score, matches
+
+
 def _named_result(motion_name, mid: int, h: _Hit, score: float) -> Result:
     """``_hit_result`` with the source's ``motion_name`` alone (what a lazy page keeps)."""
     els = (e for x in h.elements for e in (x.expand() if isinstance(x, _Lazy) else (x,)))
@@ -151,7 +179,10 @@ class MotionBest:
     ``Result`` reports it (rounded to 6 places); start, end: int64 ``[m]`` its keyframes (end
     inclusive); covered: int64 ``[m]`` keyframes spanned by all the motion's matches (summed
     over matches, ``end - start + 1`` each); total: matches in all (``SearchPage.total``).
-    ``results(rows)`` builds the best matches' ``Result``s of rows ``rows`` (int array)."""
+    ``results(rows)`` builds the best matches' ``Result``s of rows ``rows`` (int array);
+    ``fields(rows, path)`` their fields, element paths moved by ``path`` (what a fused page is
+    made of). ``build(rows)`` makes the Results; ``build_fields(rows, path)``, when given, the
+    fields (else they are taken from ``build``'s Results)."""
 
     motion: np.ndarray
     score: np.ndarray
@@ -160,24 +191,51 @@ class MotionBest:
     covered: np.ndarray
     total: int
     build: Callable[[np.ndarray], list[Result]] = field(repr=False, compare=False, default=lambda rows: [])
+    build_fields: Callable[[np.ndarray, Callable[[str], str] | None], list[tuple]] | None = field(
+        repr=False, compare=False, default=None)
 
     def results(self, rows) -> list[Result]:
         """The ``Result`` (element matches included) of each row of ``rows``, in that order."""
         rows = np.asarray(rows, dtype=np.int64)
         return self.build(rows) if len(rows) else []
 
+    def fields(self, rows, path: Callable[[str], str] | None = None) -> list[tuple]:
+        """Per row of ``rows`` (in that order) its ``Result``'s fields in ``Result``'s order,
+        ``(motion_id, motion_name, start_keyframe, end_keyframe, start_time, end_time, score,
+        matches)``, every element match's ``path`` ``p`` made ``path(p)`` (None: unchanged), so
+        that ``Result(*f)`` is ``results(rows)``'s Result with those paths. What a fused page is
+        made of (``index.fuse``: each atom's matches under its own path, and one ``Result``
+        per motion): each ``ElementMatch`` made once, with its final path."""
+        rows = np.asarray(rows, dtype=np.int64)
+        if not len(rows):
+            return []
+        if self.build_fields is not None:
+            return self.build_fields(rows, path)
+        moved = None if path is None else _Paths(path)
+        out = []
+        for r in self.build(rows):  # a MotionBest made without build_fields: its Results moved
+            ms = r.matches
+            if moved is not None and any(moved[m.path] != m.path for m in ms):
+                ms = tuple([make_element_match(m.key, moved[m.path], m.start_keyframe, m.end_keyframe,
+                                               m.start_time, m.end_time) for m in ms])
+            out.append((r.motion_id, r.motion_name, r.start_keyframe, r.end_keyframe, r.start_time, r.end_time,
+                        r.score, ms))
+        return out
+
 
 def _motion_best(motion: np.ndarray, score: np.ndarray, start: np.ndarray, end: np.ndarray, total: int,
-                 build) -> MotionBest:
+                 build, build_fields=None) -> MotionBest:
     """``MotionBest`` from every match sorted by motion, best first within each motion
-    (``build(i)``: the Results of those sorted positions)."""
+    (``build(i)``: the Results of those sorted positions; ``build_fields(i, path)``, if
+    given, their fields as ``MotionBest.fields`` gives them)."""
     if not len(motion):
         e = np.zeros(0, dtype=np.int64)
-        return MotionBest(e, np.zeros(0), e, e, e, total, build)
+        return MotionBest(e, np.zeros(0), e, e, e, total, build, build_fields)
     first = np.flatnonzero(np.r_[True, motion[1:] != motion[:-1]])
     covered = np.add.reduceat((end - start + 1).astype(np.int64), first)
+    fields = None if build_fields is None else (lambda rows, path: build_fields(first[rows], path))
     return MotionBest(motion[first].astype(np.int64), score[first].astype(np.float64), start[first].astype(np.int64),
-                      end[first].astype(np.int64), covered, int(total), lambda rows: build(first[rows]))
+                      end[first].astype(np.int64), covered, int(total), lambda rows: build(first[rows]), fields)
 
 
 class CompiledQuery:
@@ -248,7 +306,8 @@ class CompiledQuery:
             best, covered = best_per_motion(cm.motion, cm.start, cm.end, -np.round(cm.score, 6))
             score = np.array([round(x, 6) for x in cm.score[best].tolist()], dtype=np.float64)  # as Results say
             return MotionBest(cm.motion[best], score, cm.start[best], cm.end[best], covered, len(cm.motion),
-                              lambda rows: found.results(best[rows], source.motion_name))
+                              lambda rows: found.results(best[rows], source.motion_name),
+                              lambda rows, path: found.page(best[rows]).fields(source.motion_name, path))
         n = len(found)
         keys = _rank_keys(found)
         mids = np.fromiter((m for m, _ in found), dtype=np.int64, count=n)
@@ -257,8 +316,13 @@ class CompiledQuery:
         neg = np.fromiter((k[0] for k in keys), dtype=np.float64, count=n)
         # evaluate_page's stable sort on (score, longer, motion, start), within each motion
         order = np.lexsort((starts, starts - ends, neg, mids))
+        def fields(rows, path):
+            moved, name = None if path is None else _Paths(path), source.motion_name
+            return [_hit_fields(name, *found[i], -keys[i][0], moved) for i in order[rows].tolist()]
+
         return _motion_best(mids[order], -neg[order], starts[order], ends[order], n,
-                            lambda rows: [_hit_result(source, *found[i], -keys[i][0]) for i in order[rows].tolist()])
+                            lambda rows: [_hit_result(source, *found[i], -keys[i][0]) for i in order[rows].tolist()],
+                            fields)
 
     def _collect(self, source: MatchSource, deadline: float | None, max_results: int):
         """Every match of the query: a ``_ChainHits`` when the query is one chain atom
@@ -668,19 +732,27 @@ class _ChainPage:
 
     def results(self, motion_name) -> list[Result]:
         """The rows' ``Result``s, in row order."""
+        return list(starmap(make_result, self.fields(motion_name)))
+
+    def fields(self, motion_name, path: Callable[[str], str] | None = None) -> list[tuple]:
+        """The rows' ``Result`` fields (``MotionBest.fields``), in row order, every element
+        path ``p`` made ``path(p)`` (None: unchanged). Made an element (a column over the
+        rows) at a time, as ``documents``: no indexing per row and element."""
         if not len(self):
             return []
-        key, paths = self.key, self.paths
+        key = self.key
+        paths = self.paths if path is None else [path(p) for p in self.paths]
         mids, K, T, there, scores = self._columns()
-        top, S, E, T0, T1 = paths[0], K[0], K[1], T[0], T[1]
-        els = list(zip(paths[1:], K[2::2], K[3::2], T[2::2], T[3::2], there))
-        mk, res = make_element_match, make_result
-        out = []
-        for i, mid in enumerate(mids):
-            matches = [mk(key, top, S[i], E[i], T0[i], T1[i])]
-            matches += [mk(key, path, a[i], b[i], ta[i], tb[i]) for path, a, b, ta, tb, ok in els if ok[i]]
-            out.append(res(mid, motion_name(mid), S[i], E[i], T0[i], T1[i], scores[i], tuple(matches)))
-        return out
+        mk = make_element_match
+        cols = [[mk(key, p, x, y, u, v) for x, y, u, v in zip(K[2 * j], K[2 * j + 1], T[2 * j], T[2 * j + 1])]
+                for j, p in enumerate(paths)]
+        if all(map(all, there)):
+            matches = list(zip(*cols))
+        else:  # an element absent (an empty gap) in some row: left out there
+            for col, ok in zip(cols[1:], there):
+                col[:] = [c if o else None for c, o in zip(col, ok)]
+            matches = [tuple([m for m in row if m is not None]) for row in zip(*cols)]
+        return list(zip(mids, map(motion_name, mids), K[0], K[1], T[0], T[1], scores, matches))
 
     def documents(self, motion_name) -> list[dict]:
         """``[r.to_json() for r in self.results(motion_name)]``, made straight from the same
