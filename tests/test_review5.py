@@ -114,9 +114,11 @@ _TAG = [""] * 16 + [" $a", " $a", " @#255", " @#0", " @#300", " @30s", " @0s"]
 
 
 @st.composite
-def single_value_chain(draw) -> str:
-    key = draw(st.sampled_from(sorted(MAPS)))
-    m = MAPS[key]
+def single_value_chain(draw, key: str | None = None, m: tuple | None = None) -> str:
+    """A chain of single values of ``key`` (default: any of ``MAPS``), value ``x`` of the
+    draws written ``m[x]`` (default: the key's ``MAPS``)."""
+    key = key or draw(st.sampled_from(sorted(MAPS)))
+    m = m or MAPS[key]
 
     def piece():
         els, last = [], None
@@ -357,3 +359,70 @@ def test_clear_caches_between_queries_from_threads(long_dbs, monkeypatch):
     stop.set()
     cl.join()
     assert errors == []
+
+
+# -- random databases: the real suffix index's occurrences against the plain matcher ------
+
+def _plain_matches(ca, symbols, offsets, times):
+    out = []
+    for m in range(len(offsets) - 1):
+        a, b = offsets[m], offsets[m + 1]
+        for x in ca.find(symbols[a:b].astype(np.int16), times[a:b]):
+            out.append((m, x.start, x.end, round(x.score, 9), tuple(sorted(x.elements)), x.labels))
+    return sorted(out)
+
+
+def _chain_matches(cm):
+    out = []
+    for i in range(len(cm.motion)):
+        els = tuple(sorted((p, int(s[i]), int(e[i])) for p, s, e in cm.elements if s[i] >= 0))
+        labels = tuple((lab, int(s[i]), int(e[i])) for lab, s, e in cm.labels)
+        out.append((int(cm.motion[i]), int(cm.start[i]), int(cm.end[i]), round(float(cm.score[i]), 9), els, labels))
+    return sorted(out)
+
+
+_run = st.tuples(st.sampled_from([0, 1, 1, 2, 2, 3]), st.sampled_from([1, 1, 1, 2, 2, 3, 4, 254, 255, 256, 300]))
+_db_runs = st.lists(st.lists(_run, min_size=0, max_size=14), min_size=1, max_size=8)
+
+
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(runs=_db_runs, wide=st.booleans(), data=st.data())
+def test_occurrences_of_a_real_suffix_index_start_every_match(runs, wide, data):
+    """On random databases (runs of 1 to 300 keyframes, empty motions, a 4- or 300-symbol
+    alphabet): ``match_chain(spec, ra, None)`` from the occurrences a suffix index built here
+    lists (``suffix.ranges``, positions and motions in suffix order, as
+    ``IndexSource.run_arrays`` reads them) is the plain matcher's answer in every motion."""
+    from index.query.chain import RunArrays, match_chain, starts_from_index
+    from index.suffix import build_key_index
+
+    size = 300 if wide else 4
+    vals = (297, 298, 299, 255) if wide else (0, 1, 2, 3)
+    motions = [[vals[v] for v, n in m for _ in range(n)] for m in runs]
+    symbols = np.array([x for m in motions for x in m], dtype=np.int16)
+    offsets = np.r_[0, np.cumsum([len(m) for m in motions])].astype(np.int64)
+    times = np.concatenate([np.arange(len(m)) * 0.1 for m in motions]) if len(symbols) else np.zeros(0)
+    s = build_key_index(symbols, offsets, size)
+    sa, sa_motion = np.asarray(s.sa), np.asarray(s.sa_motion)
+
+    def occurrences(factor, mask=None):
+        rs = s.ranges(tuple(factor))
+        pos = np.concatenate([sa[a:b] for a, b in rs] or [sa[:0]])
+        mo = np.concatenate([sa_motion[a:b] for a, b in rs] or [sa_motion[:0]])
+        if mask is not None:
+            pos, mo = pos[mask[mo]], mo[mask[mo]]
+        return pos, mo
+
+    ra = RunArrays.from_symbols(symbols, offsets, times, size, text=s.text, run_offsets=s.run_offsets,
+                                run_len=s.run_len, anchors=lambda f, mask: occurrences(f, mask)[0],
+                                anchor_count=lambda f: sum(b - a for a, b in s.ranges(tuple(f))),
+                                occurrences=occurrences)
+    key = {"k": Alphabet(0.0, float(size - 1), 1.0)}
+    body = data.draw(single_value_chain("k", vals))
+    try:
+        ca = compile_query(body, key).atoms[0]
+    except MotionkeysError:
+        return
+    if ca.chain is None or not starts_from_index(ca.chain, ra):
+        return  # (two pieces: not this path)
+    cm = match_chain(ca.chain, ra, None, ca.key, ca._local_labels)
+    assert _chain_matches(cm) == _plain_matches(ca, symbols, offsets, times), body
