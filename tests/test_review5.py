@@ -177,6 +177,7 @@ def test_single_value_chains_on_long_runs_and_wide_alphabets_are_the_oracles(lon
     "k: 1+ 2+", "k: 1 2", "k: 1{1,2} 2", "k: 1 1 2", "k: 2{255,} 0", "k: 2{256} 0", "k: 1{255,300} 2",
     "k: 0{254,256} 1+", "k: _+ 1+ 2", "k: 1+ 2 _+", "k: 1+ $a 2 @#300", "k: 1 @#0", "k: 1 1",
     "w: 255+ 254+", "w: 254 255", "w: 255{256} 253", "w: 253 @#0", "u: 253+ 252", "u: 252 253 @30s",
+    "((k: 1 2)) WITHIN 1s",
 ])
 def test_crafted_single_value_chains_on_long_runs(long_dbs, q):
     for index, oracle in long_dbs:
@@ -226,7 +227,7 @@ def chain_calls(monkeypatch):
 @pytest.mark.parametrize("q", [
     "(k: 1+ 2+) OR (k: 0)", "(k: 1+ 2+) AND (w: 255+)", "(k: 1+) AND NOT (k: 3)", "k: 1+ 2+ ~1",
     "k: 1+ 2 _* 0", "k: [1 2]+ 0", "k: (1~1)+ 0", "k: 1..2 0", "(k: 1 2) AND (k: 2 0)",
-    "(w: 255+ 254) OR (u: 253+ 252)",
+    "(w: 255+ 254) OR (u: 253+ 252)", "NOT (k: 1+ 2+)", "NOT k: 0 1",
 ])
 def test_composites_and_other_chains_keep_their_candidates(long_dbs, chain_calls, monkeypatch, q):
     """OR / AND / NOT, ``~k``, several pieces and pieces of sets never start from every
