@@ -382,3 +382,28 @@ print("ok")
     root = Path(__file__).resolve().parents[1]
     out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
+def test_motion_best_fields_without_a_fields_builder_move_the_results_paths():
+    """``MotionBest.fields`` of a MotionBest made with ``build`` alone (a fake, the tests'
+    ``_motion_best``): its Results' fields, element paths moved by ``path``; where no path
+    moves, the Result's own matches (shared, not copied)."""
+    from functools import partial
+
+    from index.fuse import _atom_path
+
+    plain = _result(4, 0.5)  # paths "0", "0.1"
+    composite = Result(7, "m7", 1, 6, 0.1, 0.6, 0.25, (ElementMatch("support", "1", 1, 6, 0.1, 0.6),
+                                                         ElementMatch("support", "1.2", 2, 3, 0.2, 0.3)))
+    b = _motion_best([plain, composite])
+    fields = lambda f: (f.motion_id, f.motion_name, f.start_keyframe, f.end_keyframe,  # noqa: E731
+                        f.start_time, f.end_time, f.score)
+    got = b.fields([1, 0], partial(_atom_path, 2))
+    assert [f[:7] for f in got] == [fields(composite), fields(plain)]
+    assert [[m.path for m in f[7]] for f in got] == [["2.1", "2.1.2"], ["2", "2.1"]]
+    assert [(m.key, m.start_keyframe, m.end_keyframe, m.start_time, m.end_time) for m in got[0][7]] == [
+        ("support", 1, 6, 0.1, 0.6), ("support", 2, 3, 0.2, 0.3)]
+    same = b.fields([0], partial(_atom_path, 0))  # atom 0 of a one-atom query: nothing moves
+    assert same[0][7] is plain.matches and Result(*same[0]) == plain
+    assert b.fields([0])[0][7] is plain.matches and b.fields([]) == []
+    assert [m.path for m in b.fields([1], partial(_atom_path, 0))[0][7]] == ["0.1", "0.1.2"]

@@ -161,3 +161,110 @@ def test_best_per_motion_is_the_lexsort_first(rows):
     assert best.tolist() == first.tolist()
     want = [int((end - start + 1)[motion == m].sum()) for m in np.unique(motion)]
     assert covered.tolist() == want
+
+
+# --- the fused page made from MotionBest.fields (element paths moved by the engine) ---------
+
+def _moved_the_old_way(atom, r):
+    """Result ``r`` with its element matches moved under atom ``atom`` as the fusion moved
+    them before ``MotionBest.fields``: ``index.fuse._atom_matches`` on the engine's Result."""
+    from dataclasses import replace
+
+    from index.fuse import _atom_matches
+
+    return replace(r, matches=tuple(_atom_matches(atom, r)))
+
+
+def _fused_the_old_way(bests, limit, keyframes):
+    """The fused page as ``index.fuse._best_results`` made it before ``MotionBest.fields``:
+    each atom's ``Result``s (``MotionBest.results``), their element matches copied under the
+    atom (``_atom_matches``), one more ``Result`` per motion with the fused score."""
+    from index.api import make_result
+    from index.fuse import _atom_matches, rank_best
+
+    ranked = rank_best(bests, keyframes=keyframes)
+    present = [(i, b) for i, b in enumerate(bests) if b is not None and len(b.motion)]
+    out = []
+    for m, score, best_atom in zip(ranked["motion"][:limit].tolist(), ranked["score"][:limit].tolist(),
+                                   ranked["best_atom"][:limit].tolist()):
+        matches, best = [], None
+        for k, (atom, b) in enumerate(present):
+            row = np.flatnonzero(b.motion == m)
+            if len(row):
+                r = b.results(row)[0]
+                matches += _atom_matches(atom, r)
+                if k == best_atom:
+                    best = r
+        out.append(make_result(best.motion_id, best.motion_name, best.start_keyframe, best.end_keyframe,
+                               best.start_time, best.end_time, score, tuple(matches)))
+    return out
+
+
+@settings(max_examples=100, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(q=engine_tests.query(), which=st.integers(0, 2), atom=st.integers(0, 3), seed=st.integers(0, 2 ** 16))
+def test_fields_are_the_results_with_their_paths_moved(databases, q, which, atom, seed):
+    """``MotionBest.fields(rows, path)``: each row's Result fields, its element paths already
+    moved, identical (values and types: the reprs agree) to the Results moved afterwards;
+    without ``path``, exactly the Results. Composite queries too (paths "1", "1.2": moved to
+    "<atom>.1", "<atom>.1.2")."""
+    from functools import partial
+
+    from index.api import make_result
+    from index.fuse import _atom_path
+
+    for s in databases[which]:
+        try:
+            mb = s.motion_best(q)
+        except MotionkeysError:
+            continue
+        rng = np.random.default_rng(seed)
+        rows = rng.permutation(len(mb.motion))[: rng.integers(0, 12)]  # any rows, any order
+        results = mb.results(rows)
+        plain = [make_result(*f) for f in mb.fields(rows)]
+        assert plain == results and repr(plain) == repr(results)
+        moved = [make_result(*f) for f in mb.fields(rows, partial(_atom_path, atom))]
+        want = [_moved_the_old_way(atom, r) for r in results]
+        assert moved == want and repr(moved) == repr(want)
+
+
+@settings(max_examples=60, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(atoms=st.lists(engine_tests.query(), min_size=1, max_size=4), which=st.integers(0, 2),
+       limit=st.integers(0, 12), discount=st.booleans())
+def test_the_fused_page_is_the_old_construction(databases, atoms, which, limit, discount):
+    """fuse_search's page (made from ``MotionBest.fields``) is identical, values and types,
+    to the page made the old way from the atoms' Results, and to the fusion of whole pages;
+    any queries as atoms, composites included."""
+    index, oracle = databases[which]
+    kf = motion_keyframes(index) if discount else None
+    for s in (index, oracle):
+        try:
+            bests = [s.motion_best(a) for a in atoms]
+        except MotionkeysError:
+            continue
+        got = list(fuse_search(s, atoms, limit=limit, keyframes=kf).results)
+        want = _fused_the_old_way(bests, limit, kf)
+        assert got == want and repr(got) == repr(want)
+        pages = list(fuse_search(s, atoms, limit=limit, atom_limit=MAX_LIMIT, keyframes=kf, per_motion=False).results)
+        assert got == pages and repr(got) == repr(pages)
+
+
+@pytest.mark.parametrize("q", ["support: BF _* RF", "(support: LF _* BF _* RF) OR (com_disp: 3 _* 2)"])
+def test_fields_leave_out_an_empty_gap_as_the_results_do(databases, q):
+    """A chain's inner ``_*`` that matched nothing is no element of its row (the chain
+    page's absent elements): the moved fields leave it out where the Results do."""
+    from functools import partial
+
+    from index.api import make_result
+    from index.fuse import _atom_path
+
+    index, oracle = databases[1]
+    for s in (index, oracle):
+        mb = s.motion_best(q)
+        rows = np.arange(len(mb.motion))
+        results = mb.results(rows)
+        assert len({len(r.matches) for r in results}) > 1  # some rows without their gap element
+        moved = [make_result(*f) for f in mb.fields(rows, partial(_atom_path, 2))]
+        want = [_moved_the_old_way(2, r) for r in results]
+        assert moved == want and repr(moved) == repr(want)
