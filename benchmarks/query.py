@@ -32,7 +32,9 @@ as JSON documents, run after the first search with every cache of the index empt
 (``Index.clear_caches``: compiled queries, factor lookups, memoised trie ranges; the CPU
 caches stay warm, so it can come out below "p50"); "json ratio" is re2 against it. "cold" is a query's first run, "warm" its second (compile and
 candidate caches hit); "lookup" is the index's own part alone (trie walks and candidate sets,
-uncached), the rest is the query package's compile and exact matcher, whose cost follows the
+uncached; for a query of one piece of single values, started from the suffix index's
+occurrences, only the trie walk that counts them: not comparable with runs before 14 Dec
+2026), the rest is the query package's compile and exact matcher, whose cost follows the
 results. Order: every query's index runs back to back (as a resident server answers queries), then
 every query's re2 scan (``--interleave``: each scan right after its query's index runs, which
 leaves the index's next query with cold CPU caches, ~0.1 ms more for the small classes).

@@ -324,7 +324,9 @@ class IndexSource:
         def ranges(factor) -> list:
             f = tuple(factor)
             hit = found.get(f)
-            if hit is None:
+            if hit is not None:
+                found.move_to_end(f)  # (least recently used first out)
+            else:
                 stats["factor_lookups"] += 1
                 hit = found[f] = suffix.ranges(f, max_states)
                 if len(found) > COMPILE_CACHE:
@@ -394,7 +396,7 @@ class _Narrowed:
         return self._cands[id(atom)]
 
 
-def query_candidates(compiled, source: IndexSource) -> dict[int, np.ndarray]:
+def query_candidates(compiled, source: IndexSource) -> dict[int, np.ndarray | None]:
     """Candidates of every atom of ``compiled``, cut down to the motions the whole query can
     match in (AND: the intersection of its positive parts, OR: the union, NOT: anything).
 

@@ -443,7 +443,8 @@ def test_run_keyframes_are_the_places_that_end_with_their_run(runs, least, most,
     ("k: 1 1 2 3 3", (1, 2, 3), (2, 2)),
     ("k: 1{1,2} 1 2", (1, 2), (2, 3)),
     ("k: 1 1+ 2", (1, 2), (2, -1)),
-    ("k: 2{2,3}", (2,), (1, -1)),  # one value: anywhere in its run
+    ("k: 2{2,3}", (2,), (2, -1)),  # one value: anywhere that leaves two keyframes in its run
+    ("k: 2 2+ 2{3}", (2,), (5, -1)),
     ("k: 1+ [1 2] 3", None, (1, -1)),  # a set of two values: not single values
 ])
 def test_run_factor_and_lead_span_of_a_piece(query, factor, span):

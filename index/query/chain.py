@@ -124,11 +124,14 @@ class Piece:
         """(least, most) keyframes the elements of the first value take together when the
         piece goes on to another value (``run_factor`` of two runs or more): they must end
         where their run ends, so a match starts that many keyframes before the end of its
-        first run; most -1: unbounded (from the run's start). (1, -1) otherwise: anywhere in
-        the run."""
+        first run; most -1: unbounded (from the run's start). A piece of one value: (the
+        elements' least keyframes, -1), anywhere that leaves them room in the run; (1, -1)
+        when not single values."""
         f = self.run_factor
-        if f is None or len(f) < 2:
+        if f is None:
             return 1, -1
+        if len(f) == 1:
+            return max(sum(e.min for e in self.elements), 1), -1
         lo = hi = 0
         for e in self.elements:
             if e.symbols != f[0]:
@@ -456,6 +459,9 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray | None, mask: 
     nruns: ``_candidate_runs(ra, motions)`` when the caller has it."""
     e0 = piece.elements[0]
     f = piece.run_factor
+    if motions is None and (f is None or ra.occurrences is None):
+        raise ValueError("a piece is started in every motion only from its run factor's occurrences "
+                         "(chain.starts_from_index)")
     if motions is not None and nruns is None:
         nruns = _candidate_runs(ra, motions)
     if f is not None and ra.occurrences is not None and (
