@@ -507,8 +507,9 @@ def run_fused(name, searcher, sequences_per_query, alphabets, queries, *, n_keys
     ``split`` holds per query (plan, engine, rest, page) of that run in seconds: key selection
     and atom texts, the searcher's own time over the atoms, the fusion (the ranking; the
     per-motion path makes the page's ``Result``s when first read, ``SearchPage.lazy``), and,
-    outside the timing, reading that page as perform does when it prints it (the engine's
-    Results of the page's matches and their element paths moved under each atom)."""
+    outside the timing, reading that page as perform does when it prints it (each atom's rows
+    of the page as fields, their element paths already under the atom, ``MotionBest.fields``,
+    and one ``Result`` per motion)."""
     from capture.querybuild import plan_performance
     from index.fuse import fuse_search
 

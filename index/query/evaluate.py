@@ -316,6 +316,7 @@ class CompiledQuery:
         neg = np.fromiter((k[0] for k in keys), dtype=np.float64, count=n)
         # evaluate_page's stable sort on (score, longer, motion, start), within each motion
         order = np.lexsort((starts, starts - ends, neg, mids))
+
         def fields(rows, path):
             moved, name = None if path is None else _Paths(path), source.motion_name
             return [_hit_fields(name, *found[i], -keys[i][0], moved) for i in order[rows].tolist()]
