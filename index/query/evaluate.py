@@ -307,7 +307,8 @@ class CompiledQuery:
             score = np.array([round(x, 6) for x in cm.score[best].tolist()], dtype=np.float64)  # as Results say
             return MotionBest(cm.motion[best], score, cm.start[best], cm.end[best], covered, len(cm.motion),
                               lambda rows: found.results(best[rows], source.motion_name),
-                              lambda rows, path: found.page(best[rows]).fields(source.motion_name, path))
+                              lambda rows, path: found.page(best[rows]).fields(source.motion_name, path,
+                                                                               score[rows].tolist()))
         n = len(found)
         keys = _rank_keys(found)
         mids = np.fromiter((m for m, _ in found), dtype=np.int64, count=n)
@@ -725,25 +726,29 @@ class _ChainPage:
     def __len__(self) -> int:
         return len(self.mids)
 
-    def _columns(self) -> tuple:
-        """(motion ids, keyframes, times, element present ``[E][n]``, scores rounded) as lists."""
+    def _columns(self, rounded: bool = True) -> tuple:
+        """(motion ids, keyframes, times, element present ``[E][n]``, scores rounded) as lists
+        (``rounded`` False: None for the scores, which the caller has)."""
         kf = self.kf
         return (self.mids.tolist(), kf.tolist(), self.times.tolist(), (kf[2::2] >= 0).tolist(),
-                [round(x, 6) for x in self.scores.tolist()])
+                [round(x, 6) for x in self.scores.tolist()] if rounded else None)
 
     def results(self, motion_name) -> list[Result]:
         """The rows' ``Result``s, in row order."""
         return list(starmap(make_result, self.fields(motion_name)))
 
-    def fields(self, motion_name, path: Callable[[str], str] | None = None) -> list[tuple]:
+    def fields(self, motion_name, path: Callable[[str], str] | None = None, scores: list | None = None) -> list[tuple]:
         """The rows' ``Result`` fields (``MotionBest.fields``), in row order, every element
         path ``p`` made ``path(p)`` (None: unchanged). Made an element (a column over the
-        rows) at a time, as ``documents``: no indexing per row and element."""
+        rows) at a time, as ``documents``: no indexing per row and element. ``scores``: the
+        rows' scores already rounded as Results report them (``MotionBest.score``'s: 10
+        Python ``round``s were a tenth of a page's fields), else rounded here."""
         if not len(self):
             return []
         key = self.key
         paths = self.paths if path is None else [path(p) for p in self.paths]
-        mids, K, T, there, scores = self._columns()
+        mids, K, T, there, rounded = self._columns(scores is None)
+        scores = rounded if scores is None else scores
         mk = make_element_match
         cols = [[mk(key, p, x, y, u, v) for x, y, u, v in zip(K[2 * j], K[2 * j + 1], T[2 * j], T[2 * j + 1])]
                 for j, p in enumerate(paths)]
