@@ -115,7 +115,8 @@ def _atoms_in_process(index: Path, n: int, repeats: int = 3) -> None:
         return float(np.median(times))
 
     print(f"index: {info['motions']} motions, {info['hours']:.3f} h, {len(idx.alphabets)} keys; in process, "
-          f"warm, median of {repeats}")
+          f"warm, median of {repeats}; cands: the atom's candidate motions (0 for a piece of single values, "
+          f"which starts from the suffix index's occurrences of its runs instead)")
     print(f"{'performance':<20} {'ms@1000':>8} {'ms@10':>7} {'matches':>8} {'cands':>6}  atom")
     rows, fuses = [], []
     for name, frames in _performances(n):
