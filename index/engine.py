@@ -32,6 +32,10 @@ DEFAULT_TIME_BUDGET_S = 2.0
 COMPILE_CACHE = 256
 #: bytes of factor lookups kept per index (hits of frequent factors are large)
 CANDIDATE_CACHE_BYTES = 64 << 20
+#: a query of one chain atom on a key of at most this many run positions walks every
+#: motion's runs instead of looking up candidates (which then cost more than they save: the
+#: same bound as ``chain.ANCHOR_MIN_RUNS``, below which walking runs beats trie walks)
+SCAN_ALL_RUNS = 4096
 
 
 def run_factors(atom) -> list[tuple[frozenset[int], ...]]:
@@ -410,12 +414,19 @@ def query_candidates(compiled, source: IndexSource) -> dict[int, np.ndarray | No
     n = len(source.motion_ids())
     for a in compiled.atoms:
         source.ensure_sound(a.key)
-    if isinstance(compiled.tree.expr, ast.Atom) and compiled.atoms[0].is_chain:
-        # a query that is one chain atom whose first piece is single values: its matches
-        # start at the suffix index's occurrences of that piece's runs, which are fewer and
-        # more precise than any candidate motions (None: ``match_chain`` over every motion)
+    if isinstance(compiled.tree.expr, ast.Atom) and compiled.atoms[0].is_chain and \
+            compiled.atoms[0].key in source.files.keys:
         a = compiled.atoms[0]
-        if a.key in source.files.keys and starts_from_index(a.chain, source.run_arrays(a.key)):
+        ra = source.run_arrays(a.key)
+        if len(ra.sym) <= SCAN_ALL_RUNS:
+            # a small key (bandai1's 174 clips: 430-2,685 run positions per key): one compiled
+            # pass over every motion's runs costs less than looking the atom's factors up (a
+            # tolerance atom's wide sets: ~0.1 ms of trie walks there)
+            return {id(a): source.motion_ids()}
+        if starts_from_index(a.chain, ra):
+            # one piece of single values: its matches start at the suffix index's
+            # occurrences of that piece's runs, which are fewer and more precise than any
+            # candidate motions (None: ``match_chain`` over every motion)
             return {id(a): None}
     lists = [source.atom_hits(a) for a in compiled.atoms]
     it = iter(range(len(lists)))

@@ -98,20 +98,24 @@ def answer(searcher, q: str):
         return (type(exc).__name__, str(exc))
 
 
-@pytest.fixture(autouse=True, params=["arrays", "regex"])
+@pytest.fixture(autouse=True, params=["arrays", "regex", "scan"])
 def chain_mode(request, monkeypatch):
-    """Every test twice: chain atoms matched as arrays (index/query/chain.py) whatever the
-    number of candidates, and never (one regular expression per motion)."""
+    """Every test three times: chain atoms matched as arrays (index/query/chain.py) whatever
+    the number of candidates, and never (one regular expression per motion); and "scan": a
+    query of one chain atom over every motion's runs, without candidates (a small key,
+    ``engine.SCAN_ALL_RUNS``), the other two looking its candidates up at any size."""
+    from index import engine
     from index.query import evaluate
 
     from index.query import chain
 
-    least = 0 if request.param == "arrays" else 10 ** 9
+    least = 10 ** 9 if request.param == "regex" else 0
     monkeypatch.setattr(evaluate, "CHAIN_MIN_MOTIONS", least)
     monkeypatch.setattr(evaluate, "CHAIN_MIN_MOTIONS_ALONE", least)
     monkeypatch.setattr(chain, "ANCHOR_MIN_RUNS", 0)  # suffix-index anchors at any size
     # a one-piece chain of single values starts from the index's occurrences (arrays), or never
     monkeypatch.setattr(chain, "FROM_INDEX_MAX", 10 ** 9 if request.param == "arrays" else -1)
+    monkeypatch.setattr(engine, "SCAN_ALL_RUNS", 10 ** 9 if request.param == "scan" else -1)
     return request.param
 
 
@@ -176,9 +180,11 @@ def test_a_chain_of_single_values_starts_from_the_index_and_caches_clear(databas
         assert page.results == oracle.search(q).results, q
         if chain_mode == "arrays":
             assert page.stats["candidates"] == 0 and page.stats["sequences"] == 0, q
+        elif chain_mode == "scan":  # (a small key: every motion's runs walked, none read as a sequence)
+            assert page.stats["candidates"] == len(oracle.motion_keys) and page.stats["sequences"] == 0, q
     ranges = index.source._ranges["support"]
     bf, rf = (ALPH["support"].names.index(n) for n in ("BF", "RF"))
-    assert (frozenset({bf}), frozenset({rf})) in ranges
+    assert (frozenset({bf}), frozenset({rf})) in ranges or chain_mode != "arrays"
     assert index._compiled
     index.clear_caches()
     assert not ranges and not index._compiled and not index.source._cache

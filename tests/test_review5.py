@@ -35,6 +35,16 @@ MAPS = {"k": (0, 1, 2, 3), "w": (254, 255, 253, 0), "u": (253, 252, 0, 1)}
 LENGTHS = (1, 1, 2, 3, 254, 255, 256, 300)
 
 
+@pytest.fixture(autouse=True)
+def index_sized_keys(monkeypatch):
+    """These small databases stand for large ones: their one-chain queries look candidates up
+    or start from the index's occurrences, never walk the whole key (``SCAN_ALL_RUNS``, which
+    tests/test_engine.py's "scan" mode covers)."""
+    import index.engine as engine_module
+
+    monkeypatch.setattr(engine_module, "SCAN_ALL_RUNS", -1)
+
+
 def _motion(name: str, k: list[int]) -> MotionKeys:
     n = len(k)
     frames = np.arange(n, dtype=np.int64) * 3
