@@ -369,3 +369,20 @@ def test_a_closed_warm_index_is_freed_without_the_cyclic_collector():
     finally:
         if enabled:
             gc.enable()
+
+
+@settings(deadline=None, max_examples=100)
+@given(st.lists(st.tuples(st.floats(0, 5), st.floats(0, 2)), max_size=12),
+       st.lists(st.tuples(st.floats(0, 5), st.floats(0, 2)), max_size=12), st.sampled_from([0.0, 0.5, 3.0]))
+def test_pairs_of_hits_open_at_both_ends_are_every_pair(a, b, within):
+    """Two atoms' hits all open at both ends (``_* ... _*``): ``CompiledQuery._pairs`` gives
+    every pair in order, what the one-by-one time test (``_pairs_small``) finds for them."""
+    from index.query import compile_query
+    from index.query.evaluate import _Hit
+
+    cq = compile_query(f"support: _* BF _* AND com_disp: _* 3 _* WITHIN {within}s", ALPH)
+    hits = lambda xs: [_Hit(0, 1, t0, t0 + d, True, True, 1.0, 1, (), (), ()) for t0, d in xs]  # noqa: E731
+    A, B = hits(a), hits(b)
+    assert cq._pairs(A, B) == cq._pairs_small(A, B)
+    if A and B:
+        assert len(cq._pairs(A, B)) == len(A) * len(B)

@@ -505,6 +505,10 @@ class CompiledQuery:
     def _pairs(self, A: list[_Hit], B: list[_Hit]) -> list[tuple[int, int]]:
         """All (i, j) pairs passing the Eq. 19 time test, sorted; at most ``_MAX_JOINED``."""
         if len(A) * len(B) <= _SMALL_PAIRS:
+            if all(h.open_left and h.open_right for h in A) and all(h.open_left and h.open_right for h in B):
+                # both sides open at both ends (``_* ... _*``, perform's label-joined atoms):
+                # the time test holds for every pair, which ``_pairs_small`` would find one by one
+                return [(i, j) for i in range(len(A)) for j in range(len(B))]
             return self._pairs_small(A, B)
         blocks = list(self._pair_blocks(A, B))
         if not blocks:
