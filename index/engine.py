@@ -21,7 +21,7 @@ from keys.errors import MotionkeysError
 from .api import SearchPage
 from .format import IndexFiles, IndexFormatError, check_key_bounds, read_index
 from .query.sets import as_bitmap, intersect_hits
-from .suffix import MAX_STATES, keep_members, unique_ids
+from .suffix import LEN_CAP, MAX_STATES, keep_members, runs_fitting, unique_ids
 from .suffix import warm_up as suffix_warm_up
 
 #: limits every query runs under (the server may pass a smaller time budget)
@@ -323,6 +323,7 @@ class IndexSource:
         stats, max_states = self.stats, self.max_states
         sa = np.asarray(suffix.sa).view(np.ndarray)
         sa_motion = np.asarray(suffix.sa_motion).view(np.ndarray)
+        run_len = np.asarray(suffix.run_len).view(np.ndarray)
         found: OrderedDict[tuple, list] = self._ranges.setdefault(key, OrderedDict())
 
         def ranges(factor) -> list:
@@ -346,11 +347,17 @@ class IndexSource:
                 return np.zeros(0, dtype=np.int32)
             return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
-        def occurrences(factor, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        def occurrences(factor, mask: np.ndarray | None = None, bounds=None) -> tuple[np.ndarray, np.ndarray]:
             # every suffix position of the factor and its motion, both as stored (suffix
-            # order), kept where the motion is in ``mask`` when one is given
+            # order), kept where the motion is in ``mask`` when one is given; ``bounds``
+            # (least, most keyframes per run): only those whose stored run lengths fit them
+            # (one compiled pass over the ranges, reading one byte per run)
             rs = ranges(factor)
-            if len(rs) == 1:
+            if bounds is not None:
+                parts = [runs_fitting(sa, run_len, sa_motion, a, b, bounds[0], bounds[1], LEN_CAP) for a, b in rs]
+                pos = np.concatenate([x[0] for x in parts]) if parts else np.zeros(0, dtype=np.int64)
+                mo = np.concatenate([x[1] for x in parts]) if parts else np.zeros(0, dtype=np.int64)
+            elif len(rs) == 1:
                 (a, b), = rs
                 pos, mo = sa[a:b], sa_motion[a:b]
             else:

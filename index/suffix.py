@@ -421,6 +421,25 @@ def _trie_walk(text, sa, counts, syms, ptr, max_states):  # pragma: no cover - c
     return node[:n, 0].copy(), node[:n, 1].copy(), node[:n, 2].copy(), node[:n, 3].copy(), fin[:nf]
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _runs_fit(p, run_len, least, most, cap):  # pragma: no cover - compiled
+    """Whether the runs from run position ``p`` can hold ``least[i]``..``most[i]`` keyframes
+    each (``most`` -1: any number; a stored ``cap`` stands for ``cap`` or more): the middle
+    runs within their bounds, the first and last at least ``least``."""
+    k = least.shape[0]
+    for i in range(k):
+        length = np.int64(run_len[p + i])
+        if 0 < i < k - 1:
+            if length == cap:
+                if 0 <= most[i] < cap:
+                    return False
+            elif length < least[i] or (most[i] >= 0 and length > most[i]):
+                return False
+        elif not (length >= least[i] or length == cap):
+            return False
+    return True
+
+
 @njit(cache=True, nogil=True)
 def _length_checked(sa, run_len, sa_motion, lo, hi, counts, cap):  # pragma: no cover - compiled
     """The motions (``sa_motion``'s dtype) of the suffixes ``sa[lo:hi]`` whose runs have the
@@ -428,25 +447,29 @@ def _length_checked(sa, run_len, sa_motion, lo, hi, counts, cap):  # pragma: no 
     ``counts[i]`` (a stored ``cap`` stands for ``cap`` or more), the first and last at least
     that many."""
     out = np.empty(hi - lo, dtype=sa_motion.dtype)
-    k = counts.shape[0]
     n = 0
     for x in range(lo, hi):
-        p = np.int64(sa[x])
-        good = True
-        for i in range(k):
-            length = np.int64(run_len[p + i])
-            c = counts[i]
-            if 0 < i < k - 1:
-                if not (length == c or (length == cap and c >= cap)):
-                    good = False
-                    break
-            elif not (length >= c or length == cap):
-                good = False
-                break
-        if good:
+        if _runs_fit(np.int64(sa[x]), run_len, counts, counts, cap):
             out[n] = sa_motion[x]
             n += 1
     return out[:n]
+
+
+@njit(cache=True, nogil=True)
+def runs_fitting(sa, run_len, sa_motion, lo, hi, least, most, cap):  # pragma: no cover - compiled
+    """(positions, motions), int64, of the suffixes ``sa[lo:hi]`` whose runs can hold
+    ``least``..``most`` keyframes each (``_runs_fit``), in suffix order: a chain piece's
+    occurrences with run lengths it cannot take left out (``KeySuffixIndex.fitting``)."""
+    pos = np.empty(hi - lo, dtype=np.int64)
+    mo = np.empty(hi - lo, dtype=np.int64)
+    n = 0
+    for x in range(lo, hi):
+        q = np.int64(sa[x])
+        if _runs_fit(q, run_len, least, most, cap):
+            pos[n] = q
+            mo[n] = sa_motion[x]
+            n += 1
+    return pos[:n], mo[:n]
 
 
 def warm_up(kinds=None) -> None:
@@ -469,6 +492,8 @@ def warm_up(kinds=None) -> None:
             sa_motion = np.zeros(1, dtype=mdt)
             sa_motion.flags.writeable = writable
             _length_checked(sa, run_len, sa_motion, 0, 1, np.ones(1, dtype=np.int64), LEN_CAP)
+            one = np.ones(1, dtype=np.int64)
+            runs_fitting(sa, run_len, sa_motion, 0, 1, one, one, LEN_CAP)
 
 
 def _merge(ranges: list[tuple[int, int]]) -> list[tuple[int, int]]:

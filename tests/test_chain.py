@@ -43,8 +43,8 @@ def _anchors(symbols, offsets):
                and (mask is None or mask[motion[r]])]
         return np.array(out, dtype=np.int64)
 
-    def occurrences(factor, mask=None):  # in an order that is not text order
-        r = runs(factor, mask)[::-1]
+    def occurrences(factor, mask=None, bounds=None):  # in an order that is not text order
+        r = runs(factor, mask)[::-1]  # (bounds may leave out runs that cannot fit: none left out here)
         return r.astype(np.int32), motion[r]
 
     return runs, (lambda factor: len(runs(factor))), occurrences  # (the count never exceeds the runs)

@@ -415,10 +415,17 @@ def test_occurrences_of_a_real_suffix_index_start_every_match(runs, wide, data):
     s = build_key_index(symbols, offsets, size)
     sa, sa_motion = np.asarray(s.sa), np.asarray(s.sa_motion)
 
-    def occurrences(factor, mask=None):
+    def occurrences(factor, mask=None, bounds=None):
         rs = s.ranges(tuple(factor))
-        pos = np.concatenate([sa[a:b] for a, b in rs] or [sa[:0]])
-        mo = np.concatenate([sa_motion[a:b] for a, b in rs] or [sa_motion[:0]])
+        if bounds is not None:  # as the engine: runs too short or too long left out on the stored lengths
+            from index.suffix import LEN_CAP, runs_fitting
+
+            got = [runs_fitting(sa, np.asarray(s.run_len), sa_motion, a, b, *bounds, LEN_CAP) for a, b in rs]
+            pos = np.concatenate([g[0] for g in got] or [np.zeros(0, dtype=np.int64)])
+            mo = np.concatenate([g[1] for g in got] or [np.zeros(0, dtype=np.int64)])
+        else:
+            pos = np.concatenate([sa[a:b] for a, b in rs] or [sa[:0]])
+            mo = np.concatenate([sa_motion[a:b] for a, b in rs] or [sa_motion[:0]])
         if mask is not None:
             pos, mo = pos[mask[mo]], mo[mask[mo]]
         return pos, mo

@@ -120,6 +120,29 @@ class Piece:
         return tuple(frozenset((v,)) for v in vals)
 
     @functools.cached_property
+    def run_bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(least, most) int64 ``[len(run_factor)]``: the keyframes each run of ``run_factor``
+        must hold for a match (its elements' minimums and maximums summed, -1: any number;
+        the first and last run only need the least), when that says more than "at least one
+        each"; else None (unbounded runs ``a+ b+``, or not single values)."""
+        f = self.run_factor
+        if f is None or len(f) < 2:
+            return None
+        least, most = [], []
+        prev = None
+        for e in self.elements:
+            if e.symbols != prev:
+                least.append(0)
+                most.append(0)
+                prev = e.symbols
+            least[-1] += e.min
+            most[-1] = -1 if most[-1] < 0 or e.max is None else most[-1] + e.max
+        inner_free = all(m < 0 for m in most[1:-1]) and all(x <= 1 for x in least)
+        if inner_free:
+            return None
+        return np.array(least, dtype=np.int64), np.array(most, dtype=np.int64)
+
+    @functools.cached_property
     def lead_span(self) -> tuple[int, int]:
         """(least, most) keyframes the elements of the first value take together when the
         piece goes on to another value (``run_factor`` of two runs or more): they must end
@@ -266,9 +289,10 @@ class RunArrays:
     a suffix index, whose motion per suffix filters them in suffix order, without a random
     access per position) and ``anchor_count`` (the factor's size over all motions, cheap) to
     choose between it and the candidate motions' runs; ``occurrences`` (optional, with
-    them): ``(factor, mask=None) -> (positions, motions)``, every run position where a factor
-    of run sets starts and its motion, in any order (``starts_from_index``), only those in
-    the motions of ``mask`` when given.
+    them): ``(factor, mask=None, bounds=None) -> (positions, motions)``, every run position
+    where a factor of run sets starts and its motion, in any order (``starts_from_index``),
+    only those in the motions of ``mask`` when given, and with ``bounds``
+    (``Piece.run_bounds``) any that cannot hold them may be left out.
     """
 
     sym: np.ndarray
@@ -470,10 +494,11 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray | None, mask: 
         # factor, which the suffix index lists with its motion (in every motion:
         # ``starts_from_index``); every other start fails the walk, so these are the starts
         # below restricted to where a match can be
+        # (with run bounds, only occurrences whose stored run lengths can hold the piece)
         if motions is None:
-            runs, mo = ra.occurrences(f)
+            runs, mo = ra.occurrences(f, None, piece.run_bounds)
         else:
-            runs, mo = ra.occurrences(f, _motion_mask(ra, motions) if mask is None else mask)
+            runs, mo = ra.occurrences(f, _motion_mask(ra, motions) if mask is None else mask, piece.run_bounds)
         order = np.argsort(runs)
         runs, mo = runs[order].astype(np.int64), mo[order].astype(np.int64)
         if e0.unbounded:
