@@ -1,7 +1,7 @@
 """The compile's short cuts give what the long ways give: the per-token reader of plain
 queries (``parse._plain_query``) the parser's trees, ``compile._top_facts`` ``min_len`` and
 chain.py's ``is_chain``, the atoms compiled from ``validate``'s facts the atoms compiled
-without them, ``CompiledAtomic.run_factors``/``runs_imply_factors`` index/engine.py's
+without them, ``CompiledAtomic.run_factors``/``runs_imply_factors`` the reference walks (once index/engine.py's)
 functions, ``simplify`` (which keeps unchanged nodes) the copying rewrite it replaced,
 ``necessary_factors``' short cuts the reference algebra, and ``regexgen.chain_piece_texts``
 the Emitter's walk."""
@@ -197,16 +197,127 @@ def test_validate_resolves_every_single_keyframe_node(pattern):
     assert facts[0].labels == frozenset(_labels(tree.expr.pattern))
 
 
+def _reference_run_factors(atom) -> list[tuple[frozenset[int], ...]]:
+    """Necessary factors of an atom *over runs*, which the run-level suffix index can use
+    and keyframe-level factors cannot express, by the long way (a walk of the atom's tree):
+    the reference ``CompiledAtomic.run_factors``, worked out in the compile's own walk, is
+    held to (it was the engine's until the compile took it over).
+
+    ``BF+ RF+ LF+`` needs the runs BF, RF, LF one after the other; as keyframes it only
+    implies ``BF RF`` and ``RF LF`` (the RF run may be long). In a maximal chunk of the
+    pattern made of single keyframes and repetitions of one value, each element lies inside
+    one run and consecutive elements in the same or the next run, which is exactly what
+    ``KeySuffixIndex.ranges`` walks. Anything else (gaps, optional parts, alternation, a
+    repeated set of several values) ends a chunk. Chunks of one element filter little and
+    are left out. Approximate atoms (``~k``) have none.
+
+    After an unbounded repetition of a set S (possessive, docs/query-language.md rule 2) the
+    next element starts in a run whose value is outside S, so its set loses S there:
+    ``(3~1)+ (4~1)+`` needs the runs ``{2 3 4} {5}`` one after the other, not ``{2 3 4} {3 4 5}``
+    (a tolerance query's factors hit a fraction of the motions they did).
+    """
+    from index.query import ast
+    from index.query.validate import symbol_set
+
+    if getattr(atom, "edits", 0):
+        return []
+    single = (ast.Value, ast.Range, ast.Tolerance, ast.Set)
+    BREAK = None
+
+    def unwrap(p):
+        while isinstance(p, ast.Tagged):
+            p = p.item
+        return p
+
+    known = getattr(atom, "_sets", {})  # the compiled atom's sets of its leaves, by id
+
+    def sset(p):
+        found = known.get(id(p))
+        return found if found is not None else symbol_set(p, atom.alphabet, atom.key)
+
+    def walk(p) -> list:  # (set, tail) per element, BREAK between chunks
+        p = unwrap(p)
+        if isinstance(p, single):
+            return [(sset(p), False)]
+        if isinstance(p, ast.Seq):
+            return [x for it in p.items for x in walk(it)]
+        if isinstance(p, ast.Repeat) and p.min >= 1:
+            item = unwrap(p.item)
+            if isinstance(item, single):
+                s = sset(item)
+                # one value: the whole stretch is inside one run; several: the stretch may
+                # span runs, so only its first and last run join their neighbours. tail: an
+                # unbounded repetition is possessive (rule 2), so the run after its stretch
+                # holds a value outside its set
+                tail = p.max is None
+                return [(s, tail)] if len(s) == 1 else [(s, False), BREAK, (s, tail)]
+            inner = walk(item)
+            return inner + [BREAK] + inner
+        return [BREAK]
+
+    chunks, cur = [], []
+    after = None  # the set of the possessive stretch just before, if any
+    for x in walk(atom.atom.pattern) + [BREAK]:
+        if x is BREAK:
+            if len(cur) >= 2:
+                chunks.append(tuple(cur))
+            cur, after = [], None
+        else:
+            s, tail = x
+            # the next element starts in the run after a possessive stretch: outside its set
+            # (an empty set then: the atom cannot match, and the factor occurs nowhere)
+            cur.append(s - after if after is not None else s)
+            after = s if tail else None
+    return chunks
+
+
+def _reference_runs_imply_factors(atom) -> bool:
+    """True when ``atom``'s run factors imply every keyframe factor it can have (the long way,
+    the reference of ``CompiledAtomic.runs_imply_factors``):
+    its pattern is pieces of two or more runs ``V+`` of single values (``BF+ RF+ BF+``),
+    consecutive values different, between unbounded gaps. Every keyframe factor is then one
+    value or two consecutive ones of a piece, and the piece is a run factor
+    (tests/test_query_match.py checks this on random patterns)."""
+    from index.query import ast
+
+    if getattr(atom, "edits", 0):
+        return False
+    p = atom.atom.pattern
+    sets = getattr(atom, "_sets", None)
+    if sets is None:
+        return False
+    piece: list = []
+    for it in (p.items if isinstance(p, ast.Seq) else (p,)):
+        while isinstance(it, ast.Tagged):
+            it = it.item
+        if not isinstance(it, ast.Repeat) or it.max is not None:
+            return False
+        item = it.item
+        while isinstance(item, ast.Tagged):
+            item = item.item
+        if isinstance(item, ast.Any):  # an unbounded gap ends a piece
+            if len(piece) == 1:
+                return False
+            piece = []
+            continue
+        if it.min != 1:  # ``4{2,}``: two keyframes of 4, which no run factor says
+            return False
+        s = sets.get(id(item))
+        if s is None or len(s) != 1 or (piece and piece[-1] == s):
+            return False
+        piece.append(s)
+    return len(piece) != 1
+
+
+
 @settings(max_examples=800, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 @given(_PATTERNS, st.sampled_from(["", "", " ~1"]))
-def test_run_factors_are_the_engines(pattern, edits):
-    from index.engine import run_factors, runs_imply_factors
-
+def test_run_factors_are_the_reference_walks(pattern, edits):
     atom = _compiled(pattern + edits)
     if atom is None:
         return
-    assert atom.run_factors == tuple(run_factors(atom)), pattern
-    assert atom.runs_imply_factors == runs_imply_factors(atom), pattern
+    assert atom.run_factors == tuple(_reference_run_factors(atom)), pattern
+    assert atom.runs_imply_factors == _reference_runs_imply_factors(atom), pattern
 
 
 def test_run_factors_examples():

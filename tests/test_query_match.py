@@ -304,10 +304,8 @@ def _holds_runs(vals: list, r: int, factor) -> bool:
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 @given(_pat, st.lists(st.integers(0, 3), min_size=0, max_size=40), st.integers(0, 1))
 def test_every_match_holds_every_run_factor(pattern, seq, runs):
-    """``index.engine.run_factors`` (sets over runs, narrowed after possessive stretches) are
-    necessary: the runs a match overlaps hold each of them."""
-    from index.engine import run_factors
-
+    """``CompiledAtomic.run_factors`` (sets over runs, narrowed after possessive stretches)
+    are necessary: the runs a match overlaps hold each of them."""
     try:
         atom = compile_query(f"k: {pattern}", SMALL).atoms[0]
     except QueryValueError:
@@ -315,7 +313,7 @@ def test_every_match_holds_every_run_factor(pattern, seq, runs):
     symbols = np.array(seq, dtype=np.int16)
     if runs:
         symbols = np.repeat(symbols, 3)
-    factors = run_factors(atom)
+    factors = atom.run_factors
     starts = [i for i in range(len(symbols)) if i == 0 or symbols[i] != symbols[i - 1]]
     vals = [int(symbols[i]) for i in starts]
     for m in atom.find(symbols, np.arange(len(symbols)) * 0.1):
@@ -326,10 +324,8 @@ def test_every_match_holds_every_run_factor(pattern, seq, runs):
 
 
 def test_run_factors_narrow_after_a_possessive_stretch():
-    from index.engine import run_factors
-
     def rf(q):
-        return [tuple(sorted(s) for s in f) for f in run_factors(compile_query(q, SMALL).atoms[0])]
+        return [tuple(sorted(s) for s in f) for f in compile_query(q, SMALL).atoms[0].run_factors]
 
     assert rf("k: (1~1)+ (2~1)+") == [([0, 1, 2], [3])]  # after 0..2 the next run is 3
     assert rf("k: 1+ 2+ 3") == [([1], [2], [3])]
@@ -538,24 +534,22 @@ _run_el = st.sampled_from(["0+", "1+", "2+", "3+", "[1]+", "(2~0)+", "1{2,}", "1
 @settings(max_examples=500, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 @given(st.lists(_run_el, min_size=1, max_size=7).map(" ".join))
 def test_runs_imply_factors_only_when_every_keyframe_factor_is_implied(pattern):
-    """``index.engine.runs_imply_factors`` lets the engine skip an atom's keyframe factors:
+    """``CompiledAtomic.runs_imply_factors`` lets the engine skip an atom's keyframe factors:
     only right when the run factors imply every one of them."""
-    from index.engine import _implied, run_factors, runs_imply_factors
+    from index.engine import _implied
 
     try:
         atom = compile_query(f"k: {pattern}", SMALL).atoms[0]
     except (QueryValueError, QueryLimitError):
         return
-    if runs_imply_factors(atom):
-        runs = run_factors(atom)
+    if atom.runs_imply_factors:
+        runs = list(atom.run_factors)
         assert all(_implied(f, runs) for f in atom.factors if len(f)), (pattern, atom.factors, runs)
 
 
 def test_runs_imply_factors_examples():
-    from index.engine import runs_imply_factors
-
     def imply(p):
-        return runs_imply_factors(compile_query(f"k: {p}", SMALL).atoms[0])
+        return compile_query(f"k: {p}", SMALL).atoms[0].runs_imply_factors
 
     assert imply("1+ 2+ 3+") and imply("_* 1+ 2+ _* 3+ 0+ _*") and imply("1+ $a 2+")
     assert not imply("1+") and not imply("1+ 2+ _* 3+") and not imply("1{2,} 2+") and not imply("1 2")

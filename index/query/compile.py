@@ -184,9 +184,21 @@ class CompiledAtomic:
 
     @cached_property
     def run_factors(self) -> tuple:
-        """Necessary factors of the atom *over runs* (``index.engine.run_factors``' docstring
-        says what and why; tests/test_compile_fast.py holds the two equal): a tuple of tuples
-        of symbol sets, () for ``~k`` atoms. Worked out on first use, in one walk."""
+        """Necessary factors of the atom *over runs*, which the run-level suffix index can use
+        and keyframe-level factors cannot express: a tuple of tuples of symbol sets, () for
+        ``~k`` atoms. Worked out on first use, in one walk (tests/test_compile_fast.py holds
+        it to a reference walk).
+
+        ``BF+ RF+ LF+`` needs the runs BF, RF, LF one after the other; as keyframes it only
+        implies ``BF RF`` and ``RF LF`` (the RF run may be long). In a maximal chunk of the
+        pattern made of single keyframes and repetitions of one value, each element lies
+        inside one run and consecutive elements in the same or the next run, which is exactly
+        what ``KeySuffixIndex.ranges`` walks. Anything else (gaps, optional parts,
+        alternation, a repeated set of several values) ends a chunk. Chunks of one element
+        filter little and are left out. After an unbounded repetition of a set S (possessive,
+        docs/query-language.md rule 2) the next element starts in a run whose value is
+        outside S, so its set loses S there: ``(3~1)+ (4~1)+`` needs the runs ``{2 3 4} {5}``
+        one after the other, not ``{2 3 4} {3 4 5}``."""
         if self.edits:
             return ()
         flat: list = []
@@ -208,9 +220,10 @@ class CompiledAtomic:
 
     @cached_property
     def runs_imply_factors(self) -> bool:
-        """``index.engine.runs_imply_factors``: the run factors imply every keyframe factor
-        the atom can have (pieces of two or more runs ``V+`` of single values, consecutive
-        values different, between unbounded gaps), so an index needs no keyframe factor."""
+        """Whether the run factors imply every keyframe factor the atom can have
+        (``index.engine._implied``): pieces of two or more runs ``V+`` of single values,
+        consecutive values different, between unbounded gaps, so an index needs no keyframe
+        factor (tests/test_query_match.py checks it on random patterns)."""
         if self.edits:
             return False
         p = self.atom.pattern
