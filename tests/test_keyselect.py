@@ -206,6 +206,25 @@ def test_robustness_discounts_by_the_measured_noise_and_floors_at_zero():
 CATEGORICAL = Alphabet.categorical(["still", "moving", "left", "right"])
 
 
+def draw_run_symbols(draw, top: int, length: int, max_run: int) -> np.ndarray:
+    """int64 ``[length]`` symbols in runs of 1..``max_run`` of values 0..``top``, the last run
+    stretched to the length (a hypothesis ``draw``; tests/test_querybuild.py draws so too)."""
+    runs = draw(hst.lists(hst.tuples(hst.integers(0, top), hst.integers(1, max_run)), max_size=length))
+    sym = np.repeat([v for v, _ in runs], [r for _, r in runs])[:length].astype(np.int64) if runs else np.zeros(0, np.int64)
+    return np.concatenate([sym, np.full(length - len(sym), sym[-1] if len(sym) else 0, np.int64)])
+
+
+def draw_key_stats(draw, alphabets: dict) -> KeyStats | None:
+    """None, or statistics over some of ``alphabets``' keys: random counts per symbol and
+    noise sensitivities (a hypothesis ``draw``)."""
+    if not draw(hst.booleans()):
+        return None
+    counts = {k: np.asarray(draw(hst.lists(hst.integers(0, 50), min_size=a.size, max_size=a.size)), np.int64)
+              for k, a in alphabets.items() if draw(hst.integers(0, 5))}
+    noise = {k: draw(hst.floats(0.0, 0.4)) for k in alphabets if draw(hst.booleans())}
+    return KeyStats(counts, 3, noise)
+
+
 @hst.composite
 def performances(draw, equal_lengths=True):
     """(sequences, alphabets, stats or None): 1-6 keys, numeric or categorical, symbols mostly in
@@ -217,21 +236,13 @@ def performances(draw, equal_lengths=True):
         alphabet = draw(hst.sampled_from([NUMERIC, CATEGORICAL, Alphabet(0.0, 3.0, 1.0)]))
         length = n if equal_lengths else draw(hst.integers(0, 30))
         top = alphabet.size - 1 + (1 if draw(hst.integers(0, 9)) == 0 else 0)
-        runs = draw(hst.lists(hst.tuples(hst.integers(0, top), hst.integers(1, 4)), max_size=length))
-        sym = np.repeat([v for v, _ in runs], [r for _, r in runs])[:length].astype(np.int64) if runs else np.zeros(0, np.int64)
-        sym = np.concatenate([sym, np.full(length - len(sym), sym[-1] if len(sym) else 0, np.int64)])
+        sym = draw_run_symbols(draw, top, length, 4)
         name = f"k{i}" if draw(hst.booleans()) else f"z{n_keys - i}"  # dict order is not name order
         f = np.arange(length)
         seqs[name] = KeySequence(name, f, f / 30.0, sym)
         if draw(hst.integers(0, 7)):  # now and then a key without an alphabet
             alphabets[name] = alphabet
-    stats = None
-    if draw(hst.booleans()):
-        counts = {k: np.asarray(draw(hst.lists(hst.integers(0, 50), min_size=a.size, max_size=a.size)), np.int64)
-                  for k, a in alphabets.items() if draw(hst.integers(0, 5))}
-        noise = {k: draw(hst.floats(0.0, 0.4)) for k in alphabets if draw(hst.booleans())}
-        stats = KeyStats(counts, 3, noise)
-    return seqs, alphabets, stats
+    return seqs, alphabets, draw_key_stats(draw, alphabets)
 
 
 query_params = hst.builds(

@@ -418,7 +418,7 @@ def plan_cases(draw):
     keyframes or not, numeric or categorical alphabets (action keys with ``still``), half of
     them a one-sided performance (the left arm still throughout), now and then a key without
     an alphabet or a symbol past its alphabet, statistics with noise."""
-    from capture.keyselect import KeyStats
+    from test_keyselect import draw_key_stats, draw_run_symbols  # (the same draws as key selection's tests)
 
     names = draw(st.lists(st.sampled_from(PLAN_KEYS), min_size=1, max_size=7, unique=True))
     one_sided = draw(st.booleans())  # a right hand moving, the left arm still throughout
@@ -436,20 +436,12 @@ def plan_cases(draw):
         if one_sided and name == "action.left_arm" or name.startswith("action.") and draw(st.booleans()):  # still
             sym = np.zeros(length, np.int64) + ACTION.names.index("still")
         else:
-            runs = draw(st.lists(st.tuples(st.integers(0, top), st.integers(1, 5)), max_size=length))
-            sym = np.repeat([v for v, _ in runs], [r for _, r in runs])[:length].astype(np.int64)
-            sym = np.concatenate([sym, np.full(length - len(sym), sym[-1] if len(sym) else 0, np.int64)])
+            sym = draw_run_symbols(draw, top, length, 5)
         f = np.arange(length)
         seqs[name] = KeySequence(name, f, f / 30.0, sym.astype(np.int16))
         if draw(st.integers(0, 7)) or one_sided and name in wave[1:] and draw(st.integers(0, 3)):
             alphabets[name] = alphabet
-    stats = None
-    if draw(st.booleans()):
-        counts = {k: np.asarray(draw(st.lists(st.integers(0, 50), min_size=a.size, max_size=a.size)), np.int64)
-                  for k, a in alphabets.items() if draw(st.integers(0, 5))}
-        noise = {k: draw(st.floats(0.0, 0.4)) for k in alphabets if draw(st.booleans())}
-        stats = KeyStats(counts, 3, noise)
-    return seqs, alphabets, stats
+    return seqs, alphabets, draw_key_stats(draw, alphabets)
 
 
 plan_params = st.builds(
