@@ -20,6 +20,7 @@ from capture.querybuild import (
 from keys.alphabet import Alphabet
 from keys.errors import MotionkeysError
 from keys.sequence import KeySequence
+from test_keyselect import draw_key_stats, draw_run_symbols  # the same draws as key selection's tests
 
 SUPPORT = Alphabet.categorical(["LF", "RF", "BF", "LH", "RH", "BH", "FL"])
 NUMERIC = Alphabet(0.0, 9.0, 1.0)
@@ -418,8 +419,6 @@ def plan_cases(draw):
     keyframes or not, numeric or categorical alphabets (action keys with ``still``), half of
     them a one-sided performance (the left arm still throughout), now and then a key without
     an alphabet or a symbol past its alphabet, statistics with noise."""
-    from test_keyselect import draw_key_stats, draw_run_symbols  # (the same draws as key selection's tests)
-
     names = draw(st.lists(st.sampled_from(PLAN_KEYS), min_size=1, max_size=7, unique=True))
     one_sided = draw(st.booleans())  # a right hand moving, the left arm still throughout
     if one_sided:
