@@ -519,6 +519,17 @@ def best_per_motion(motion, start, end, neg):  # pragma: no cover - compiled
     return rows, covered
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _run_places(start, r, least, most):  # pragma: no cover - compiled
+    """[a, b): the keyframes of run ``r`` that leave at least ``least`` and at most ``most``
+    (-1: any number) keyframes to the run's end (``run_keyframes``)."""
+    end = np.int64(start[r + 1])
+    a, b = np.int64(start[r]), end - least + 1
+    if most >= 0 and end - most > a:
+        a = end - most
+    return a, b
+
+
 @njit(cache=True, nogil=True)
 def run_keyframes(start, runs, motions, least, most):  # pragma: no cover - compiled
     """The keyframes of the runs ``runs`` (sorted int64, of ``motions``) that lie at least
@@ -529,9 +540,7 @@ def run_keyframes(start, runs, motions, least, most):  # pragma: no cover - comp
     (``Piece.lead_span``)."""
     n = 0
     for i in range(runs.shape[0]):
-        a, b = np.int64(start[runs[i]]), np.int64(start[runs[i] + 1]) - least + 1
-        if most >= 0 and b + least - 1 - most > a:
-            a = b + least - 1 - most
+        a, b = _run_places(start, runs[i], least, most)
         if b > a:
             n += b - a
     pos = np.empty(n, dtype=np.int64)
@@ -540,9 +549,7 @@ def run_keyframes(start, runs, motions, least, most):  # pragma: no cover - comp
     k = 0
     for i in range(runs.shape[0]):
         r = runs[i]
-        a, b = np.int64(start[r]), np.int64(start[r + 1]) - least + 1
-        if most >= 0 and b + least - 1 - most > a:
-            a = b + least - 1 - most
+        a, b = _run_places(start, r, least, most)
         for x in range(a, b):
             pos[k] = x
             rr[k] = r
