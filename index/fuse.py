@@ -205,6 +205,36 @@ def _round6(v):  # pragma: no cover (compiled; tested against Python's round)
     return k / 1e6, True
 
 
+@njit(cache=True, nogil=True)
+def _round6_rows(values):  # pragma: no cover (compiled; tested against Python's round)
+    """``([round(v, 6) for v in values], True)`` as an array (:func:`_round6` per value), or
+    ``(.., False)`` when a value is out of its range (the caller rounds in Python then)."""
+    out = np.empty(len(values))
+    for i in range(len(values)):
+        v = values[i]
+        if v == 0.0:  # (-0.0 stays -0.0, as round keeps it)
+            out[i] = v
+            continue
+        r, ok = _round6(v)
+        if not ok:
+            return out, False
+        out[i] = r
+    return out, True
+
+
+def round_scores(values: np.ndarray) -> np.ndarray:
+    """float64 ``[n]``: every value rounded to 6 places exactly as Python's ``round(v, 6)``
+    rounds it (the scores a ``Result`` reports; ``MotionBest.score``), in one compiled pass
+    instead of a Python ``round`` per value (~0.25 us each: a chain atom's 30-60 motions on
+    bandai1 were a tenth of its ``motion_best``); values outside the compiled rounding's range
+    (negative, NaN, 1e9 or more) fall back to Python's ``round``."""
+    v = np.ascontiguousarray(values, dtype=np.float64)
+    out, ok = _round6_rows(v)
+    if ok:
+        return out
+    return np.array([round(x, 6) for x in v.tolist()], dtype=np.float64)
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _before(i, j, rounded, ints, lengths):  # pragma: no cover (compiled)
     """Whether group ``i`` ranks before group ``j``: :func:`rank_best`'s order (score down,

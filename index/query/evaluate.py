@@ -23,6 +23,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from index.api import Result, make_element_match, make_result
+from index.fuse import round_scores
 from index.query import ast
 from index.query.chain import match_chain
 from index.query.compile import CompiledAtomic
@@ -304,7 +305,7 @@ class CompiledQuery:
             # within a motion, _chain_rows' ranking: score (rounded), longer, start, full ties
             # in row order (the rows are sorted by motion and start): one compiled pass
             best, covered = best_per_motion(cm.motion, cm.start, cm.end, -np.round(cm.score, 6))
-            score = np.array([round(x, 6) for x in cm.score[best].tolist()], dtype=np.float64)  # as Results say
+            score = round_scores(cm.score[best])  # as Results say (Python's round, compiled)
             return MotionBest(cm.motion[best], score, cm.start[best], cm.end[best], covered, len(cm.motion),
                               lambda rows: found.results(best[rows], source.motion_name),
                               lambda rows, path: found.page(best[rows]).fields(source.motion_name, path,
