@@ -207,6 +207,42 @@ def test_chain_equals_the_plain_matcher(pieces, gaps, lead, trail, motions, anch
         chain_module.ANCHOR_FORWARD_MIN = saved
 
 
+_value_piece = st.lists(st.builds(lambda v, q: v + q, _val, _quant), min_size=1, max_size=3).map(" ".join)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(_value_piece, min_size=2, max_size=3), st.lists(_gap, min_size=2, max_size=2),
+       st.sampled_from(["", "_* "]), st.sampled_from(["", " _*"]), _motions_edge)
+def test_a_chain_of_single_value_pieces_joins_their_occurrences(pieces, gaps, lead, trail, motions):
+    """A plain chain of several pieces of single values over every motion starts from the
+    index (``starts_from_index``): the first piece at its run factor's occurrences in the
+    motions holding every piece, each later piece searched among its own occurrences
+    (``joined_starts``, ``walk.plain_chain``'s ``occ``) instead of stepping through the runs —
+    the plain matcher's matches, including later pieces placed inside a run by a gap's
+    minimum and bounded first elements."""
+    body = pieces[0]
+    for i, p in enumerate(pieces[1:]):
+        body += gaps[i % len(gaps)] + p
+    query = f"k: {lead}{body}{trail}"
+    ca = compile_query(query, SMALL).atoms[0]
+    assert ca.chain is not None and ca.chain.plain and len(ca.chain.pieces) >= 2, query
+    symbols, offsets, _ = _db(motions)
+    ra = RunArrays.from_symbols(symbols, offsets, np.zeros(len(symbols)), SIZE,
+                                **dict(zip(("anchors", "anchor_count", "occurrences"), _anchors(symbols, offsets))))
+    assert starts_from_index(ca.chain, ra), query  # (the path under test is taken)
+    check(query, motions, "index")
+
+
+def test_joined_pieces_examples():
+    """The occurrence search of later pieces on hand-made cases: the first later occurrence
+    fails its walk and the next one matches; a gap minimum that lands inside the later
+    piece's run; a motion where the later piece occurs only before the first."""
+    assert [r[:4] for r in check("k: 1+ _* 2+ 3+", [[1, 2, 0, 2, 3]], "index")] == [(0, 0, 4, 0.8)]
+    assert [r[:3] for r in check("k: 1+ _{2,} 2+", [[1, 2, 2, 2, 2]], "index")] == [(0, 0, 4)]
+    assert check("k: 1+ _* 2+", [[2, 1], [1, 0, 2]], "index")[0][:3] == (1, 0, 2)
+    assert [r[:3] for r in check("k: 1 _* 2{1,2} 3", [[1, 2, 2, 2, 3, 1, 2, 3]], "index")] == [(0, 0, 4), (0, 5, 7)]
+
+
 _plain_el = st.builds(lambda x, q: x + q, _leaf, _quant)
 
 

@@ -459,23 +459,51 @@ FROM_INDEX_MAX = 1 << 15
 
 def starts_from_index(spec: ChainSpec, ra: RunArrays) -> bool:
     """Whether ``match_chain(spec, ra, None)`` (every motion) starts ``spec`` from the
-    suffix index's occurrences of its run factor: ``spec`` is one piece, made of single
-    values (``Piece.run_factor``), the run arrays have ``occurrences``, and the factor occurs at most
-    ``FROM_INDEX_MAX`` times. Then no candidate motions are needed: the occurrences are
-    where a match can start, found with one trie walk, and nothing else is scanned."""
-    if len(spec.pieces) != 1:
-        # (several pieces: the candidate motions, which need every piece, are fewer than a
-        # first piece's occurrences, and each start would be walked on to the end of its motion)
+    suffix index's occurrences of its pieces' run factors: every piece is made of single
+    values (``Piece.run_factor``), the run arrays have ``occurrences``, each factor occurs at
+    most ``FROM_INDEX_MAX`` times, and a chain of several pieces is plain (``walk.plain_chain``
+    takes the later pieces' occurrences, ``joined_starts``). Then no candidate motions are
+    needed: the occurrences are where a match can start, found with one trie walk per piece,
+    the motions holding every piece are those of the occurrences, and nothing else is
+    scanned."""
+    if ra.occurrences is None or (len(spec.pieces) > 1 and not spec.plain):
         return False
-    f = spec.pieces[0].run_factor
-    return f is not None and ra.occurrences is not None and ra.anchor_count(f) <= FROM_INDEX_MAX
+    for p in spec.pieces:
+        f = p.run_factor
+        if f is None or ra.anchor_count(f) > FROM_INDEX_MAX:
+            return False
+    return True
+
+
+def joined_starts(spec: ChainSpec, ra: RunArrays) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For a plain chain of several pieces started from the index (``starts_from_index``):
+    (bool ``[M]`` the motions holding every later piece's run factor, the later pieces' runs
+    where each can start (their factors' occurrences, sorted per piece, one int64 array), and
+    the bounds of each piece's share of it (``walk.plain_chain``'s ``occ``/``ob``: piece ``i``'s
+    at ``ob[i]:ob[i + 1]``, empty for the first))."""
+    mask = None
+    parts = []
+    for p in spec.pieces[1:]:
+        runs, mo = ra.occurrences(p.run_factor, mask, p.run_bounds)
+        parts.append(runs)
+        here = np.zeros(len(ra.offsets) - 1, dtype=bool)
+        here[mo] = True
+        mask = here
+        # (each later lookup keeps only the motions that hold the pieces before it; the
+        # first piece's occurrences are then looked up in the motions that hold them all)
+    # (an occurrence in a motion without some other piece is never reached: no match there)
+    occ = np.concatenate([np.sort(x).astype(np.int64) for x in parts])
+    ob = np.zeros(len(spec.pieces) + 1, dtype=np.int64)
+    ob[2:] = np.cumsum([len(x) for x in parts])
+    return mask, occ, ob
 
 
 def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray | None, mask: np.ndarray | None, first: bool,
                  before: int, nruns: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Candidate starts of ``piece`` in ``motions`` (``mask``: bool ``[M]`` of the same, or
-    None: made here if the anchors need it; ``motions`` None: every motion, from the suffix
-    index's occurrences of ``piece.run_factor``, which must not be None),
+    None: made here if the anchors need it; ``motions`` None: every motion, or those of
+    ``mask`` when given, from the suffix index's occurrences of ``piece.run_factor``, which
+    must not be None),
     sorted: (keyframes, their runs, their motions). For an unbounded first element these are
     the starts of its set's stretches (the piece matches alike from every later place of the
     stretch), else every keyframe of the set. (The motions come with ``walk.set_runs``' pass
@@ -495,12 +523,11 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray | None, mask: 
         # ``starts_from_index``); every other start fails the walk, so these are the starts
         # below restricted to where a match can be
         # (with run bounds, only occurrences whose stored run lengths can hold the piece)
-        if motions is None:
-            runs, mo = ra.occurrences(f, None, piece.run_bounds)
+        if motions is None:  # (in the motions of ``mask`` when given: ``joined_starts``)
+            runs, mo = ra.occurrences(f, mask, piece.run_bounds)
         else:
             runs, mo = ra.occurrences(f, _motion_mask(ra, motions) if mask is None else mask, piece.run_bounds)
-        order = np.argsort(runs)
-        runs, mo = runs[order].astype(np.int64), mo[order].astype(np.int64)
+        runs, mo = _sorted_by_run(runs, mo, len(ra.offsets) - 1)
         if e0.unbounded:
             return ra.run_start(runs), runs, mo
         pos, runs, mo = run_keyframes(ra.start, runs, mo, *piece.lead_span)
@@ -527,6 +554,15 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray | None, mask: 
     # anchors: stretch starts of an unbounded first element (the walk finds where each
     # interval of starts ends, ``_PieceMatches``)
     return ra.run_start(runs), runs, mo
+
+
+def _sorted_by_run(runs: np.ndarray, motions: np.ndarray, n_motions: int) -> tuple[np.ndarray, np.ndarray]:
+    """Occurrence runs and their motions (suffix order) in run order, as int64: one sort of
+    ``run * n_motions + motion`` (a run's motion rises with the run; an index sort and two
+    gathers cost ~4x as much)."""
+    key = runs.astype(np.int64) * n_motions + motions
+    key.sort()
+    return np.divmod(key, n_motions)
 
 
 class _PieceMatches:
@@ -597,12 +633,16 @@ def match_chain(spec: ChainSpec, ra: RunArrays, motions: np.ndarray, key: str = 
     check_time()
     # (with few runs to walk, an impossible chain is found as fast by walking them)
     nruns = None if motions is None else _candidate_runs(ra, motions)
+    joined = None
     if nruns is not None and ra.anchor_count is not None and nruns > ANCHOR_MIN_RUNS and _impossible(spec, ra):
         lo = runs = m_of = np.zeros(0, dtype=np.int64)
     else:
-        lo, runs, m_of = piece_starts(spec.pieces[0], ra, motions, None, True, spec.before, nruns)
+        mask = None
+        if motions is None and len(spec.pieces) > 1:
+            mask, *joined = joined_starts(spec, ra)
+        lo, runs, m_of = piece_starts(spec.pieces[0], ra, motions, mask, True, spec.before, nruns)
     if len(lo) <= BLOCK_STARTS:
-        out = _match_block(spec, ra, lo, runs, m_of, local_labels)
+        out = _match_block(spec, ra, lo, runs, m_of, local_labels, joined)
         check_time()
         return out
     parts: list[ChainMatches] = []
@@ -613,7 +653,7 @@ def match_chain(spec: ChainSpec, ra: RunArrays, motions: np.ndarray, key: str = 
         if j < len(lo):  # end the block at a motion boundary
             j = int(np.searchsorted(m_of, m_of[j - 1], side="right"))
         check_time()
-        part = _match_block(spec, ra, lo[i:j], runs[i:j], m_of[i:j], local_labels)
+        part = _match_block(spec, ra, lo[i:j], runs[i:j], m_of[i:j], local_labels, joined)
         parts.append(part)
         total += len(part.motion)
         if max_matches is not None and total > max_matches:
@@ -631,14 +671,15 @@ def match_chain(spec: ChainSpec, ra: RunArrays, motions: np.ndarray, key: str = 
 
 
 def _match_block(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.ndarray, motion: np.ndarray,
-                 local_labels: frozenset) -> ChainMatches:
+                 local_labels: frozenset, joined: list | None = None) -> ChainMatches:
     """``match_chain`` for the first-piece starts ``lo`` in ``runs`` of ``motion`` (whole
-    motions)."""
+    motions); ``joined``: the later pieces' starts of a plain chain, ``joined_starts``' last
+    two."""
     pieces = spec.pieces
     if spec.plain:
         if len(pieces) == 1:
             return _match_plain(pieces[0], ra, lo, runs, motion)
-        return _match_plain_chain(spec, ra, lo, runs, motion)
+        return _match_plain_chain(spec, ra, lo, runs, motion, joined)
     n_m = len(ra.offsets) - 1
     pm = [_PieceMatches(pieces[0], ra, lo, runs, motion, spec.before)]
     first = pm[0]
@@ -784,13 +825,16 @@ def _match_plain(piece: Piece, ra: RunArrays, lo: np.ndarray, runs: np.ndarray, 
 
 
 def _match_plain_chain(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.ndarray,
-                       motion: np.ndarray) -> ChainMatches:
+                       motion: np.ndarray, joined: list | None = None) -> ChainMatches:
     """``_match_block`` of a plain chain of several pieces (``ChainSpec.plain``): the pieces
     placed, rule 1, the scores and the element and gap spans in one compiled pass
-    (``walk.plain_chain``; the same rows, scores and spans as ``_match_block``'s passes)."""
+    (``walk.plain_chain``; the same rows, scores and spans as ``_match_block``'s passes).
+    ``joined``: (runs, bounds) where the later pieces can start (``joined_starts``), else
+    the walk steps through the runs after each piece."""
     luts, mins, maxs, centers, eps, bounds, gap_min = spec.chain_kernel
+    occ, ob = joined if joined is not None else (_NO_RUNS, _NO_RUNS)
     m, st, en, score, es, ee, gs, ge = plain_chain(
-        ra.sym, ra.start, ra.symbols, ra.offsets, luts, mins, maxs, centers, eps, bounds, gap_min,
+        ra.sym, ra.start, ra.symbols, ra.offsets, luts, mins, maxs, centers, eps, bounds, gap_min, occ, ob,
         np.asarray(lo, dtype=np.int64), np.asarray(runs, dtype=np.int64), np.asarray(motion, dtype=np.int64),
         GAP_WEIGHT, TOLERANCE_WEIGHT)
     elements = []
@@ -803,6 +847,11 @@ def _match_plain_chain(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.
                 elements.append((el.path, es[k], ee[k]))
             k += 1
     return ChainMatches(m, st, en, score, elements, [], [])
+
+
+#: ``walk.plain_chain``'s ``occ``/``ob`` when the later pieces are searched run by run (writable,
+#: as the arrays ``joined_starts`` makes: one compiled signature)
+_NO_RUNS = np.zeros(0, dtype=np.int64)
 
 
 def _impossible(spec: ChainSpec, ra: RunArrays) -> bool:

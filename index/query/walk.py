@@ -307,8 +307,8 @@ def _walk_into(sym, start, luts, mins, maxs, tol_center, e0, e1, p, r, es, ee, d
 
 
 @njit(cache=True, nogil=True)
-def plain_chain(sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol_eps, bounds, gap_min, p0, r0, m0,
-                gap_weight, tol_weight):  # pragma: no cover - compiled
+def plain_chain(sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol_eps, bounds, gap_min, occ, ob, p0, r0,
+                m0, gap_weight, tol_weight):  # pragma: no cover - compiled
     """Every match of a chain of pieces with no constraints, labels or open-end minimums
     (``single_piece`` for several pieces): from each of the first piece's sorted candidate
     starts ``p0`` (runs ``r0``, motions ``m0``) the first piece is walked, then each later
@@ -319,7 +319,12 @@ def plain_chain(sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol_
 
     The pieces' elements are concatenated: piece ``i`` is elements ``bounds[i]..bounds[i + 1]``
     of ``luts``/``mins``/``maxs``/``tol_center``/``tol_eps``; ``gap_min[i]``: the gap before
-    piece ``i`` (0 for the first). Returns (motion, start, end (inclusive) ``[k]``, score
+    piece ``i`` (0 for the first). ``occ``/``ob``: when ``ob`` is not empty, the runs where
+    each later piece can start, sorted (piece ``i``'s: ``occ[ob[i]:ob[i + 1]]``, its run
+    factor's occurrences, ``chain.joined_starts``): the search for piece ``i`` tries those runs
+    only, instead of stepping through every run after the previous piece (the same places:
+    a piece of single values matches only in the first run of its run factor's occurrences).
+    Returns (motion, start, end (inclusive) ``[k]``, score
     ``[k]``, element starts and ends ``[E, k]``, gap starts and ends ``[P - 1, k]`` (-1 where
     a gap is empty)), positions within the motion."""
     n = p0.shape[0]
@@ -348,6 +353,7 @@ def plain_chain(sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol_
     cur_m = -1
     prev_end = -1
     unbounded0 = maxs[0] < 0
+    has_occ = ob.shape[0] > 0
     for i in range(n):
         m = m0[i]
         mend = offsets[m + 1]
@@ -380,7 +386,31 @@ def plain_chain(sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol_
                     r += 1
                 q = x
                 found = False
-                while q < mend:
+                if has_occ:
+                    # the first listed run at or after x's, then the next ones in the motion
+                    a, b = ob[j], ob[j + 1]
+                    while a < b:
+                        mid = (a + b) >> 1
+                        if occ[mid] < r:
+                            a = mid + 1
+                        else:
+                            b = mid
+                    while not found and a < ob[j + 1]:
+                        ro = occ[a]
+                        q = start[ro] if start[ro] > x else x
+                        if q >= mend:  # (a run of a later motion)
+                            break
+                        while True:
+                            good, pe, pr = _walk_into(sym, start, luts, mins, maxs, tol_center, b0, b1, q, ro, es,
+                                                      ee, dev, k)
+                            if good:
+                                found = True
+                                break
+                            q += 1
+                            if maxs[b0] < 0 or q == start[ro + 1]:  # (bounded: every keyframe a start)
+                                break
+                        a += 1
+                while not has_occ and q < mend:
                     if luts[b0, sym[r]]:
                         good, pe, pr = _walk_into(sym, start, luts, mins, maxs, tol_center, b0, b1, q, r, es, ee,
                                                   dev, k)
@@ -680,7 +710,7 @@ def warm_up(kinds=None) -> None:
         motion_of(run_offsets, one)
         bounds = np.array([0, 1], dtype=np.int64)
         plain_chain(sym, start, symbols, offsets, luts, one + 1, one - 1, one - 1, np.zeros(1), bounds, one, one,
-                    one, one, 0.5, 0.5)
+                    one[:0], one, one, one, 0.5, 0.5)
         for unbounded in (True, False):
             set_runs(run_offsets, sym, start, luts[0], one, unbounded)
         symbol_counts(symbols, 1)
