@@ -31,6 +31,7 @@ tests/test_chain.py holds the two equal on random data.
 from __future__ import annotations
 
 import functools
+import itertools
 from dataclasses import dataclass, field
 from typing import Callable, NamedTuple
 
@@ -89,6 +90,8 @@ class Piece:
     tol_eps: np.ndarray = field(init=False, repr=False, compare=False)
     #: no element carries a label or an ``@`` constraint
     plain: bool = field(init=False, repr=False, compare=False)
+    #: int64 ``[3, E]``: ``kernel``'s mins, maxs and centers as the rows of one array
+    ints: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         els = self.elements
@@ -96,6 +99,7 @@ class Piece:
         # (one array for the three integer rows: each row is a C-contiguous int64 vector)
         ints = np.array([[e.min for e in els], [-1 if e.max is None else e.max for e in els],
                          [e.tol[0] if e.tol is not None else -1 for e in els]], dtype=np.int64)
+        object.__setattr__(self, "ints", ints)
         object.__setattr__(self, "kernel", (luts, ints[0], ints[1], ints[2]))
         object.__setattr__(self, "tol_eps", np.array([e.tol[1] if e.tol is not None else 0 for e in els],
                                                      dtype=np.float64))
@@ -187,12 +191,11 @@ class ChainSpec:
     def chain_kernel(self) -> tuple:
         """Every piece's ``kernel`` and ``tol_eps`` concatenated, the pieces' element bounds and
         gap minimums: ``walk.plain_chain``'s arguments (made on first use)."""
-        ks = [p.kernel for p in self.pieces]
-        bounds = np.r_[0, np.cumsum([len(p.elements) for p in self.pieces])].astype(np.int64)
-        return (np.ascontiguousarray(np.concatenate([k[0] for k in ks])),
-                *(np.concatenate([k[i] for k in ks]) for i in (1, 2, 3)),
-                np.concatenate([p.tol_eps for p in self.pieces]), bounds,
-                np.array([p.gap_min for p in self.pieces], dtype=np.int64))
+        ps = self.pieces
+        ints = np.concatenate([p.ints for p in ps], axis=1)  # (C order: each row contiguous)
+        bounds = np.array([0, *itertools.accumulate(len(p.elements) for p in ps)], dtype=np.int64)
+        return (np.concatenate([p.kernel[0] for p in ps]), ints[0], ints[1], ints[2],
+                np.concatenate([p.tol_eps for p in ps]), bounds, np.array([p.gap_min for p in ps], dtype=np.int64))
 
 
 _LEAF = (ast.Value, ast.Range, ast.Tolerance, ast.Set)
