@@ -36,6 +36,9 @@ _MAX_PAIRS = 20_000_000  # candidate pairs of matches one AND may compare in one
 _BLOCK_PAIRS = 500_000  # candidate pairs tested at once (bounds a join's memory)
 _MAX_JOINED = 500_000  # pairs one AND may join in one motion
 _SMALL_PAIRS = 256  # up to this many pairs of hits, a join tests them in plain Python
+#: an AND of two chain atoms open at both ends is joined as arrays (``CompiledQuery._open_pair``;
+#: tests turn it off to hold it to the general join)
+OPEN_PAIR_JOIN = True
 #: candidate motions from which a chain atom is matched as arrays (index/query/chain.py);
 #: below, a regular expression per motion costs less than the array passes' fixed cost
 CHAIN_MIN_MOTIONS = 48
@@ -332,6 +335,10 @@ class CompiledQuery:
         matched as arrays, else ``[(motion id, _Hit)]`` in motion order."""
         key_text = getattr(source, "key_text", None)  # optional: whole keys pre-encoded
         run_arrays = getattr(source, "run_arrays", None)  # optional: keys as runs (chain atoms)
+        if run_arrays is not None and OPEN_PAIR_JOIN:
+            found = self._open_pair(source, run_arrays, deadline, max_results)
+            if found is not None:
+                return found
         cand = {}
         chains: dict[int, _ChainHits] = {}
         least = CHAIN_MIN_MOTIONS_ALONE if isinstance(self.tree.expr, ast.Atom) else CHAIN_MIN_MOTIONS
@@ -369,6 +376,107 @@ class CompiledQuery:
             if len(found) > max_results:
                 raise QueryLimitError(f"query matches more than {max_results} sub-clips; make it more specific")
         return found
+
+    def _open_pair(self, source: MatchSource, run_arrays, deadline: float | None, max_results: int) -> list | None:
+        """``_collect``'s matches of a query that is an AND of two chain atoms both open at both
+        ends (``_* ... _*``: perform's one-sided atoms, ``capture.querybuild``), worked out as
+        arrays; None for any other query (or one whose join the general path must refuse).
+
+        Such a join pairs every hit of one atom with every hit of the other in the same motion
+        (the Eq. 19 time test holds for every such pair, ``_pairs``): per pair the hull of the
+        two spans, the summed score, the ``@$label`` constraints between the atoms checked
+        (every label is defined once in a query, so which label a reference binds to is known
+        before any match), and per span ``(start, end)`` the first pair in ``_join``'s order
+        (hits of the first atom, then of the second, by start) with the best score. Only the
+        hits kept become ``_Hit``s; the general path made a ``_Hit`` per row of both atoms in
+        every motion and tested each pair in Python (~3-12 ms on bandai1's label-joined
+        atoms). Both atoms are matched as chains whatever their candidates (the chain matcher
+        is held equal to the plain one), so no regular expression is compiled for them."""
+        e = self.tree.expr
+        if type(e) is not ast.And or len(e.args) != 2 or any(type(a) is not ast.Atom for a in e.args):
+            return None
+        A, B = self.atoms
+        if not (A.is_chain and B.is_chain and A.open_left and A.open_right and B.open_left and B.open_right):
+            return None
+        ids_a, ids_b = source.candidates(A), source.candidates(B)
+        if ids_a is None or ids_b is None:
+            return None
+        # which label each reference to another atom binds to (a query defines a label once)
+        bound = {}
+        for side, ca in enumerate((A, B)):
+            for lab in ca._local_labels:
+                bound[lab] = side
+        ra_a, ra_b = run_arrays(A.key), run_arrays(B.key)
+        chs = []
+        for ca, ra, ids in ((A, ra_a, ids_a), (B, ra_b, ids_b)):
+            ids = np.asarray(ids, dtype=np.int64)
+            chs.append(_ChainHits(ca, match_chain(ca.chain, ra, ids, ca.key, ca._local_labels, deadline=deadline,
+                                                  max_matches=max_results), ra))
+        ch_a, ch_b = chs
+        cm_a, cm_b = ch_a.cm, ch_b.cm
+        for cm in (cm_a, cm_b):
+            if any(lab not in bound for lab, _, _ in cm.refs):
+                return None  # (validate refuses such a query: a label never defined)
+        # each atom's rows per motion (rows sorted by motion, then start)
+        firsts = []
+        for cm in (cm_a, cm_b):
+            m = cm.motion
+            first = np.flatnonzero(np.r_[True, m[1:] != m[:-1]]) if len(m) else np.zeros(0, dtype=np.int64)
+            firsts.append((m[first], first, np.diff(np.r_[first, len(m)])))
+        (ua, fa, na), (ub, fb, nb) = firsts
+        mids, ia, ib = np.intersect1d(ua, ub, assume_unique=True, return_indices=True)
+        na, nb, fa, fb = na[ia], nb[ib], fa[ia], fb[ib]
+        per = na * nb
+        if len(per) and int(per.max()) > _MAX_JOINED:
+            return None  # the general path's limit, and its error
+        if deadline is not None and time.monotonic() > deadline:
+            raise QueryTimeout("query ran past its time budget while joining matches")
+        # every pair, motion by motion, in _join's order: row i of A, then row j of B
+        total = int(per.sum())
+        pm = np.repeat(np.arange(len(mids)), per)
+        q = np.arange(total) - np.repeat(np.cumsum(per) - per, per)
+        nbp = nb[pm]
+        i = fa[pm] + q // nbp
+        j = fb[pm] + q % nbp
+        ok = np.ones(total, dtype=bool)
+        rows = (i, j)
+        labels = ({lab: (s_, e_) for lab, s_, e_ in cm_a.labels}, {lab: (s_, e_) for lab, s_, e_ in cm_b.labels})
+        for side, cm in enumerate((cm_a, cm_b)):
+            for lab, rs, re_ in cm.refs:  # _resolve: the ref's span overlaps its label's
+                other = bound[lab]
+                ls, le = labels[other][lab]
+                x, y = rows[side], rows[other]
+                ok &= (rs[x] <= le[y]) & (ls[y] <= re_[x])
+        keep = np.flatnonzero(ok)
+        if not len(keep):
+            return []
+        i, j, pm = i[keep], j[keep], pm[keep]
+        start = np.minimum(cm_a.start[i], cm_b.start[j])
+        end = np.maximum(cm_a.end[i], cm_b.end[j])
+        sa, sb = cm_a.score[i], cm_b.score[j]
+        score = (sa + sb) / 2
+        # per motion and span, the first pair with the best score, in (start, end) order
+        order = np.lexsort((keep, -score, end, start, pm))
+        pm, start, end = pm[order], start[order], end[order]
+        first = np.flatnonzero(np.r_[True, (pm[1:] != pm[:-1]) | (start[1:] != start[:-1]) | (end[1:] != end[:-1])])
+        if len(first) > max_results:
+            raise QueryLimitError(f"query matches more than {max_results} sub-clips; make it more specific")
+        sel = order[first]
+        i, j = i[sel], j[sel]
+        mid = mids[pm[first]]
+        base_a, base_b = ra_a.offsets[mid], ra_b.offsets[mid]
+        # the hull's times: the earlier start's, the later end's (as ``_join`` takes them)
+        t0 = np.minimum(ra_a.times[base_a + cm_a.start[i]], ra_b.times[base_b + cm_b.start[j]])
+        t1 = np.maximum(ra_a.times[base_a + cm_a.end[i]], ra_b.times[base_b + cm_b.end[j]])
+        # per hit, the first atom's labels then the second's, as (label, start, end)
+        labs = [list(zip([lab] * len(i), s_[i].tolist(), e_[i].tolist())) for lab, s_, e_ in cm_a.labels]
+        labs += [list(zip([lab] * len(j), s_[j].tolist(), e_[j].tolist())) for lab, s_, e_ in cm_b.labels]
+        labs = list(zip(*labs)) if labs else [()] * len(i)
+        return [(m, _Hit(s_, e_, u, v, True, True, ssum, 2, (_RowElements(ch_a, x, ba), _RowElements(ch_b, y, bb)),
+                         lb, ()))
+                for m, x, y, s_, e_, u, v, ba, bb, ssum, lb in zip(
+                    mid.tolist(), i.tolist(), j.tolist(), start[first].tolist(), end[first].tolist(), t0.tolist(),
+                    t1.tolist(), base_a.tolist(), base_b.tolist(), (sa[sel] + sb[sel]).tolist(), labs)]
 
     def evaluate_page_json(self, source: MatchSource, *, offset: int = 0, limit: int | None = None,
                            deadline: float | None = None, max_results: int = MAX_RESULTS) -> tuple[list[dict], int]:
