@@ -249,7 +249,8 @@ class CompiledQuery:
         self.tree = tree
         self.atoms = atoms
         self.within = DEFAULT_WITHIN_S if tree.within is None else float(tree.within)
-        self._by_node = {id(node): ca for node, ca in zip(ast.atoms(tree), atoms)}
+        e = tree.expr
+        self._by_node = {id(node): ca for node, ca in zip([e] if type(e) is ast.Atom else ast.atoms(tree), atoms)}
 
     def explain(self) -> dict:
         """The simplified tree (JSON form), the Eq. 19 threshold and every atom's

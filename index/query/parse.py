@@ -9,6 +9,7 @@ from __future__ import annotations
 import re
 from typing import NamedTuple
 
+from index.api import _maker
 from index.query import ast
 from index.query.errors import QueryLimitError, QuerySyntaxError
 from index.query.simplify import simplify
@@ -367,6 +368,13 @@ _FAST_TOKEN = re.compile(
     rf"|(\()|(\))|(\S))")
 _QUANT = {"+": (1, None), "*": (0, None), "?": (0, 1)}
 
+# the plain query's nodes made with every field given (``index.api._maker``: the instance's
+# ``__dict__`` filled directly instead of a frozen ``__setattr__`` per field); the same nodes,
+# equal and hashing alike (tests/test_compile_fast.py)
+_value, _tolerance, _repeat, _any = (_maker(c) for c in (ast.Value, ast.Tolerance, ast.Repeat, ast.Any))
+_seq, _tagged, _atom, _query = (_maker(c) for c in (ast.Seq, ast.Tagged, ast.Atom, ast.Query))
+_and, _or = _maker(ast.And), _maker(ast.Or)
+
 
 def _plain_query(text: str) -> ast.Query | None:
     """The tree of ``text`` when it is a plain query (see ``_FAST_TOKEN``), the same as the
@@ -385,8 +393,8 @@ def _plain_query(text: str) -> ast.Query | None:
 
     def close_atom():
         if label is not None or at:
-            items[-1] = ast.Tagged(items[-1], label, tuple(at))
-        atoms.append(ast.Atom(key, items[0] if len(items) == 1 else ast.Seq(tuple(items)), 0))
+            items[-1] = _tagged(items[-1], label, tuple(at))
+        atoms.append(_atom(key, items[0] if len(items) == 1 else _seq(tuple(items)), 0))
 
     for (kname, el, name, num, center, eps, gap, quant, sigil, lname, kf, t, tunit, conj, w, wunit,
          opening, closing, other) in _FAST_TOKEN.findall(text):
@@ -394,14 +402,14 @@ def _plain_query(text: str) -> ast.Query | None:
             if key is None:
                 return None
             if label is not None or at:
-                items[-1] = ast.Tagged(items[-1], label, tuple(at))
+                items[-1] = _tagged(items[-1], label, tuple(at))
                 label, at = None, []
             node = nodes.get(el)
             if node is None:
-                node = (ast.Value(name) if name else ast.Value(int(num)) if num else ast.Any() if gap
-                        else ast.Tolerance(int(center), int(eps)))
+                node = (_value(name) if name else _value(int(num)) if num else _any() if gap
+                        else _tolerance(int(center), int(eps)))
                 if quant:
-                    node = ast.Repeat(node, *_QUANT[quant])
+                    node = _repeat(node, *_QUANT[quant])
                 nodes[el] = node
             items.append(node)
         elif sigil or kf or t:  # a tag of the last element
@@ -451,8 +459,8 @@ def _plain_query(text: str) -> ast.Query | None:
         if not items:
             return None
         close_atom()
-    expr = atoms[0] if len(atoms) == 1 else ast.And(tuple(atoms)) if join == "AND" else ast.Or(tuple(atoms))
-    return ast.Query(expr, within)
+    expr = atoms[0] if len(atoms) == 1 else _and(tuple(atoms)) if join == "AND" else _or(tuple(atoms))
+    return _query(expr, within)
 
 
 def parse(text: str) -> ast.Query:
