@@ -451,8 +451,11 @@ def _motion_mask(ra: RunArrays, motions: np.ndarray) -> np.ndarray:
 
 
 def _candidate_runs(ra: RunArrays, motions: np.ndarray) -> int:
-    """Run positions of ``motions`` (separators left out)."""
-    return int((ra.run_offsets[motions + 1] - ra.run_offsets[motions]).sum()) - len(motions)
+    """Run positions of ``motions`` (sorted, distinct; separators left out)."""
+    n = len(motions)
+    if n == len(ra.run_offsets) - 1:  # every motion (a small key's whole scan)
+        return len(ra.sym) - n
+    return int((ra.run_offsets[motions + 1] - ra.run_offsets[motions]).sum()) - n
 
 
 #: a chain of one piece whose run factor occurs at most this often in the key is started
@@ -513,7 +516,8 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray | None, mask: 
     over the candidate motions' runs; only anchors' are searched, ``RunArrays.motion_of``.)
     nruns: ``_candidate_runs(ra, motions)`` when the caller has it."""
     e0 = piece.elements[0]
-    f = piece.run_factor
+    # (the run factor only where it can be used: a small scan never needs it)
+    f = piece.run_factor if motions is None or nruns is None or nruns > ANCHOR_MIN_RUNS else None
     if motions is None and (f is None or ra.occurrences is None):
         raise ValueError("a piece is started in every motion only from its run factor's occurrences "
                          "(chain.starts_from_index)")
