@@ -105,6 +105,17 @@ class Piece:
                                                      dtype=np.float64))
         object.__setattr__(self, "plain", all(e.label is None and not e.at for e in els))
 
+    @classmethod
+    def made(cls, elements: tuple, gap_min: int, gap_path: str | None, luts: np.ndarray, ints: np.ndarray,
+             tol_eps: np.ndarray, plain: bool) -> "Piece":
+        """A piece whose derived fields the caller has already (``chain_spec``: the same
+        values ``__post_init__`` works out from ``elements``), set without working them out
+        again."""
+        p = object.__new__(cls)
+        p.__dict__.update(elements=elements, gap_min=gap_min, gap_path=gap_path, luts=luts, ints=ints,
+                          kernel=(luts, ints[0], ints[1], ints[2]), tol_eps=tol_eps, plain=plain)
+        return p
+
     @functools.cached_property
     def run_factor(self) -> tuple | None:
         """The runs a match of this piece covers, in order, when every element is one value
@@ -202,6 +213,7 @@ _LEAF = (ast.Value, ast.Range, ast.Tolerance, ast.Set)
 
 
 @functools.lru_cache(maxsize=None)
+@functools.lru_cache(maxsize=None)
 def lut_width(size: int) -> int:
     """Entries of an element's table over run values: every value of the run text's dtype
     (``index.suffix.text_dtype``), separator included, so the compiled walk can index it by
@@ -233,41 +245,53 @@ def is_chain(items: list) -> bool:
     return all(chunk and all(_shape(it) is not None for _, it in chunk) for chunk in pieces)
 
 
-def _element(path: str, node, sets: dict, size: int, lut: np.ndarray, cells: tuple[list, list],
-             row: int) -> Element | None:
-    """The chain element of ``node`` (row ``row`` of its piece's table; ``lut`` that row,
-    whose cells the caller sets: the element's symbols are added to ``cells``, (rows,
-    columns)); None when ``node`` is not one."""
-    shape = _shape(node)
-    if shape is None:
-        return None
-    label, at, item, lo, hi = shape
-    s = sets[id(item)]
-    cols = [x for x in s if 0 <= x < size]
-    cells[0].extend([row] * len(cols))
-    cells[1].extend(cols)
-    tol = (item.center, item.eps) if isinstance(item, ast.Tolerance) and item.eps > 0 else None
-    return Element(lut, frozenset(s), lo, hi, path or None, tol, label, tuple(at))
-
-
 def chain_spec(items: list, sets: dict, size: int, before: int, after: int) -> ChainSpec | None:
     """The chain form of an atom's core (``items``: (path, node) of its top level, as
     ``CompiledAtomic._top_items``), or None when the core is not a chain. Unbounded gaps
     and bounded gaps next to them merge into one gap (``regexgen.split_at_gaps``, as the
-    plain matcher's pieces)."""
+    plain matcher's pieces). (Each piece's tables are filled as its elements are read, and
+    the piece is made from them (``Piece.made``): a query's chain is built on its first
+    use, ~3 us per element.)"""
     pieces, gaps = split_at_gaps(items)
     out = []
     width = lut_width(size)
+    Tol = ast.Tolerance
     for chunk, (gmin, gpath) in zip(pieces, gaps):
         if not chunk:
             return None
-        luts = np.zeros((len(chunk), width), dtype=bool)  # one table per piece, a row per element
-        cells: tuple[list, list] = ([], [])
-        els = [_element(path, it, sets, size, luts[i], cells, i) for i, (path, it) in enumerate(chunk)]
-        if any(e is None for e in els):
-            return None
-        luts[cells] = True  # (every element's symbols at once: one assignment per piece)
-        out.append(Piece(tuple(els), gmin, gpath, luts))
+        n = len(chunk)
+        luts = np.zeros((n, width), dtype=bool)  # one table per piece, a row per element
+        rows: list = []
+        cols: list = []
+        ints: list = [0] * (3 * n)  # mins, maxs, centers
+        eps = [0.0] * n
+        els = []
+        plain = True
+        for i, (path, node) in enumerate(chunk):
+            shape = _shape(node)
+            if shape is None:
+                return None
+            label, at, item, lo, hi = shape
+            sym = sets[id(item)]
+            k = len(cols)
+            cols.extend(x for x in sym if 0 <= x < size)
+            rows.extend([i] * (len(cols) - k))
+            tol = None
+            if type(item) is Tol and item.eps > 0:
+                tol = (item.center, item.eps)
+                ints[2 * n + i] = item.center
+                eps[i] = item.eps
+            else:
+                ints[2 * n + i] = -1
+            ints[i] = lo
+            ints[n + i] = -1 if hi is None else hi
+            if label is not None or at:
+                plain = False
+            els.append(Element(luts[i], sym if type(sym) is frozenset else frozenset(sym), lo, hi, path or None,
+                               tol, label, tuple(at)))
+        luts[rows, cols] = True  # (every element's symbols at once: one assignment per piece)
+        out.append(Piece.made(tuple(els), gmin, gpath, luts, np.array(ints, dtype=np.int64).reshape(3, n),
+                              np.array(eps, dtype=np.float64), plain))
     return ChainSpec(tuple(out), before, after, size)
 
 
