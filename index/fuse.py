@@ -264,9 +264,11 @@ def _rank_rows(motion, score, covered, starts, n_atoms, keyframes, median, alpha
     ``n_atoms``, rounded to 6 places as Python rounds (:func:`_round6`), and ranked (a merge
     sort on :func:`_before`).
 
-    Returns ``(ints, floats, ok)``: int64 ``[6, motions]`` rows id, atoms matched, first atom
-    with the motion's best score, matched keyframes, length (-1 unknown), rounded here (1)
-    or not (0); float64 ``[2, motions]`` the rounded score and the unrounded one. ``ok``: every
+    Returns ``(ints, floats, ok)``: int64 ``[6 + atoms, motions]`` rows id, atoms matched,
+    first atom with the motion's best score, matched keyframes, length (-1 unknown), rounded
+    here (1) or not (0), then per atom the motion's row among that atom's own (-1: the atom
+    did not match it; what the page reads its fields from); float64 ``[2, motions]`` the
+    rounded score and the unrounded one. ``ok``: every
     score rounded here and the columns in rank order; else (a score out of :func:`_round6`'s
     range) they are in motion order, for the caller to round and rank. Three objects back:
     boxing each returned array was a large part of a call. Plain loops only: numba compiles
@@ -274,7 +276,7 @@ def _rank_rows(motion, score, covered, starts, n_atoms, keyframes, median, alpha
     atoms = len(starts) - 1
     rows = starts[atoms]
     at = starts[:atoms].copy()
-    ints = np.zeros((6, rows), dtype=np.int64)
+    ints = np.zeros((6 + atoms, rows), dtype=np.int64)
     floats = np.zeros((2, rows))
     ok = True
     has_length = False
@@ -293,7 +295,9 @@ def _rank_rows(motion, score, covered, starts, n_atoms, keyframes, median, alpha
         best = 0
         for a in range(atoms):  # its rows, in atom order
             r = at[a]
+            ints[6 + a, g] = -1
             if r < starts[a + 1] and motion[r] == m:
+                ints[6 + a, g] = r - starts[a]
                 sc = score[r]
                 if hits == 0 or sc > top:  # ties: the earliest atom's match
                     top = sc
@@ -348,11 +352,11 @@ def _rank_rows(motion, score, covered, starts, n_atoms, keyframes, median, alpha
             lo = hi
         rank, tmp = tmp, rank
         width *= 2
-    ranked_ints = np.empty((6, g), dtype=np.int64)
+    ranked_ints = np.empty((6 + atoms, g), dtype=np.int64)
     ranked_floats = np.empty((2, g))
     for t in range(g):
         r = rank[t]
-        for c in range(6):
+        for c in range(6 + atoms):
             ranked_ints[c, t] = ints[c, r]
         ranked_floats[0, t] = floats[0, r]
         ranked_floats[1, t] = floats[1, r]
@@ -380,6 +384,14 @@ def rank_best(bests: Sequence["MotionBest | None"], *, keyframes: np.ndarray | N
     matches span) and ``best_atom`` (the first atom with the motion's best match, counting
     only the atoms with results). One compiled pass (:func:`_rank_rows`: merge, sums,
     rounding and the sort): the same scores and order as the per-motion dictionaries."""
+    return _rank_best(bests, keyframes, alpha)[0]
+
+
+def _rank_best(bests: Sequence["MotionBest | None"], keyframes: np.ndarray | None,
+               alpha: float) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """:func:`rank_best`'s ranking and, per atom with results (in atom order) and ranked
+    motion, the motion's row among that atom's rows (int64 ``[atoms with results, motions]``,
+    -1 where it did not match: the page's gathers, without a search per atom)."""
     present = [b for b in bests if b is not None and len(b.motion)]
     n_atoms = max(len(bests), 1)
     if present:
@@ -398,7 +410,8 @@ def rank_best(bests: Sequence["MotionBest | None"], *, keyframes: np.ndarray | N
     kf = np.zeros(0, dtype=np.int64) if keyframes is None else np.asarray(keyframes, dtype=np.int64)
     median = max(_median(kf), 1.0) if len(kf) and len(motion) else 1.0
     ints, floats, ok = _rank_rows(motion, score, covered, starts, n_atoms, kf, median, float(alpha))
-    ids, hits, best_atom, matched, length, exact = ints
+    ids, hits, best_atom, matched, length, exact = ints[:6]
+    rows = ints[6:]
     rounded = floats[0]
     if not ok:  # a score out of the compiled rounding's range: Python's own round, and lexsort ranks
         for g in np.flatnonzero(exact == 0).tolist():
@@ -410,8 +423,9 @@ def rank_best(bests: Sequence["MotionBest | None"], *, keyframes: np.ndarray | N
             rank = np.lexsort((ids, -hits, -rounded))
         ids, hits, best_atom, matched, length, rounded = (x[rank] for x in (ids, hits, best_atom, matched, length,
                                                                             rounded))
+        rows = rows[:, rank]
     return {"motion": ids, "score": rounded, "hits": hits, "length": length, "covered": matched,
-            "best_atom": best_atom}
+            "best_atom": best_atom}, rows
 
 
 def warm() -> None:
@@ -440,7 +454,7 @@ def _fuse_best_lazy(bests: Sequence["MotionBest | None"], limit: int, keyframes:
     ``rank_keys``, ``ranking``) now, ``build()`` the results later (``SearchPage.lazy``: a
     caller that reads only the ranking, as a benchmark scoring it does, never pays for them;
     gathering the atoms' Results and moving their element paths was half the fusion)."""
-    ranked = rank_best(bests, keyframes=keyframes, alpha=alpha)
+    ranked, rows = _rank_best(bests, keyframes, alpha)
     if ranking is not None:
         ranking.update(ranked)
     top = max(int(limit), 0)
@@ -451,26 +465,25 @@ def _fuse_best_lazy(bests: Sequence["MotionBest | None"], limit: int, keyframes:
     if not top or not len(ranked["motion"]):
         return list
     # copies of the page's rows: the caller may do what it likes with the whole ranking
-    motions, scores = ranked["motion"][:top].copy(), ranked["score"][:top].copy()
-    best_atoms = ranked["best_atom"][:top].copy()
-    return lambda: _best_results(bests, motions, scores, best_atoms)
+    scores, best_atoms = ranked["score"][:top].copy(), ranked["best_atom"][:top].copy()
+    page_rows = rows[:, :top].copy()
+    return lambda: _best_results(bests, page_rows, scores, best_atoms)
 
 
-def _best_results(bests: Sequence["MotionBest | None"], motions: np.ndarray, scores: np.ndarray,
+def _best_results(bests: Sequence["MotionBest | None"], rows: np.ndarray, scores: np.ndarray,
                   best_atoms: np.ndarray) -> list[Result]:
-    """The fused ``Result``s of the page's ``motions`` (in that order; their fused ``scores``
-    and ``best_atoms``, :func:`rank_best`'s): one gather per atom, in page order. Each atom's
-    rows come as fields (``MotionBest.fields``) with their element paths already under the
-    atom (:func:`_atom_path`), so every ``ElementMatch`` is made once and one ``Result`` per
-    motion (copying the atoms' Results to move their paths was 40% of reading the page)."""
+    """The fused ``Result``s of the page's motions (in page order; their fused ``scores``
+    and ``best_atoms``, and per atom with results each motion's row among that atom's or -1,
+    ``rows``, :func:`_rank_best`'s): one gather per atom, in page order. Each atom's rows come
+    as fields (``MotionBest.fields``) with their element paths already under the atom
+    (:func:`_atom_path`), so every ``ElementMatch`` is made once and one ``Result`` per motion
+    (copying the atoms' Results to move their paths was 40% of reading the page)."""
     present = [(i, b) for i, b in enumerate(bests) if b is not None and len(b.motion)]
-    got: list[list] = [[] for _ in range(len(motions))]
-    for atom, b in present:
-        at = np.searchsorted(b.motion, motions)
-        at[at >= len(b.motion)] = 0
-        hit = np.flatnonzero(b.motion[at] == motions)
-        if len(hit):
-            for i, f in zip(hit.tolist(), b.fields(at[hit], partial(_atom_path, atom))):
+    got: list[list] = [[] for _ in range(rows.shape[1])]
+    for (atom, b), at in zip(present, rows.tolist()):
+        hit = [i for i, r in enumerate(at) if r >= 0]
+        if hit:
+            for i, f in zip(hit, b.fields(np.array([at[i] for i in hit], dtype=np.int64), partial(_atom_path, atom))):
                 got[i].append((atom, f))
     best_atom = [present[a][0] for a in best_atoms.tolist()]
     out = []

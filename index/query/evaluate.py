@@ -21,6 +21,7 @@ from itertools import starmap
 from typing import Callable, Protocol
 
 import numpy as np
+from numba import njit
 
 from index.api import Result, make_element_match, make_result
 from index.fuse import round_scores
@@ -826,6 +827,12 @@ class _ChainPage:
         cm, top = ch.cm, str(ch.ca.index)
         self.key = ch.ca.key
         self.paths = [top] + [f"{top}.{p}" for p, _, _ in cm.elements]
+        if cm.grid is not None or not cm.elements:  # every column in one compiled pass
+            grid = cm.grid if cm.elements else (_NO_GRID, _NO_GRID)
+            self.mids, self.kf, self.times = _page_columns(np.asarray(rows, dtype=np.int64), cm.motion, cm.start,
+                                                           cm.end, grid[0], grid[1], ch.ra.offsets, ch.ra.times)
+            self.scores = cm.score[rows]
+            return
         mids = self.mids = cm.motion[rows]
         kf = self.kf = np.empty((2 + 2 * len(cm.elements), len(rows)), dtype=np.int64)
         kf[0], kf[1] = cm.start[rows], cm.end[rows]
@@ -894,6 +901,37 @@ class _ChainPage:
         return [{"motion_id": mid, "motion": motion_name(mid), "start": {"keyframe": s0, "time": t0},
                  "end": {"keyframe": e0, "time": t1}, "score": sc, "matches": ms}
                 for mid, s0, e0, t0, t1, sc, ms in zip(mids, K[0], K[1], times[0], times[1], scores, matches)]
+
+
+#: a chain without elements: no element rows to gather
+_NO_GRID = np.zeros((0, 0), dtype=np.int64)
+
+
+@njit(cache=True, nogil=True)
+def _page_columns(rows, motion, start, end, grid_s, grid_e, offsets, times):  # pragma: no cover (compiled)
+    """``_ChainPage``'s columns of match rows ``rows`` in one pass: (motion ids ``[n]``, keyframes
+    ``[2 + 2E, n]``: the match's start and end, then each element's (``grid_s``/``grid_e``
+    ``[E, matches]``, -1 where absent), and their times ``[2 + 2E, n]``: ``times[offsets[motion]
+    + max(keyframe, 0)]``), what the numpy gathers gave (ten of them, a few microseconds each,
+    for a page of ten rows)."""
+    n = len(rows)
+    els = grid_s.shape[0]
+    mids = np.empty(n, dtype=np.int64)
+    kf = np.empty((2 + 2 * els, n), dtype=np.int64)
+    tm = np.empty((2 + 2 * els, n))
+    for k in range(n):
+        r = rows[k]
+        m = motion[r]
+        mids[k] = m
+        base = offsets[m]
+        kf[0, k] = start[r]
+        kf[1, k] = end[r]
+        for j in range(els):
+            kf[2 + 2 * j, k] = grid_s[j, r]
+            kf[3 + 2 * j, k] = grid_e[j, r]
+        for c in range(2 + 2 * els):
+            tm[c, k] = times[base + max(kf[c, k], 0)]
+    return mids, kf, tm
 
 
 class _Motion:
