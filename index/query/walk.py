@@ -354,6 +354,7 @@ def plain_chain(sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol_
     prev_end = -1
     unbounded0 = maxs[0] < 0
     has_occ = ob.shape[0] > 0
+    ptr = ob[:-1].copy() if has_occ else np.zeros(1, dtype=np.int64)  # per piece: where its search left off
     for i in range(n):
         m = m0[i]
         mend = offsets[m + 1]
@@ -364,6 +365,11 @@ def plain_chain(sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol_
                 fail[j] = mend + 1
                 c_from[j] = -1
         lo = p0[i]
+        if lo < prev_end and (not unbounded0 or (has_occ and start[r0[i] + 1] - mins[0] < prev_end)):
+            # rule 1 drops it whatever the walk finds (below): every start it has is inside the
+            # previous match (a bounded first element starts at lo only; an unbounded one of
+            # a listed row's single value, anywhere up to its run's end less its minimum)
+            continue
         ok, p, r = _walk_into(sym, start, luts, mins, maxs, tol_center, 0, bounds[1], lo, r0[i], es, ee, dev, k)
         if not ok:
             continue
@@ -387,14 +393,21 @@ def plain_chain(sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol_
                 q = x
                 found = False
                 if has_occ:
-                    # the first listed run at or after x's, then the next ones in the motion
-                    a, b = ob[j], ob[j + 1]
-                    while a < b:
-                        mid = (a + b) >> 1
-                        if occ[mid] < r:
-                            a = mid + 1
-                        else:
-                            b = mid
+                    # the first listed run at or after x's (rows come in order, so this moves
+                    # forward from the last one: a merge, O(rows + runs listed) in all; back
+                    # to a binary search from the start when it does not), then the next ones
+                    a = ptr[j]
+                    if a > ob[j] and occ[a - 1] >= r:
+                        a, b = ob[j], a
+                        while a < b:
+                            mid = (a + b) >> 1
+                            if occ[mid] < r:
+                                a = mid + 1
+                            else:
+                                b = mid
+                    while a < ob[j + 1] and occ[a] < r:
+                        a += 1
+                    ptr[j] = a
                     while not found and a < ob[j + 1]:
                         ro = occ[a]
                         q = start[ro] if start[ro] > x else x
