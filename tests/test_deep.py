@@ -97,6 +97,18 @@ def test_deep_anchors_keep_every_anchor_that_matches(first, rest, motions, budge
     everything = _boundary_anchors(sx, piece)
     assert set(pos.tolist()) <= set(everything.tolist())
     assert np.array_equal(_walked(ra, piece, pos), _walked(ra, piece, everything))
+    if not budget:  # the stretch starts with their motions, in every motion and in some
+        lut0 = piece.elements[0].lut
+        for mask in (None, np.arange(len(motions)) % 2 == 0):
+            runs, mo = ra.deep.starts(piece, mask, ra.sym, lut0)
+            assert np.all(np.diff(runs) > 0) and np.array_equal(mo, ra.motion_of(runs))
+            luts, mins, maxs, _ = piece.kernel
+            unchecked = set(anchor_walk(everything, ra.sym, ra.start, luts, mins, maxs, 0, False).tolist())
+            matching = set(_walked(ra, piece, everything).tolist())
+            if mask is not None:
+                unchecked = {r for r in unchecked if mask[ra.motion_of(np.array([r]))[0]]}
+                matching = {r for r in matching if mask[ra.motion_of(np.array([r]))[0]]}
+            assert matching <= set(runs.tolist()) <= unchecked
 
 
 def test_the_descent_follows_the_whole_piece():

@@ -17,17 +17,21 @@ that element's set holds ``v``) or in the next one, and may cover later elements
 they hold ``v`` too; an unbounded element whose set holds ``v`` takes the whole run
 (possessive, docs/query-language.md rule 2), so the run ends in it. Run lengths, element
 minimums and maximums are not consulted: the automaton accepts every run sequence a match can
-cover (and more), so the suffixes it keeps are a superset of the anchors that match, and
-``anchor_walk`` decides exactly as before. A suffix-array interval is kept as soon as the
-last element can end in its last run (the rest of the text is then free), dropped when no
-element can hold its last run, and otherwise narrowed by one more run (two binary searches
-per child symbol, as ``suffix._trie_walk``). Intervals of few suffixes are finished by
-reading each suffix's runs in turn (cheaper than the searches); when more than ``max_live``
-intervals are alive at one depth, or the depth reaches ``max_depth``, the live ones are kept
-as they are (a superset: every match passes through one of them).
+cover (and more), so the suffixes it keeps are a superset of the anchors that match, and the
+piece's own walk decides as before. A suffix-array interval is kept as soon as the last
+element can end in its last run (the rest of the text is then free), dropped when no element
+can hold its last run, and otherwise narrowed by one more run (per child symbol, one read at
+the interval's next suffix and, when the child is there, a gallop to each of its ends).
+Intervals of few suffixes are finished by reading each suffix's runs in turn (cheaper than
+the searches; all of them at the end, their first runs read in one pass); the automaton's
+moves are a table per element and run value. When more than ``max_live`` intervals are alive
+at one depth, the depth reaches ``max_depth`` or the work ``max_work``, the live ones are
+kept as they are (a superset: every match passes through one of them).
 
 The result is a set of disjoint suffix-array ranges, each inside one of the boundary
-factor's ranges (same suffix positions: the anchor runs), in suffix order.
+factor's ranges (same suffix positions: the anchor runs), in suffix order. At 350 h
+(benchmarks/query.py's tolerance atoms ``(a~1)+ x5``) boundary 0's ~150,000-250,000 anchors
+become ~3,300 (median; the matches' stretches are ~3,300) in ~0.4 ms.
 """
 from __future__ import annotations
 
@@ -44,7 +48,7 @@ MAX_DEPTH = 64
 #: descent keeps the live intervals: bounds a wide piece's descent (~1 ms at 350 h)
 MAX_WORK = 65_536
 #: intervals of at most this many suffixes are finished suffix by suffix (reading runs on)
-SCAN_BELOW = 32
+SCAN_BELOW = 64
 
 
 def piece_tables(luts: np.ndarray, maxs: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -86,26 +90,76 @@ def _step(state, v, luts, unbounded, E):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _scan(text, sa, lo, hi, depth, state, luts, unbounded, E, sep, out, nout):  # pragma: no cover - compiled
-    """Finish the interval ``sa[lo:hi]`` (its suffixes share their first ``depth`` runs, read
-    into ``state``) suffix by suffix, reading each one's runs on; the kept suffixes are
-    appended to ``out`` (rows ``(lo, hi)``, neighbours merged). Returns (out, nout)."""
+def _moves(luts, unbounded, syms):  # pragma: no cover - compiled
+    """int64 ``[E, width]``: ``_step`` from each element alone on each run value (the
+    automaton's move from a state is the union of its elements' moves, ``_move``), filled
+    for the values of some element's set (``syms``), 0 elsewhere: a value in no set, the
+    separator included, kills every prefix."""
+    E, width = luts.shape
+    out = np.zeros((E, width), dtype=np.int64)
+    for e in range(E):
+        for q in range(syms.shape[0]):
+            v = syms[q]
+            out[e, v] = _step(np.int64(1) << e, v, luts, unbounded, E)
+    return out
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _move(state, v, moves):  # pragma: no cover - compiled
+    """``_step(state, v, ...)`` from the table ``_moves``: one row per element of the state
+    (nearly always one)."""
+    out = np.int64(0)
+    e = 0
+    while state:
+        if state & 1:
+            out |= moves[e, v]
+        state >>= 1
+        e += 1
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _scan(text, sa, small, ns, moves, E, out, nout):  # pragma: no cover - compiled
+    """Finish the intervals ``small[:ns]`` (rows ``(lo, hi, state, depth)``: the suffixes
+    ``sa[lo:hi]`` share their first ``depth`` runs, read into ``state``) suffix by suffix,
+    reading each one's runs on; the kept suffixes are appended to ``out`` (rows ``(lo, hi)``,
+    neighbours merged). Returns (out, nout). The first run of every suffix is read in one
+    pass of independent loads (each a cache miss at a random place of the text, which then
+    overlap), the rest of each suffix's runs after it (the same cache lines)."""
     done = np.int64(1) << (E - 1)
-    for x in range(lo, hi):
-        p = np.int64(sa[x]) + depth
-        st = state
-        while st != 0 and not st & done:
-            v = text[p]
-            st = 0 if v == sep else _step(st, v, luts, unbounded, E)
-            p += 1
-        if st == 0:
-            continue
-        if nout and out[nout - 1, 1] == x:
-            out[nout - 1, 1] = x + 1
-        else:
-            out = _room(out, nout)
-            out[nout, 0], out[nout, 1] = x, x + 1
-            nout += 1
+    total = 0
+    for i in range(ns):
+        total += small[i, 1] - small[i, 0]
+    first = np.empty(total, dtype=np.int64)
+    k = 0
+    for i in range(ns):
+        d = small[i, 3]
+        for x in range(small[i, 0], small[i, 1]):
+            first[k] = np.int64(sa[x]) + d
+            k += 1
+    v0 = np.empty(total, dtype=text.dtype)
+    for k in range(total):
+        v0[k] = text[first[k]]
+    k = 0
+    for i in range(ns):
+        state = small[i, 2]
+        for x in range(small[i, 0], small[i, 1]):
+            p = first[k]
+            v = v0[k]
+            k += 1
+            st = _move(state, v, moves)
+            while st != 0 and not st & done:
+                p += 1
+                v = text[p]
+                st = _move(st, v, moves)
+            if st == 0:
+                continue
+            if nout and out[nout - 1, 1] == x:
+                out[nout - 1, 1] = x + 1
+            else:
+                out = _room(out, nout)
+                out[nout, 0], out[nout, 1] = x, x + 1
+                nout += 1
     return out, nout
 
 
@@ -161,6 +215,7 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
     E = luts.shape[0]
     sep = np.iinfo(text.dtype).max
     done = np.int64(1) << (E - 1)
+    moves = _moves(luts, unbounded, syms)
     out = np.empty((64, 2), dtype=np.int64)
     nout = 0
     # live intervals at the current depth, rows (lo, hi, state); depth 1: the root's children
@@ -174,8 +229,9 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
             nl += 1
     depth = 1
     work = 0  # child searches and suffixes read so far
+    small = np.empty((64, 4), dtype=np.int64)
+    ns = 0
     seen = np.zeros(luts.shape[1], dtype=np.bool_)
-    cand = np.empty(luts.shape[1], dtype=np.int64)
     while nl:
         if depth > 1 and (nl > max_live or depth >= max_depth or work > max_work):
             break  # too wide, too deep or out of budget: the live ones are kept as they are
@@ -190,24 +246,26 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
                 continue
             if depth > 1 and hi - lo <= scan_below:
                 work += hi - lo
-                out, nout = _scan(text, sa, lo, hi, depth, st, luts, unbounded, E, sep, out, nout)
+                small = _room(small, ns)  # finished suffix by suffix at the end, all at once
+                small[ns, 0], small[ns, 1], small[ns, 2], small[ns, 3] = lo, hi, st, depth
+                ns += 1
                 continue
             # the symbols a next run may hold: the state's elements' sets and their next ones'
-            nc = 0
+            # (marked, then taken in increasing order: no allocation per node)
+            cmin, cmax = sep, -1
             for s in range(E):
                 if (st >> s) & 1:
                     for q in range(ptr[s], ptr[min(s + 2, E)]):
                         c = syms[q]
-                        if not seen[c] and not (depth == 1 and luts[j, c]):
+                        if not (depth == 1 and luts[j, c]):
                             seen[c] = True
-                            cand[nc] = c
-                            nc += 1
-            cs = np.sort(cand[:nc])
-            seen[cs] = False
+                            cmin, cmax = min(cmin, c), max(cmax, c)
             plo = lo
-            for q in range(nc):
-                c = cs[q]
-                nst = _step(st, c, luts, unbounded, E)
+            for c in range(cmin, cmax + 1):
+                if not seen[c]:
+                    continue
+                seen[c] = False
+                nst = _move(st, c, moves)
                 if nst == 0:
                     continue
                 a, b = _child(text, sa, plo, hi, depth, c)
@@ -233,27 +291,48 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
         out = _room(out, nout)
         out[nout, 0], out[nout, 1] = live[i, 0], live[i, 1]
         nout += 1
+    out, nout = _scan(text, sa, small, ns, moves, E, out, nout)
     res = out[:nout]
     return res[np.argsort(res[:, 0])]
 
 
 @njit(cache=True, nogil=True)
-def range_positions(sa, sa_motion, lo, hi, mask, use_mask):  # pragma: no cover - compiled
-    """The suffix positions (``sa``'s dtype) of the ranges ``sa[lo[i]:hi[i]]``, in suffix
-    order, only those whose motion (``sa_motion``) is in ``mask`` (bool ``[M]``) when
-    ``use_mask``: ``IndexSource.run_arrays``' ``anchors`` for many small ranges at once."""
+def anchor_keys(sa, sa_motion, lo, hi, mask, use_mask):  # pragma: no cover - compiled
+    """One int64 per suffix of the ranges ``sa[lo[i]:hi[i]]`` in the motions of ``mask`` (when
+    ``use_mask``): its position times 2^32 plus its motion (``sa_motion``, read in suffix order
+    next to the positions instead of searched for afterwards), in suffix order; sorted, they
+    are in text order (``stretch_starts``)."""
     total = 0
     for i in range(lo.shape[0]):
         total += hi[i] - lo[i]
-    out = np.empty(total, dtype=sa.dtype)
+    key = np.empty(total, dtype=np.int64)
     n = 0
     for i in range(lo.shape[0]):
         for x in range(lo[i], hi[i]):
-            if use_mask and not mask[sa_motion[x]]:
+            m = np.int64(sa_motion[x])
+            if use_mask and not mask[m]:
                 continue
-            out[n] = sa[x]
+            key[n] = (np.int64(sa[x]) << 32) | m
             n += 1
-    return out[:n]
+    return key[:n]
+
+
+@njit(cache=True, nogil=True)
+def stretch_starts(key, sym, lut0):  # pragma: no cover - compiled
+    """(runs, motions) int64 of sorted ``anchor_keys``: each anchor (the last run of a stretch
+    of ``lut0``'s set, a different stretch each) walked back over the run text ``sym`` to the
+    first run of its stretch, with its motion; sorted by run, since the stretches are
+    disjoint and the keys in text order (their reads go forward through memory)."""
+    n = key.shape[0]
+    runs = np.empty(n, dtype=np.int64)
+    mo = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        c = key[i] >> 32
+        while c > 0 and lut0[sym[c - 1]]:  # (a separator is in no set)
+            c -= 1
+        runs[i] = c
+        mo[i] = key[i] & 0xFFFFFFFF
+    return runs, mo
 
 
 def deep_ranges(text: np.ndarray, sa: np.ndarray, counts: np.ndarray, piece, j: int, *,
@@ -278,11 +357,10 @@ def deep_ranges(text: np.ndarray, sa: np.ndarray, counts: np.ndarray, piece, j: 
 
 def deep_anchors(sa: np.ndarray, sa_motion: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                  mask: np.ndarray | None = None) -> np.ndarray:
-    """The anchor positions of ``deep_ranges``' ranges (``sa``'s dtype, suffix order), only
-    those in the motions of ``mask`` (bool ``[M]``) when given."""
+    """The anchor positions (int64, suffix order) of ``deep_ranges``' ranges, only those in
+    the motions of ``mask`` (bool ``[M]``) when given."""
     use = mask is not None
-    m = mask if use else np.zeros(1, dtype=bool)
-    return range_positions(sa, sa_motion, lo, hi, m, use)
+    return anchor_keys(sa, sa_motion, lo, hi, mask if use else np.zeros(1, dtype=bool), use) >> 32
 
 
 def piece_key(piece) -> tuple:
@@ -330,12 +408,22 @@ class DeepAnchors:
         return None if r is None else r[2]
 
     def anchors(self, piece, mask: np.ndarray | None = None) -> np.ndarray | None:
-        """The deep anchor positions (the suffix array's dtype, suffix order), in the motions
-        of ``mask`` (bool ``[M]``) when given; None: not descended."""
+        """The deep anchor positions (int64, suffix order), in the motions of ``mask`` (bool
+        ``[M]``) when given; None: not descended."""
         r = self.ranges(piece)
         if r is None:
             return None
         return deep_anchors(self._sa, self._sa_motion, r[0], r[1], mask)
+
+    def starts(self, piece, mask: np.ndarray | None, sym: np.ndarray, lut0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(runs, motions) int64, sorted: where the stretches of element 0's set (``lut0``)
+        that end at ``piece``'s deep anchors begin (``stretch_starts``; ``sym``: the run
+        text), in the motions of ``mask`` when given. ``piece`` must descend."""
+        lo, hi, _ = self.ranges(piece)
+        use = mask is not None
+        key = anchor_keys(self._sa, self._sa_motion, lo, hi, mask if use else np.zeros(1, dtype=bool), use)
+        key.sort()  # (numpy's sort: several times numba's at 20,000 keys)
+        return stretch_starts(key, sym, lut0)
 
 
 def descends(piece) -> bool:
@@ -345,36 +433,33 @@ def descends(piece) -> bool:
     return 2 <= len(els) <= 62 and els[0].max is None
 
 
-def anchored_starts(piece, ra, mask: np.ndarray | None, nruns: int | None) -> np.ndarray | None:
+def anchored_starts(piece, ra, mask: np.ndarray | None, nruns: int | None,
+                    with_motions: bool = False):
     """``chain._anchored_starts`` from deep anchors (``ra.deep``, a ``DeepAnchors``): the
     stretch starts (runs, int64, sorted, distinct) of ``piece``'s unbounded first element from
-    which the piece may match, in the motions of ``mask`` (None: every motion); None when
-    this does not apply (no ``ra.deep``, a piece that does not descend) or the anchors are
-    more than ``nruns`` (the candidate motions' runs: walking those costs less).
+    which the piece may match, in the motions of ``mask`` (None: every motion), and with
+    ``with_motions`` their motions (``(runs, motions)``); None when this does not apply (no
+    ``ra.deep``, a piece that does not descend) or the anchors are more than ``nruns`` (the
+    candidate motions' runs: walking those costs less).
 
-    Boundary 0 is always an anchor of such a piece (no condition on the later elements):
-    every anchor that matches is among the deep ones, so walking them back to their
-    stretch's start (``walk.anchor_walk``, as ``chain._anchored_starts``) gives every start
-    the boundary's anchors give from which the piece matches."""
-    from index.query.chain import ANCHOR_FORWARD_MIN
-    from index.query.sets import sorted_unique
-    from index.query.walk import anchor_walk
-
+    Boundary 0 is an anchor of every such piece (no condition on the later elements), and
+    every deep anchor is one of its anchors: the last run of a stretch of element 0's set
+    (``stretch_starts`` walks it back to the stretch's first run, as ``walk.anchor_walk``
+    does), a different stretch for each. The rest of the piece is not checked again here:
+    the deep anchors are those the automaton let through (nearly the matches' own), and the
+    piece's walk decides."""
     deep = getattr(ra, "deep", None)
     if deep is None or not descends(piece):
         return None
     els = piece.elements
     if not (els[1].symbols - els[0].symbols):
-        return np.zeros(0, dtype=np.int64)  # the next element can never start (rule 2)
+        z = np.zeros(0, dtype=np.int64)
+        return (z, z) if with_motions else z  # the next element can never start (rule 2)
     n = deep.count(piece)
     if n is None or (nruns is not None and n > nruns):
         return None
-    cand = deep.anchors(piece, mask)
-    if len(cand) > 4096:
-        cand = np.sort(cand)  # the walk's reads then go forward through memory
-    luts, mins, maxs, _ = piece.kernel
-    cur = anchor_walk(cand, ra.sym, ra.start, luts, mins, maxs, 0, len(cand) >= ANCHOR_FORWARD_MIN)
-    return sorted_unique(cur, ra.sym.shape[0])
+    runs, mo = deep.starts(piece, mask, ra.sym, els[0].lut)
+    return (runs, mo) if with_motions else runs
 
 
 #: a chain of one piece with at most this many deep anchors in the whole key is started from
@@ -397,11 +482,11 @@ def starts_from_index(spec, ra) -> bool:
 def piece_starts_everywhere(piece, ra) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``chain.piece_starts(piece, ra, None, ...)`` for a piece ``starts_from_index`` took:
     (keyframes, runs, motions) int64 of its stretch starts in every motion, sorted."""
-    runs = anchored_starts(piece, ra, None, None)
-    if runs is None:
+    got = anchored_starts(piece, ra, None, None, with_motions=True)
+    if got is None:
         raise ValueError("the piece has no deep anchors (deep.starts_from_index)")
-    runs = runs.astype(np.int64, copy=False)
-    return ra.run_start(runs), runs, ra.motion_of(runs)
+    runs, mo = got
+    return ra.run_start(runs), runs, mo
 
 
 def warm_up(kinds=None) -> None:
@@ -425,5 +510,5 @@ def warm_up(kinds=None) -> None:
         for mdt in (np.uint16, np.uint32):
             sam = np.zeros(2, dtype=mdt)
             sam.flags.writeable = writable
-            deep_anchors(sa, sam, lo, hi, None)
-            deep_anchors(sa, sam, lo, hi, np.ones(1, dtype=bool))
+            for use in (False, True):
+                stretch_starts(anchor_keys(sa, sam, lo, hi, np.ones(1, dtype=bool), use), text, luts[0])
