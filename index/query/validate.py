@@ -130,12 +130,50 @@ def validate(query: ast.Query, alphabets: dict[str, Alphabet], facts: list | Non
 
 _LEAVES = (ast.Value, ast.Range, ast.Tolerance, ast.Set, ast.Any)
 _LEAF_TYPES = frozenset(_LEAVES)
+_NO_LABELS: frozenset = frozenset()
+
+
+def _flat_sets(items: tuple, alphabet: Alphabet) -> dict | None:
+    """The symbol sets of a pattern that is a sequence of values and tolerances or runs of
+    them (``still+ moving+ still+``, ``(3~1)+ (5~1)+``: the atoms perform writes), by ``id``,
+    when every one is valid; None for anything else (``_walk`` then checks the pattern node by
+    node, raising its first problem). No labels, gaps or limits to check: at most 199 items of
+    two nodes each, repetition bounds within ``MAX_REPEAT``."""
+    if len(items) > (MAX_PATTERN_NODES - 1) // 2:
+        return None
+    size, names = alphabet.size, alphabet.names
+    sets: dict[int, frozenset] = {}
+    for it in items:
+        t = type(it)
+        if t is ast.Repeat:
+            if it.min > MAX_REPEAT or (it.max is not None and it.max > MAX_REPEAT):
+                return None
+            it = it.item
+            t = type(it)
+        if t is ast.Value:
+            v = it.value
+            if names is None and type(v) is int and 0 <= v < size:
+                sets[id(it)] = frozenset((v,))
+            elif names is not None and type(v) is str and v in names:
+                sets[id(it)] = frozenset((names.index(v),))
+            else:
+                return None
+        elif t is ast.Tolerance and names is None and 0 <= it.center < size and 0 <= it.eps <= MAX_REPEAT:
+            sets[id(it)] = frozenset(range(max(0, it.center - it.eps), min(size - 1, it.center + it.eps) + 1))
+        else:
+            return None
+    return sets
 
 
 def _walk(atom: ast.Atom, alphabet: Alphabet, defined: dict, referenced: set, ai: int) -> AtomFacts:
     """Check every node of ``atom``'s pattern in pre-order (the first problem met is the one
     raised) and resolve its single-keyframe nodes; one loop over a stack, dispatching on the
-    node's type (the commonest nodes, values and runs of them, first)."""
+    node's type (the commonest nodes, values and runs of them, first). A flat sequence of
+    valid values and runs of them takes ``_flat_sets`` (the same sets, nothing to raise)."""
+    if type(atom.pattern) is ast.Seq:
+        flat = _flat_sets(atom.pattern.items, alphabet)
+        if flat is not None:
+            return AtomFacts(flat, _NO_LABELS, atom)
     key = atom.key
     size = alphabet.size
     names = alphabet.names
