@@ -56,11 +56,24 @@ def piece_tables(luts: np.ndarray, maxs: np.ndarray, size: int) -> tuple[np.ndar
     symbols (sorted, inside the alphabet) are ``syms[ptr[e]:ptr[e + 1]]``; unbounded: bool
     ``[E]``. luts: bool ``[E, width]`` (``Piece.kernel[0]``), maxs: int64 ``[E]`` (-1:
     unbounded)."""
-    rows = [np.flatnonzero(luts[e, :size]) for e in range(luts.shape[0])]
-    ptr = np.zeros(len(rows) + 1, dtype=np.int64)
-    ptr[1:] = np.cumsum([len(r) for r in rows])
-    syms = np.concatenate(rows).astype(np.int64) if rows else np.zeros(0, dtype=np.int64)
+    syms, ptr = _symbol_lists(luts, size)
     return syms, ptr, np.asarray(maxs) < 0
+
+
+@njit(cache=True, nogil=True)
+def _symbol_lists(luts, size):  # pragma: no cover - compiled
+    """``piece_tables``' (syms, ptr), in one pass over the tables' first ``size`` columns."""
+    E = luts.shape[0]
+    ptr = np.zeros(E + 1, dtype=np.int64)
+    syms = np.empty(E * size, dtype=np.int64)
+    n = 0
+    for e in range(E):
+        for v in range(size):
+            if luts[e, v]:
+                syms[n] = v
+                n += 1
+        ptr[e + 1] = n
+    return syms[:n], ptr
 
 
 @njit(cache=True, nogil=True, inline="always")
