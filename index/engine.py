@@ -21,7 +21,7 @@ from keys.errors import MotionkeysError
 from .api import SearchPage
 from .format import IndexFiles, IndexFormatError, check_key_bounds, read_index
 from .query.sets import as_bitmap, intersect_hits
-from .suffix import LEN_CAP, MAX_STATES, keep_members, runs_fitting, unique_ids
+from .suffix import LEN_CAP, MAX_STATES, keep_members, occurrence_rows, runs_fitting, unique_ids
 from .suffix import warm_up as suffix_warm_up
 
 #: limits every query runs under (the server may pass a smaller time budget)
@@ -256,6 +256,17 @@ class IndexSource:
                 pos, mo = pos[keep], mo[keep]
             return pos, mo
 
+        no_ints, no_flags = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool)
+
+        def rows(factor, mask: np.ndarray | None, bounds, mark: np.ndarray | None, n_motions: int) -> np.ndarray:
+            # ``occurrences`` as ``suffix.occurrence_rows`` gives them: in one compiled pass
+            rs = ranges(factor)
+            lo = np.array([a for a, _ in rs], dtype=np.int64)
+            hi = np.array([b for _, b in rs], dtype=np.int64)
+            least, most = (no_ints, no_ints) if bounds is None else bounds
+            return occurrence_rows(sa, run_len, sa_motion, lo, hi, least, most, LEN_CAP,
+                                   no_flags if mask is None else mask, no_flags if mark is None else mark, n_motions)
+
         try:
             # the run text and run offsets are the suffix index's own (memory-mapped, shared
             # by every process); only the run starts are built here
@@ -265,7 +276,7 @@ class IndexSource:
                 run_offsets=np.asarray(suffix.run_offsets).view(np.ndarray),
                 run_len=np.asarray(suffix.run_len).view(np.ndarray),
                 anchors=anchors, anchor_count=lambda factor: sum(b - a for a, b in ranges(factor)),
-                occurrences=occurrences)
+                occurrences=occurrences, occurrence_rows=rows)
         except ValueError as exc:
             raise MotionkeysError(f"key {key!r}: the index's run text does not match its symbols ({exc}); "
                                   "rebuild it") from None

@@ -472,6 +472,38 @@ def runs_fitting(sa, run_len, sa_motion, lo, hi, least, most, cap):  # pragma: n
     return pos[:n], mo[:n]
 
 
+@njit(cache=True, nogil=True)
+def occurrence_rows(sa, run_len, sa_motion, lo, hi, least, most, cap, mask, mark, n_motions):  # pragma: no cover - compiled
+    """The suffixes of the ranges ``sa[lo[i]:hi[i]]`` (int64 ``[k]`` each) whose motion is in
+    ``mask`` (bool ``[M]``; empty: every motion) and whose runs can hold ``least``..``most``
+    keyframes each (``_runs_fit``; empty: any), in suffix order, as int64 ``position *
+    n_motions + motion`` (``n_motions`` 0: the positions alone); each one's motion is set in
+    ``mark`` (bool ``[M]``; empty: none). One pass over the ranges for what a piece's
+    occurrences need (``chain.piece_starts``, ``chain.joined_starts``): no slice, gather or
+    filter array per step."""
+    total = 0
+    for i in range(lo.shape[0]):
+        total += hi[i] - lo[i]
+    out = np.empty(total, dtype=np.int64)
+    use_mask = mask.shape[0] > 0
+    use_mark = mark.shape[0] > 0
+    bounded = least.shape[0] > 0
+    k = 0
+    for i in range(lo.shape[0]):
+        for x in range(lo[i], hi[i]):
+            m = np.int64(sa_motion[x])
+            if use_mask and not mask[m]:
+                continue
+            q = np.int64(sa[x])
+            if bounded and not _runs_fit(q, run_len, least, most, cap):
+                continue
+            out[k] = q * n_motions + m if n_motions > 0 else q
+            if use_mark:
+                mark[m] = True
+            k += 1
+    return out[:k]
+
+
 def warm_up(kinds=None) -> None:
     """Compile (or load the cached compilation of) the trie walk for the text types asked
     for: ``kinds`` holds ``(text dtype, writable)`` pairs (default: uint8 and uint16, writable
@@ -494,6 +526,8 @@ def warm_up(kinds=None) -> None:
             _length_checked(sa, run_len, sa_motion, 0, 1, np.ones(1, dtype=np.int64), LEN_CAP)
             one = np.ones(1, dtype=np.int64)
             runs_fitting(sa, run_len, sa_motion, 0, 1, one, one, LEN_CAP)
+            none, flags = np.zeros(0, dtype=np.int64), np.zeros(1, dtype=np.bool_)
+            occurrence_rows(sa, run_len, sa_motion, one - 1, one, none, none, LEN_CAP, flags, flags, 1)
 
 
 def _merge(ranges: list[tuple[int, int]]) -> list[tuple[int, int]]:

@@ -41,7 +41,7 @@ from index.query import ast
 from index.query.regexgen import split_at_gaps
 from index.query.sets import sorted_unique
 from index.query.walk import (anchor_walk, greedy_rows, motion_of, plain_chain, run_keyframes, run_starts, set_runs,
-                              single_piece, walk_rows)
+                              single_piece, split_keys, walk_rows)
 
 #: score weights: the same as compile.py's (imported there from here would be circular)
 GAP_WEIGHT = 0.5
@@ -319,7 +319,11 @@ class RunArrays:
     them): ``(factor, mask=None, bounds=None) -> (positions, motions)``, every run position
     where a factor of run sets starts and its motion, in any order (``starts_from_index``),
     only those in the motions of ``mask`` when given, and with ``bounds``
-    (``Piece.run_bounds``) any that cannot hold them may be left out.
+    (``Piece.run_bounds``) any that cannot hold them may be left out; ``occurrence_rows``
+    (optional, with it): ``(factor, mask, bounds, mark, n_motions) -> int64`` the same
+    occurrences in one compiled pass as ``position * n_motions + motion`` (``n_motions`` 0:
+    positions), their motions set in ``mark`` (bool ``[M]``) when given
+    (``suffix.occurrence_rows``; ``_listed`` makes them from ``occurrences`` without it).
     """
 
     sym: np.ndarray
@@ -333,6 +337,7 @@ class RunArrays:
     anchors: Callable | None = None
     anchor_count: Callable | None = None
     occurrences: Callable | None = None
+    occurrence_rows: Callable | None = None
     _time_cache: dict = field(default_factory=dict)
 
     def motion_of(self, runs: np.ndarray) -> np.ndarray:
@@ -514,17 +519,17 @@ def joined_starts(spec: ChainSpec, ra: RunArrays) -> tuple[np.ndarray, np.ndarra
     mask = None
     parts = []
     for p in spec.pieces[1:]:
-        runs, mo = ra.occurrences(p.run_factor, mask, p.run_bounds)
+        mark = np.zeros(len(ra.offsets) - 1, dtype=bool)
+        runs = _listed(ra, p, mask, mark, False)
+        runs.sort()
         parts.append(runs)
-        here = np.zeros(len(ra.offsets) - 1, dtype=bool)
-        here[mo] = True
-        mask = here
+        mask = mark
         # (each later lookup keeps only the motions that hold the pieces before it; the
         # first piece's occurrences are then looked up in the motions that hold them all)
     # (an occurrence in a motion without some other piece is never reached: no match there)
-    occ = np.concatenate([np.sort(x).astype(np.int64) for x in parts])
+    occ = parts[0] if len(parts) == 1 else np.concatenate(parts)
     ob = np.zeros(len(spec.pieces) + 1, dtype=np.int64)
-    ob[2:] = np.cumsum([len(x) for x in parts])
+    ob[2:] = list(itertools.accumulate(len(x) for x in parts))
     return mask, occ, ob
 
 
@@ -554,13 +559,13 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray | None, mask: 
         # ``starts_from_index``); every other start fails the walk, so these are the starts
         # below restricted to where a match can be
         # (with run bounds, only occurrences whose stored run lengths can hold the piece)
-        if motions is None:  # (in the motions of ``mask`` when given: ``joined_starts``)
-            runs, mo = ra.occurrences(f, mask, piece.run_bounds)
-        else:
-            runs, mo = ra.occurrences(f, _motion_mask(ra, motions) if mask is None else mask, piece.run_bounds)
-        runs, mo = _sorted_by_run(runs, mo, len(ra.offsets) - 1)
+        if motions is not None and mask is None:
+            mask = _motion_mask(ra, motions)  # (else: in the motions of ``mask``, ``joined_starts``)
+        key = _listed(ra, piece, mask, None, True)
+        key.sort()  # (run order, and so motion order)
+        pos, runs, mo = split_keys(key, len(ra.offsets) - 1, ra.start)
         if e0.unbounded:
-            return ra.run_start(runs), runs, mo
+            return pos, runs, mo
         pos, runs, mo = run_keyframes(ra.start, runs, mo, *piece.lead_span)
         if first and before:
             keep = pos - ra.offsets[mo] >= before
@@ -587,13 +592,18 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray | None, mask: 
     return ra.run_start(runs), runs, mo
 
 
-def _sorted_by_run(runs: np.ndarray, motions: np.ndarray, n_motions: int) -> tuple[np.ndarray, np.ndarray]:
-    """Occurrence runs and their motions (suffix order) in run order, as int64: one sort of
-    ``run * n_motions + motion`` (a run's motion rises with the run; an index sort and two
-    gathers cost ~4x as much)."""
-    key = runs.astype(np.int64) * n_motions + motions
-    key.sort()
-    return np.divmod(key, n_motions)
+def _listed(ra: RunArrays, piece: Piece, mask: np.ndarray | None, mark: np.ndarray | None,
+            packed: bool) -> np.ndarray:
+    """``piece``'s run factor's occurrences in the motions of ``mask`` (None: every motion),
+    with its run bounds, as int64 ``run * M + motion`` (``packed``) or runs, in suffix order;
+    their motions set in ``mark`` when given (``RunArrays.occurrence_rows``)."""
+    n = len(ra.offsets) - 1 if packed else 0
+    if ra.occurrence_rows is not None:
+        return ra.occurrence_rows(piece.run_factor, mask, piece.run_bounds, mark, n)
+    runs, mo = ra.occurrences(piece.run_factor, mask, piece.run_bounds)
+    if mark is not None:
+        mark[mo] = True
+    return runs.astype(np.int64) * n + mo if packed else runs.astype(np.int64)
 
 
 class _PieceMatches:

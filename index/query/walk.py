@@ -534,6 +534,22 @@ def set_runs(run_offsets, sym, start, lut, motions, unbounded):  # pragma: no co
 
 
 @njit(cache=True, nogil=True)
+def split_keys(key, n_motions, start):  # pragma: no cover - compiled
+    """(keyframes, runs, motions), int64, of sorted ``run * n_motions + motion`` keys
+    (``chain._listed``): each run's first keyframe ``start[run]``, in one pass."""
+    n = key.shape[0]
+    pos = np.empty(n, dtype=np.int64)
+    runs = np.empty(n, dtype=np.int64)
+    mo = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        r = key[i] // n_motions
+        runs[i] = r
+        mo[i] = key[i] - r * n_motions
+        pos[i] = start[r]
+    return pos, runs, mo
+
+
+@njit(cache=True, nogil=True)
 def best_per_motion(motion, start, end, neg):  # pragma: no cover - compiled
     """Per motion of rows sorted by motion (int64 ``[n]`` each; ``neg``: float64 ranking
     score, lower first): the row that ranks first there by (``neg``, longer, earlier start),
@@ -704,6 +720,7 @@ def warm_up(kinds=None) -> None:
     greedy_rows(one, one, one, one)
     run_keyframes(start, one, one, 1, -1)  # (run starts are built in memory: always int32, writable)
     best_per_motion(one, one, one, np.zeros(1))
+    split_keys(one, 1, start)
     ro = np.zeros(1, dtype=np.int32)
     ro.flags.writeable = False  # a view of the memory-mapped suffix array
     for dt, sdt, writable in kinds:
