@@ -288,6 +288,8 @@ class CompiledQuery:
         atom's gathered columns (``_ChainPage``), else the page's hits."""
         found = self._collect(source, deadline, max_results)
         name = source.motion_name
+        if isinstance(found, _PairHits):
+            found = found.found()
         if isinstance(found, _ChainHits):  # the query is one chain atom: ranked as arrays
             rows, total = self._chain_rows(found, offset, limit, max_results)
             page = found.page(rows)
@@ -315,6 +317,19 @@ class CompiledQuery:
                               lambda rows: found.results(best[rows], source.motion_name),
                               lambda rows, path: found.page(best[rows]).fields(source.motion_name, path,
                                                                                score[rows].tolist()))
+        if isinstance(found, _PairHits):  # an AND joined as arrays: ranked as arrays, _Hits for the rows read
+            ph = found
+            neg = -round_scores(ph.score_sum / 2)  # _rank_keys' rounded score
+            order = np.lexsort((ph.start, ph.start - ph.end, neg, ph.motion))
+
+            def pair_fields(rows, path):
+                moved, name = None if path is None else _Paths(path), source.motion_name
+                return [_hit_fields(name, int(ph.motion[k]), ph.hit(k), -float(neg[k]), moved)
+                        for k in order[rows].tolist()]
+
+            return _motion_best(ph.motion[order], -neg[order], ph.start[order], ph.end[order], len(ph.motion),
+                                lambda rows: [_hit_result(source, int(ph.motion[k]), ph.hit(k), -float(neg[k]))
+                                              for k in order[rows].tolist()], pair_fields)
         n = len(found)
         keys = _rank_keys(found)
         mids = np.fromiter((m for m, _ in found), dtype=np.int64, count=n)
@@ -334,7 +349,8 @@ class CompiledQuery:
 
     def _collect(self, source: MatchSource, deadline: float | None, max_results: int):
         """Every match of the query: a ``_ChainHits`` when the query is one chain atom
-        matched as arrays, else ``[(motion id, _Hit)]`` in motion order."""
+        matched as arrays, a ``_PairHits`` for an AND joined as arrays (``_open_pair``), else
+        ``[(motion id, _Hit)]`` in motion order."""
         key_text = getattr(source, "key_text", None)  # optional: whole keys pre-encoded
         run_arrays = getattr(source, "run_arrays", None)  # optional: keys as runs (chain atoms)
         if run_arrays is not None and OPEN_PAIR_JOIN:
@@ -379,7 +395,8 @@ class CompiledQuery:
                 raise QueryLimitError(f"query matches more than {max_results} sub-clips; make it more specific")
         return found
 
-    def _open_pair(self, source: MatchSource, run_arrays, deadline: float | None, max_results: int) -> list | None:
+    def _open_pair(self, source: MatchSource, run_arrays, deadline: float | None,
+                   max_results: int) -> "_PairHits | list | None":
         """``_collect``'s matches of a query that is an AND of two chain atoms both open at both
         ends (``_* ... _*``: perform's one-sided atoms, ``capture.querybuild``), worked out as
         arrays; None for any other query (or one whose join the general path must refuse).
@@ -390,9 +407,10 @@ class CompiledQuery:
         (every label is defined once in a query, so which label a reference binds to is known
         before any match), and per span ``(start, end)`` the first pair in ``_join``'s order
         (hits of the first atom, then of the second, by start) with the best score. Only the
-        hits kept become ``_Hit``s; the general path made a ``_Hit`` per row of both atoms in
-        every motion and tested each pair in Python (~3-12 ms on bandai1's label-joined
-        atoms). Both atoms are matched as chains whatever their candidates (the chain matcher
+        hits kept are returned, as arrays (``_PairHits``: ``motion_best`` ranks them as arrays
+        and makes ``_Hit``s only for the rows it reports; a page ``found()``); the general path
+        made a ``_Hit`` per row of both atoms in every motion and tested each pair in Python
+        (~3-12 ms on bandai1's label-joined atoms). ``[]``: no pair holds. Both atoms are matched as chains whatever their candidates (the chain matcher
         is held equal to the plain one), so no regular expression is compiled for them."""
         e = self.tree.expr
         if type(e) is not ast.And or len(e.args) != 2 or any(type(a) is not ast.Atom for a in e.args):
@@ -470,15 +488,7 @@ class CompiledQuery:
         # the hull's times: the earlier start's, the later end's (as ``_join`` takes them)
         t0 = np.minimum(ra_a.times[base_a + cm_a.start[i]], ra_b.times[base_b + cm_b.start[j]])
         t1 = np.maximum(ra_a.times[base_a + cm_a.end[i]], ra_b.times[base_b + cm_b.end[j]])
-        # per hit, the first atom's labels then the second's, as (label, start, end)
-        labs = [list(zip([lab] * len(i), s_[i].tolist(), e_[i].tolist())) for lab, s_, e_ in cm_a.labels]
-        labs += [list(zip([lab] * len(j), s_[j].tolist(), e_[j].tolist())) for lab, s_, e_ in cm_b.labels]
-        labs = list(zip(*labs)) if labs else [()] * len(i)
-        return [(m, _Hit(s_, e_, u, v, True, True, ssum, 2, (_RowElements(ch_a, x, ba), _RowElements(ch_b, y, bb)),
-                         lb, ()))
-                for m, x, y, s_, e_, u, v, ba, bb, ssum, lb in zip(
-                    mid.tolist(), i.tolist(), j.tolist(), start[first].tolist(), end[first].tolist(), t0.tolist(),
-                    t1.tolist(), base_a.tolist(), base_b.tolist(), (sa[sel] + sb[sel]).tolist(), labs)]
+        return _PairHits(ch_a, ch_b, mid, i, j, start[first], end[first], t0, t1, sa[sel] + sb[sel], base_a, base_b)
 
     def evaluate_page_json(self, source: MatchSource, *, offset: int = 0, limit: int | None = None,
                            deadline: float | None = None, max_results: int = MAX_RESULTS) -> tuple[list[dict], int]:
@@ -487,6 +497,8 @@ class CompiledQuery:
         has its page's documents made straight from the match arrays, without a ``Result`` or
         ``ElementMatch`` object per row; any other query's from its page's ``Result``s."""
         found = self._collect(source, deadline, max_results)
+        if isinstance(found, _PairHits):
+            found = found.found()
         if isinstance(found, _ChainHits):
             rows, total = self._chain_rows(found, offset, limit, max_results)
             return found.documents(rows, source.motion_name), total
@@ -796,6 +808,50 @@ class _ChainHits:
     def documents(self, rows: np.ndarray, motion_name) -> list[dict]:
         """``[r.to_json() for r in self.results(rows, motion_name)]`` (see ``_ChainPage``)."""
         return self.page(rows).documents(motion_name)
+
+
+class _PairHits:
+    """The matches of an AND of two chain atoms open at both ends (``CompiledQuery._open_pair``)
+    as arrays, one row per joined hit, sorted by motion, start and end: motion, start, end,
+    t0, t1, score_sum (the two atoms' scores summed; 2 parts), the two atoms' rows ``i``, ``j``
+    and their motions' keyframe offsets. ``hit(k)`` is row ``k``'s ``_Hit`` as ``_join`` makes
+    it, ``found()`` every row's (what the general path returns)."""
+
+    __slots__ = ("ch_a", "ch_b", "motion", "i", "j", "start", "end", "t0", "t1", "score_sum", "base_a", "base_b")
+
+    def __init__(self, ch_a, ch_b, motion, i, j, start, end, t0, t1, score_sum, base_a, base_b):
+        self.ch_a, self.ch_b, self.motion, self.i, self.j = ch_a, ch_b, motion, i, j
+        self.start, self.end, self.t0, self.t1, self.score_sum = start, end, t0, t1, score_sum
+        self.base_a, self.base_b = base_a, base_b
+
+    def _labels(self, k: int) -> tuple:
+        """Row ``k``'s labels: the first atom's, then the second's, as ``(label, start, end)``."""
+        i, j = int(self.i[k]), int(self.j[k])
+        return tuple((lab, int(a[i]), int(b[i])) for lab, a, b in self.ch_a.cm.labels) + tuple(
+            (lab, int(a[j]), int(b[j])) for lab, a, b in self.ch_b.cm.labels)
+
+    def hit(self, k: int) -> _Hit:
+        return _Hit(int(self.start[k]), int(self.end[k]), float(self.t0[k]), float(self.t1[k]), True, True,
+                    float(self.score_sum[k]), 2, (_RowElements(self.ch_a, int(self.i[k]), int(self.base_a[k])),
+                                                  _RowElements(self.ch_b, int(self.j[k]), int(self.base_b[k]))),
+                    self._labels(k), ())
+
+    def found(self) -> list:
+        """``[(motion id, _Hit)]`` of every row, in order."""
+        ch_a, ch_b, cm_a, cm_b = self.ch_a, self.ch_b, self.ch_a.cm, self.ch_b.cm
+        i, j = self.i, self.j
+        labs = [list(zip([lab] * len(i), a[i].tolist(), b[i].tolist())) for lab, a, b in cm_a.labels]
+        labs += [list(zip([lab] * len(j), a[j].tolist(), b[j].tolist())) for lab, a, b in cm_b.labels]
+        labs = list(zip(*labs)) if labs else [()] * len(i)
+        return [(m, _Hit(s, e, u, v, True, True, ssum, 2, (_RowElements(ch_a, x, ba), _RowElements(ch_b, y, bb)),
+                         lb, ()))
+                for m, x, y, s, e, u, v, ba, bb, ssum, lb in zip(
+                    self.motion.tolist(), i.tolist(), j.tolist(), self.start.tolist(), self.end.tolist(),
+                    self.t0.tolist(), self.t1.tolist(), self.base_a.tolist(), self.base_b.tolist(),
+                    self.score_sum.tolist(), labs)]
+
+    def __len__(self) -> int:
+        return len(self.motion)
 
 
 class _RowElements(_Lazy):
