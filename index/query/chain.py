@@ -518,16 +518,18 @@ def joined_starts(spec: ChainSpec, ra: RunArrays) -> tuple[np.ndarray, np.ndarra
     at ``ob[i]:ob[i + 1]``, empty for the first))."""
     mask = None
     parts = []
+    small = len(ra.sym) < 1 << 31  # (then the positions are sorted as int32: twice as fast)
     for p in spec.pieces[1:]:
         mark = np.zeros(len(ra.offsets) - 1, dtype=bool)
         runs = _listed(ra, p, mask, mark, False)
+        runs = runs.astype(np.int32) if small else runs
         runs.sort()
         parts.append(runs)
         mask = mark
         # (each later lookup keeps only the motions that hold the pieces before it; the
         # first piece's occurrences are then looked up in the motions that hold them all)
     # (an occurrence in a motion without some other piece is never reached: no match there)
-    occ = parts[0] if len(parts) == 1 else np.concatenate(parts)
+    occ = (parts[0] if len(parts) == 1 else np.concatenate(parts)).astype(np.int64)
     ob = np.zeros(len(spec.pieces) + 1, dtype=np.int64)
     ob[2:] = list(itertools.accumulate(len(x) for x in parts))
     return mask, occ, ob
