@@ -38,7 +38,6 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from index.suffix import _room
 
 #: intervals alive at one depth before the descent keeps them as they are
 MAX_LIVE = 4096
@@ -100,6 +99,17 @@ def _step(state, v, luts, unbounded, E):  # pragma: no cover - compiled
                 e += 1
                 out |= np.int64(1) << e
     return out
+
+
+@njit(cache=True, nogil=True)
+def _room(rows, n):  # pragma: no cover - compiled
+    """``rows`` (2-D) with room for row ``n``: twice as many rows when it is full. (Here, not
+    ``suffix._room``: index.suffix imports the query package, which imports this module.)"""
+    if n < rows.shape[0]:
+        return rows
+    grown = np.empty((2 * rows.shape[0], rows.shape[1]), dtype=rows.dtype)
+    grown[:n] = rows[:n]
+    return grown
 
 
 @njit(cache=True, nogil=True)
