@@ -92,6 +92,9 @@ class IndexSource:
         self._cache_bytes = 0
         for found in self._ranges.values():
             found.clear()
+        for ra in self._runs.values():
+            if ra.deep is not None:
+                ra.deep.clear()  # (the deep anchors memoised per piece)
 
     def motion_ids(self) -> np.ndarray:
         return self._all
@@ -204,6 +207,7 @@ class IndexSource:
         if ra is not None:
             return ra
         from .query.chain import RunArrays
+        from .query.deep import DeepAnchors
 
         suffix = self.files.keys[key].suffix
         # the closures below hold no reference to ``self``: no cycle keeps a closed index
@@ -276,7 +280,7 @@ class IndexSource:
                 run_offsets=np.asarray(suffix.run_offsets).view(np.ndarray),
                 run_len=np.asarray(suffix.run_len).view(np.ndarray),
                 anchors=anchors, anchor_count=lambda factor: sum(b - a for a, b in ranges(factor)),
-                occurrences=occurrences, occurrence_rows=rows)
+                occurrences=occurrences, occurrence_rows=rows, deep=DeepAnchors(suffix))
         except ValueError as exc:
             raise MotionkeysError(f"key {key!r}: the index's run text does not match its symbols ({exc}); "
                                   "rebuild it") from None
@@ -478,7 +482,7 @@ class Index:
         """
         import gc
 
-        from .query import sets, walk
+        from .query import deep, sets, walk
 
         t0 = time.perf_counter()
         keep_freed_memory()
@@ -489,6 +493,7 @@ class Index:
         walk.warm_up(kinds)
         sets.warm_up()
         suffix_warm_up({(dt, w) for dt, _, w in kinds})
+        deep.warm_up({(dt, w) for dt, _, w in kinds})
         for k in (self.files.keys if keys is None else keys):
             sx = self.files.keys[k].suffix
             for a in (sx.text, sx.sa, sx.lcp, sx.sa_motion, sx.run_len):

@@ -236,12 +236,13 @@ def chain_calls(monkeypatch):
 
 @pytest.mark.parametrize("q", [
     "(k: 1+ 2+) OR (k: 0)", "(k: 1+ 2+) AND (w: 255+)", "(k: 1+) AND NOT (k: 3)", "k: 1+ 2+ ~1",
-    "k: 1+ $a _* 0 @$a", "k: [1 2]+ 0", "k: (1~1)+ 0", "k: 1..2 0", "(k: 1 2) AND (k: 2 0)",
+    "k: 1+ $a _* 0 @$a", "k: 1..2 0", "(k: 1 2) AND (k: 2 0)",
     "(w: 255+ 254) OR (u: 253+ 252)", "NOT (k: 1+ 2+)", "NOT k: 0 1",
 ])
 def test_composites_and_other_chains_keep_their_candidates(long_dbs, chain_calls, monkeypatch, q):
-    """OR / AND / NOT, ``~k``, several pieces with tags and pieces of sets never start from
-    every motion (that answer would be one atom's alone); and they still equal the oracle."""
+    """OR / AND / NOT, ``~k``, several pieces with tags and a bounded first element of sets
+    never start from every motion (that answer would be one atom's alone); and they still
+    equal the oracle."""
     import index.query.chain as chain
     from index.query import evaluate
 
@@ -256,11 +257,12 @@ def test_composites_and_other_chains_keep_their_candidates(long_dbs, chain_calls
     assert all(c is not None for c in query_candidates(cq, long_dbs[0][0].source).values()), q
 
 
-@pytest.mark.parametrize("q", ["k: 1+ 2 _* 0", "k: 1+ _+ 2+ 0 _{2,} 1"])
+@pytest.mark.parametrize("q", ["k: 1+ 2 _* 0", "k: 1+ _+ 2+ 0 _{2,} 1", "k: [1 2]+ 0", "k: (1~1)+ 0"])
 def test_plain_chains_of_single_value_pieces_start_from_every_motion(long_dbs, chain_calls, q):
     """Several pieces of single values without tags are matched once over every motion, the
-    later pieces searched among their occurrences (``chain.joined_starts``): no candidate
-    motions, and the oracle's answer."""
+    later pieces searched among their occurrences (``chain.joined_starts``), and so is one
+    piece of sets led by an unbounded element, from its deep anchors (``index.query.deep``):
+    no candidate motions, and the oracle's answer."""
     for index, oracle in long_dbs:
         assert _answer(index, q, limit=MAX_LIMIT) == _answer(oracle, q, limit=MAX_LIMIT), q
         assert _best(index, q) == _best(oracle, q), q

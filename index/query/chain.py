@@ -37,7 +37,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from index.query import ast
+from index.query import ast, deep
 from index.query.regexgen import split_at_gaps
 from index.query.sets import sorted_unique
 from index.query.walk import (anchor_walk, greedy_rows, motion_of, plain_chain, run_keyframes, run_starts, set_runs,
@@ -338,6 +338,9 @@ class RunArrays:
     anchor_count: Callable | None = None
     occurrences: Callable | None = None
     occurrence_rows: Callable | None = None
+    #: optional ``index.query.deep.DeepAnchors`` of the key's suffix index: a piece's stretch
+    #: starts from the suffix array descended along the piece (``_anchored_starts``)
+    deep: object | None = None
     _time_cache: dict = field(default_factory=dict)
 
     def motion_of(self, runs: np.ndarray) -> np.ndarray:
@@ -433,6 +436,10 @@ def _anchored_starts(piece: Piece, ra: RunArrays, mask: np.ndarray, nruns: int) 
     rest of the piece is walked forward from it first (most anchors fail there), and only the
     survivors are walked back to their start.
     """
+    if ra.deep is not None:
+        got = deep.anchored_starts(piece, ra, mask, nruns)
+        if got is not None:
+            return got
     els = piece.elements
     e0 = els[0]
     last = ra.sym.shape[0] - 1
@@ -505,7 +512,10 @@ def starts_from_index(spec: ChainSpec, ra: RunArrays) -> bool:
         return False
     for p in spec.pieces:
         f = p.run_factor
-        if f is None or ra.anchor_count(f) > FROM_INDEX_MAX:
+        if f is None:
+            # one piece of sets: from its deep anchors (``deep.starts_from_index``), if few
+            return len(spec.pieces) == 1 and ra.deep is not None and deep.starts_from_index(spec, ra)
+        if ra.anchor_count(f) > FROM_INDEX_MAX:
             return False
     return True
 
@@ -549,9 +559,11 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray | None, mask: 
     e0 = piece.elements[0]
     # (the run factor only where it can be used: a small scan never needs it)
     f = piece.run_factor if motions is None or nruns is None or nruns > ANCHOR_MIN_RUNS else None
+    if motions is None and f is None and ra.deep is not None and deep.descends(piece):
+        return deep.piece_starts_everywhere(piece, ra)  # (a piece of sets: ``starts_from_index``)
     if motions is None and (f is None or ra.occurrences is None):
         raise ValueError("a piece is started in every motion only from its run factor's occurrences "
-                         "(chain.starts_from_index)")
+                         "or its deep anchors (chain.starts_from_index)")
     if motions is not None and nruns is None:
         nruns = _candidate_runs(ra, motions)
     if f is not None and ra.occurrences is not None and (
