@@ -527,7 +527,7 @@ def warm_up(kinds=None) -> None:
         luts[0, 0] = luts[1, 1] = True
         for a in (text, sa, counts):
             a.flags.writeable = writable
-        syms, ptr, unb = np.array([0, 1], dtype=np.int64), np.array([0, 1, 2], dtype=np.int64), np.ones(2, dtype=bool)
+        syms, ptr, unb = piece_tables(luts, np.array([-1, -1], dtype=np.int64), 2)
         rows = deep_walk(text, sa, counts, luts, syms, ptr, unb, 0, MAX_LIVE, MAX_DEPTH, MAX_WORK, SCAN_BELOW, True)
         lo, hi = np.ascontiguousarray(rows[:, 0]), np.ascontiguousarray(rows[:, 1])
         for mdt in (np.uint16, np.uint32):
