@@ -1,6 +1,6 @@
 """Deep anchors (index/query/deep.py): a subset of the boundary factor's anchors that loses
-none from which the piece matches, and chains started from them (with candidate motions or
-from the index alone) match exactly what the plain matcher does."""
+none from which the piece matches, and chains started from them (index/query/chain.py, with
+candidate motions or from the index alone) match exactly what the plain matcher does."""
 from __future__ import annotations
 
 import numpy as np
@@ -37,10 +37,17 @@ def _arrays(motions):
         parts = [sa[a:b][mask[sa_motion[a:b]]] for a, b in sx.ranges(factor)]
         return np.concatenate(parts) if parts else np.zeros(0, dtype=np.int32)
 
+    def occurrences(factor, mask=None, bounds=None):  # (bounds may leave none out)
+        rs = sx.ranges(factor)
+        pos = np.concatenate([sa[a:b] for a, b in rs] or [sa[:0]])
+        mo = np.concatenate([sa_motion[a:b] for a, b in rs] or [sa_motion[:0]])
+        keep = np.ones(len(pos), dtype=bool) if mask is None else mask[mo]
+        return pos[keep], mo[keep]
+
     ra = RunArrays.from_symbols(symbols, offsets, times, SIZE, text=sx.text, run_offsets=sx.run_offsets,
-                                run_len=sx.run_len, anchors=anchors,
-                                anchor_count=lambda f: sum(b - a for a, b in sx.ranges(f)))
-    ra.deep = deep.DeepAnchors(sx)
+                                run_len=sx.run_len, anchors=anchors, occurrences=occurrences,
+                                anchor_count=lambda f: sum(b - a for a, b in sx.ranges(f)),
+                                deep=deep.DeepAnchors(sx))
     return sx, ra, symbols, offsets, times
 
 
@@ -143,30 +150,10 @@ def test_pieces_that_do_not_descend():
 
 
 @pytest.fixture
-def hooked(monkeypatch):
-    """(Set once for every example of a test: the same patch for all.) The hook proposed for
-    index/query/chain.py: ``_anchored_starts`` tries the deep
-    anchors first, ``starts_from_index`` takes a descending one-piece chain, and
-    ``piece_starts`` in every motion starts it from its deep anchors."""
-    anchored, sfi, ps = chain._anchored_starts, chain.starts_from_index, chain.piece_starts
-
-    def _anchored(piece, ra, mask, nruns):
-        out = deep.anchored_starts(piece, ra, mask, nruns)
-        return anchored(piece, ra, mask, nruns) if out is None else out
-
-    def _sfi(spec, ra):
-        return sfi(spec, ra) or deep.starts_from_index(spec, ra)
-
-    def _ps(piece, ra, motions, mask, first, before, nruns=None):
-        f = piece.run_factor
-        if motions is None and not (f is not None and ra.occurrences is not None):
-            return deep.piece_starts_everywhere(piece, ra)
-        return ps(piece, ra, motions, mask, first, before, nruns)
-
-    monkeypatch.setattr(chain, "_anchored_starts", _anchored)
-    monkeypatch.setattr(chain, "starts_from_index", _sfi)
-    monkeypatch.setattr(chain, "piece_starts", _ps)
-    monkeypatch.setattr(chain, "ANCHOR_MIN_RUNS", 0)  # suffix-index anchors at any size
+def anchors_at_any_size(monkeypatch):
+    """Suffix-index anchors whenever the test gives them (the engine looks them up only from
+    ``ANCHOR_MIN_RUNS`` runs of candidate motions, more than these databases hold)."""
+    monkeypatch.setattr(chain, "ANCHOR_MIN_RUNS", 0)
 
 
 def _rows(cm):
@@ -190,9 +177,10 @@ _tag = st.sampled_from([""] * 6 + [" $a", " @#2"])
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(_first, _rest, _motions, st.booleans(), st.sampled_from(["", "_+ ", "_{2,} "]),
        st.sampled_from(["", " _+", " _{2,}"]), _tag, st.sampled_from([0, 10 ** 9]))
-def test_chains_from_deep_anchors_are_the_plain_matcher(hooked, first, rest, motions, everywhere, lead, trail,
+def test_chains_from_deep_anchors_are_the_plain_matcher(anchors_at_any_size, first, rest, motions, everywhere, lead, trail,
                                                         tag, forward_min):
-    """Through the proposed hook, with candidate motions (every motion, or every other one)
+    """Through chain.py's use of them (``_anchored_starts``, ``starts_from_index``,
+    ``piece_starts``), with candidate motions (every motion, or every other one)
     or from the index in every motion; with open ends, a tag on the last element, and the
     rest of the piece checked from every anchor or never (``ANCHOR_FORWARD_MIN``)."""
     query = "k: " + lead + " ".join([first] + rest) + tag + trail
@@ -246,7 +234,7 @@ def _random_query(rng) -> str:
     return "k: " + " ".join(els)
 
 
-def test_a_seeded_database_of_many_matches(hooked):
+def test_a_seeded_database_of_many_matches(anchors_at_any_size):
     """Forty random pieces over 40 motions of ~150 keyframes: deep anchors walk to the
     boundary's stretch starts, and chains from them (candidates or the index) are the plain
     matcher; most of the pieces match somewhere, most have fewer deep anchors."""
