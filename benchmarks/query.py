@@ -24,6 +24,7 @@ of every larger one, so every query has its source at every size):
   tol     ``k: (a~1)+ ... (e~1)+``       five runs with tolerance, numeric keys of >= 7 symbols
   comp4 / comp6: 4 or 6 keys at one instant of a clip: ``k0: p+ q+ $t r+`` and for the
           others ``ki: p+ q+ @$t r+`` (q holds while k0's q holds: the same time), WITHIN 10s.
+  atomic: the four single-key classes pooled as one mix (one more row, after the classes).
 Index time ("p50"/"p99") is ``Index.search(q, limit=100)`` from the query text to a page of
 up to 100 ranked matches (parse, compile, candidates, exact match, ranking) WITHOUT the page's
 ``Result`` objects, which are made when first read: "+read" is what reading them adds (p50).
@@ -65,6 +66,8 @@ DATA = ROOT.parent / "shared" / "data"
 KEYS = ("support", "shape.right_arm", "time.right_hand", "disp.left_hand", "weight.right_foot", "orient.left_hand")
 BUDGET_S = 2.0  # per query, as the engine's default
 CLASSES = ("runs6", "values8", "gap", "tol", "comp4", "comp6")
+#: the single-key classes, also reported pooled as one mix ("atomic")
+ATOMIC = ("runs6", "values8", "gap", "tol")
 
 
 # -- corpus -----------------------------------------------------------------------------
@@ -397,8 +400,10 @@ def report(r: dict) -> None:
     print(f"   {'class':8} {'n':>3} {'p50 ms':>8} {'p99 ms':>8} {'+read':>6} {'json p50':>8} {'json p99':>8} "
           f"{'warm p50':>9} {'lookup':>7} {'re2 p50':>8} {'re2 p99':>8} "
           f"{'ratio p50':>9} {'json ratio':>10} {'results p50':>11} {'subset':>6} {'timeouts':>8}")
-    for c in CLASSES:
-        d = r["times"][c]
+    # the four atomic classes pooled as one mix, after the classes themselves
+    pooled = {w: [x for c in ATOMIC for x in r["times"][c][w]] for w in ("cold", "read", "json", "warm", "lookup",
+                                                                             "re2", "total", "agree", "timeouts")}
+    for c, d in [(c, r["times"][c]) for c in CLASSES] + [("atomic", pooled)]:
         if not d["cold"]:
             continue
         ratio = float(np.median(np.array(d["re2"]) / np.array(d["cold"])))
