@@ -107,8 +107,9 @@ def test_deep_anchors_keep_every_anchor_that_matches(first, rest, motions, budge
     if not budget:  # the stretch starts with their motions, in every motion and in some
         lut0 = piece.elements[0].lut
         for mask in (None, np.arange(len(motions)) % 2 == 0):
-            runs, mo = ra.deep.starts(piece, mask, ra.sym, lut0)
+            pos, runs, mo = ra.deep.starts(piece, mask, ra.sym, lut0, ra.start)
             assert np.all(np.diff(runs) > 0) and np.array_equal(mo, ra.motion_of(runs))
+            assert np.array_equal(pos, ra.run_start(runs))
             luts, mins, maxs, _ = piece.kernel
             unchecked = set(anchor_walk(everything, ra.sym, ra.start, luts, mins, maxs, 0, False).tolist())
             matching = set(_walked(ra, piece, everything).tolist())

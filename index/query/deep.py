@@ -341,12 +341,14 @@ def anchor_keys(sa, sa_motion, lo, hi, mask, use_mask):  # pragma: no cover - co
 
 
 @njit(cache=True, nogil=True)
-def stretch_starts(key, sym, lut0):  # pragma: no cover - compiled
-    """(runs, motions) int64 of sorted ``anchor_keys``: each anchor (the last run of a stretch
-    of ``lut0``'s set, a different stretch each) walked back over the run text ``sym`` to the
-    first run of its stretch, with its motion; sorted by run, since the stretches are
-    disjoint and the keys in text order (their reads go forward through memory)."""
+def stretch_starts(key, sym, lut0, start):  # pragma: no cover - compiled
+    """(keyframes, runs, motions) int64 of sorted ``anchor_keys``: each anchor (the last run
+    of a stretch of ``lut0``'s set, a different stretch each) walked back over the run text
+    ``sym`` to the first run of its stretch, that run's first keyframe (``start``: each run's,
+    ``RunArrays.start``) and the anchor's motion; sorted by run, since the stretches are
+    disjoint and the keys in text order (so the reads go forward through memory)."""
     n = key.shape[0]
+    pos = np.empty(n, dtype=np.int64)
     runs = np.empty(n, dtype=np.int64)
     mo = np.empty(n, dtype=np.int64)
     for i in range(n):
@@ -354,8 +356,9 @@ def stretch_starts(key, sym, lut0):  # pragma: no cover - compiled
         while c > 0 and lut0[sym[c - 1]]:  # (a separator is in no set)
             c -= 1
         runs[i] = c
+        pos[i] = start[c]
         mo[i] = key[i] & 0xFFFFFFFF
-    return runs, mo
+    return pos, runs, mo
 
 
 def deep_ranges(text: np.ndarray, sa: np.ndarray, counts: np.ndarray, piece, j: int, *,
@@ -438,15 +441,17 @@ class DeepAnchors:
             return None
         return deep_anchors(self._sa, self._sa_motion, r[0], r[1], mask)
 
-    def starts(self, piece, mask: np.ndarray | None, sym: np.ndarray, lut0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(runs, motions) int64, sorted: where the stretches of element 0's set (``lut0``)
-        that end at ``piece``'s deep anchors begin (``stretch_starts``; ``sym``: the run
-        text), in the motions of ``mask`` when given. ``piece`` must descend."""
+    def starts(self, piece, mask: np.ndarray | None, sym: np.ndarray, lut0: np.ndarray,
+               start: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(keyframes, runs, motions) int64, sorted: where the stretches of element 0's set
+        (``lut0``) that end at ``piece``'s deep anchors begin (``stretch_starts``; ``sym``,
+        ``start``: the run text and each run's first keyframe), in the motions of ``mask``
+        when given. ``piece`` must descend."""
         lo, hi, _ = self.ranges(piece)
         use = mask is not None
         key = anchor_keys(self._sa, self._sa_motion, lo, hi, mask if use else np.zeros(1, dtype=bool), use)
         key.sort()  # (numpy's sort: several times numba's at 20,000 keys)
-        return stretch_starts(key, sym, lut0)
+        return stretch_starts(key, sym, lut0, start)
 
 
 def descends(piece) -> bool:
@@ -456,14 +461,13 @@ def descends(piece) -> bool:
     return 2 <= len(els) <= 62 and els[0].max is None
 
 
-def anchored_starts(piece, ra, mask: np.ndarray | None, nruns: int | None,
-                    with_motions: bool = False):
+def anchored_starts(piece, ra, mask: np.ndarray | None, nruns: int | None, full: bool = False):
     """``chain._anchored_starts`` from deep anchors (``ra.deep``, a ``DeepAnchors``): the
     stretch starts (runs, int64, sorted, distinct) of ``piece``'s unbounded first element from
-    which the piece may match, in the motions of ``mask`` (None: every motion), and with
-    ``with_motions`` their motions (``(runs, motions)``); None when this does not apply (no
+    which the piece may match, in the motions of ``mask`` (None: every motion); None when this does not apply (no
     ``ra.deep``, a piece that does not descend) or the anchors are more than ``nruns`` (the
-    candidate motions' runs: walking those costs less).
+    candidate motions' runs: walking those costs less). full: (keyframes, runs, motions) of
+    the starts instead (``stretch_starts``).
 
     Boundary 0 is an anchor of every such piece (no condition on the later elements), and
     every deep anchor is one of its anchors: the last run of a stretch of element 0's set
@@ -477,12 +481,12 @@ def anchored_starts(piece, ra, mask: np.ndarray | None, nruns: int | None,
     els = piece.elements
     if not (els[1].symbols - els[0].symbols):
         z = np.zeros(0, dtype=np.int64)
-        return (z, z) if with_motions else z  # the next element can never start (rule 2)
+        return (z, z, z) if full else z  # the next element can never start (rule 2)
     n = deep.count(piece)
     if n is None or (nruns is not None and n > nruns):
         return None
-    runs, mo = deep.starts(piece, mask, ra.sym, els[0].lut)
-    return (runs, mo) if with_motions else runs
+    pos, runs, mo = deep.starts(piece, mask, ra.sym, els[0].lut, ra.start)
+    return (pos, runs, mo) if full else runs
 
 
 #: a chain of one piece with at most this many deep anchors in the whole key is started from
@@ -505,11 +509,10 @@ def starts_from_index(spec, ra) -> bool:
 def piece_starts_everywhere(piece, ra) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``chain.piece_starts(piece, ra, None, ...)`` for a piece ``starts_from_index`` took:
     (keyframes, runs, motions) int64 of its stretch starts in every motion, sorted."""
-    got = anchored_starts(piece, ra, None, None, with_motions=True)
+    got = anchored_starts(piece, ra, None, None, full=True)
     if got is None:
         raise ValueError("the piece has no deep anchors (deep.starts_from_index)")
-    runs, mo = got
-    return ra.run_start(runs), runs, mo
+    return got
 
 
 def warm_up(kinds=None) -> None:
@@ -534,4 +537,6 @@ def warm_up(kinds=None) -> None:
             sam = np.zeros(2, dtype=mdt)
             sam.flags.writeable = writable
             for use in (False, True):
-                stretch_starts(anchor_keys(sa, sam, lo, hi, np.ones(1, dtype=bool), use), text, luts[0])
+                for sdt in (np.int32, np.int64):  # run starts: int32 below 2^31 keyframes
+                    stretch_starts(anchor_keys(sa, sam, lo, hi, np.ones(1, dtype=bool), use), text, luts[0],
+                                   np.zeros(3, dtype=sdt))
