@@ -136,6 +136,12 @@ def test_the_descent_follows_the_whole_piece():
     _, never = _piece("k: (2~1)+ (1~1)+ (0~1)+")  # (1~1)+ takes every 0: (0~1)+ cannot start
     lo, hi = deep.deep_ranges(np.asarray(sx.text), np.asarray(sx.sa), np.asarray(sx.counts), never, 0)
     assert len(lo) == 0
+    # the middle element takes every run the last could start with: nothing, from depth 1 on
+    _, stuck = _piece("k: (2~1)+ (2~2)+ (2~1)+")
+    for scan_below in (0, 10 ** 9):
+        lo, hi = deep.deep_ranges(np.asarray(sx.text), np.asarray(sx.sa), np.asarray(sx.counts), stuck, 0,
+                                  scan_below=scan_below, max_work=0)
+        assert len(lo) == 0
 
 
 def test_pieces_that_do_not_descend():

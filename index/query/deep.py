@@ -117,13 +117,31 @@ def _moves(luts, unbounded, syms):  # pragma: no cover - compiled
     """int64 ``[E, width]``: ``_step`` from each element alone on each run value (the
     automaton's move from a state is the union of its elements' moves, ``_move``), filled
     for the values of some element's set (``syms``), 0 elsewhere: a value in no set, the
-    separator included, kills every prefix."""
+    separator included, kills every prefix; without the elements that cannot lead to the
+    last one."""
     E, width = luts.shape
     out = np.zeros((E, width), dtype=np.int64)
     for e in range(E):
         for q in range(syms.shape[0]):
             v = syms[q]
             out[e, v] = _step(np.int64(1) << e, v, luts, unbounded, E)
+    # only elements from which the last can still be reached are kept in a state: a prefix
+    # that can never complete dies at once (``(5~1)+ (5~2)+ (5~1)+``: the middle element takes
+    # every run the last could start with), instead of being read to its motion's end
+    good = np.int64(1) << (E - 1)
+    grew = True
+    while grew:
+        grew = False
+        for e in range(E):
+            if not (good >> e) & 1:
+                for q in range(syms.shape[0]):
+                    if out[e, syms[q]] & good:
+                        good |= np.int64(1) << e
+                        grew = True
+                        break
+    for e in range(E):
+        for q in range(syms.shape[0]):
+            out[e, syms[q]] &= good
     return out
 
 
