@@ -36,6 +36,8 @@ CANDIDATE_CACHE_BYTES = 64 << 20
 #: motion's runs instead of looking up candidates (which then cost more than they save: the
 #: same bound as ``chain.ANCHOR_MIN_RUNS``, below which walking runs beats trie walks)
 SCAN_ALL_RUNS = 4096
+#: a cache's "no entry" (None is an entry: a factor found nearly everywhere)
+_MISSING = object()
 
 
 def _implied(factor, runs: list) -> bool:
@@ -109,9 +111,13 @@ class IndexSource:
         KeySuffixIndex.motion_hits).
         ``runs``: each element of the factor is a run (a run factor), not one keyframe."""
         ck = (key, tuple(factor), runs)
-        if ck in self._cache:
-            self._cache.move_to_end(ck)
-            return self._cache[ck]
+        hit = self._cache.get(ck, _MISSING)
+        if hit is not _MISSING:
+            try:
+                self._cache.move_to_end(ck)
+            except KeyError:  # (emptied by another thread since: ``clear_caches``)
+                pass
+            return hit
         self.stats["factor_lookups"] += 1
         suffix = self.files.keys[key].suffix
         if runs:
@@ -222,7 +228,10 @@ class IndexSource:
             f = tuple(factor)
             hit = found.get(f)
             if hit is not None:
-                found.move_to_end(f)  # (least recently used first out)
+                try:
+                    found.move_to_end(f)  # (least recently used first out)
+                except KeyError:  # (emptied by another thread since: ``clear_caches``)
+                    pass
             else:
                 stats["factor_lookups"] += 1
                 hit = found[f] = suffix.ranges(f, max_states)
@@ -450,7 +459,10 @@ class Index:
             raise QueryLimitError(f"query is {len(text)} characters, the limit is {MAX_QUERY_CHARS}")
         hit = self._compiled.get(text)
         if hit is not None:
-            self._compiled.move_to_end(text)
+            try:
+                self._compiled.move_to_end(text)
+            except KeyError:  # (emptied by another thread since: ``clear_caches``)
+                pass
             return hit
         compiled = compile_query(query, self.alphabets)
         self._compiled[text] = compiled

@@ -353,7 +353,8 @@ def test_clear_caches_between_queries_from_threads(long_dbs, monkeypatch):
     from index import engine
 
     index, _ = long_dbs[1]
-    qs = ["k: 1+ 2+", "k: 0 1", "w: 255 254", "k: 2{2,} 0", "u: 253 252+", "k: 1 @#0 2"]
+    qs = ["k: 1+ 2+", "k: 0 1", "w: 255 254", "k: 2{2,} 0", "u: 253 252+", "k: 1 @#0 2",
+          "k: (1~1)+ 0", "k: 1+ _* 2+"]  # (the deep anchors' memo; pieces joined from occurrences)
     want = {q: index.search(q, limit=MAX_LIMIT).results for q in qs}
     monkeypatch.setattr(engine, "COMPILE_CACHE", 2)  # evictions too
     errors: list = []
