@@ -265,10 +265,12 @@ def single_is_rare(bits: float, params: QueryParams, stats: "KeyStats | None") -
 
 def _format_band(low: int, high: int, alphabet: Alphabet, tolerance: int) -> str:
     """One segment's run: ``v+``, ``(lo..hi)+``, ``(c~t)+`` or categorical names."""
-    if alphabet.names is not None:
-        # categorical: a band of several names is an alternation of those names
-        names = [alphabet.label(v) for v in range(low, high + 1)]
-        return (names[0] if len(names) == 1 else "(" + "|".join(names) + ")") + "+"
+    names = alphabet.names
+    if names is not None:
+        # categorical: a band of several names is an alternation of those names (each
+        # symbol's ``Alphabet.label``: its name, sliced out where the band lies in the names)
+        band = names[low:high + 1] if 0 <= low <= high < len(names) else [alphabet.label(v) for v in range(low, high + 1)]
+        return (band[0] if len(band) == 1 else "(" + "|".join(band) + ")") + "+"
     if tolerance <= 0 or alphabet.size <= 1:
         return f"{low}+" if low == high else f"({low}..{high})+"
     return f"({(low + high) // 2}~{tolerance})+"
