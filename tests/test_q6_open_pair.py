@@ -90,6 +90,10 @@ def test_the_array_join_is_the_general_join(databases, q, which, monkeypatch):
         index.clear_caches()
         slow = _answers(index, q)
     assert fast == slow
+    with monkeypatch.context() as m:  # in blocks of a few motions' pairs
+        m.setattr(evaluate, "_BLOCK_PAIRS", 7)
+        index.clear_caches()
+        assert _answers(index, q) == fast
     if not isinstance(fast[0], str):  # and the oracle's results (its own general join)
         assert fast[0] == oracle.search(q, limit=MAX_LIMIT).results
 

@@ -449,46 +449,30 @@ class CompiledQuery:
         per = na * nb
         if len(per) and int(per.max()) > _MAX_JOINED:
             return None  # the general path's limit, and its error
-        if deadline is not None and time.monotonic() > deadline:
-            raise QueryTimeout("query ran past its time budget while joining matches")
-        # every pair, motion by motion, in _join's order: row i of A, then row j of B
-        total = int(per.sum())
-        pm = np.repeat(np.arange(len(mids)), per)
-        q = np.arange(total) - np.repeat(np.cumsum(per) - per, per)
-        nbp = nb[pm]
-        i = fa[pm] + q // nbp
-        j = fb[pm] + q % nbp
-        ok = np.ones(total, dtype=bool)
-        rows = (i, j)
-        labels = ({lab: (s_, e_) for lab, s_, e_ in cm_a.labels}, {lab: (s_, e_) for lab, s_, e_ in cm_b.labels})
-        for side, cm in enumerate((cm_a, cm_b)):
-            for lab, rs, re_ in cm.refs:  # _resolve: the ref's span overlaps its label's
-                other = bound[lab]
-                ls, le = labels[other][lab]
-                x, y = rows[side], rows[other]
-                ok &= (rs[x] <= le[y]) & (ls[y] <= re_[x])
-        keep = np.flatnonzero(ok)
-        if not len(keep):
+        # motion after motion in blocks of about _BLOCK_PAIRS pairs (bounded memory, as the
+        # general join's blocks; a span's pairs are all in one motion, so in one block)
+        ends = np.cumsum(per)
+        parts = []
+        lo = 0
+        while lo < len(mids):
+            if deadline is not None and time.monotonic() > deadline:
+                raise QueryTimeout("query ran past its time budget while joining matches")
+            base = int(ends[lo - 1]) if lo else 0
+            hi = max(lo + 1, int(np.searchsorted(ends, base + _BLOCK_PAIRS, "right")))
+            got = _pair_block(cm_a, cm_b, bound, mids[lo:hi], fa[lo:hi], fb[lo:hi], nb[lo:hi], per[lo:hi])
+            if got is not None:
+                parts.append(got)
+                if sum(len(x[0]) for x in parts) > max_results:
+                    raise QueryLimitError(f"query matches more than {max_results} sub-clips; make it more specific")
+            lo = hi
+        if not parts:
             return []
-        i, j, pm = i[keep], j[keep], pm[keep]
-        start = np.minimum(cm_a.start[i], cm_b.start[j])
-        end = np.maximum(cm_a.end[i], cm_b.end[j])
-        sa, sb = cm_a.score[i], cm_b.score[j]
-        score = (sa + sb) / 2
-        # per motion and span, the first pair with the best score, in (start, end) order
-        order = np.lexsort((keep, -score, end, start, pm))
-        pm, start, end = pm[order], start[order], end[order]
-        first = np.flatnonzero(np.r_[True, (pm[1:] != pm[:-1]) | (start[1:] != start[:-1]) | (end[1:] != end[:-1])])
-        if len(first) > max_results:
-            raise QueryLimitError(f"query matches more than {max_results} sub-clips; make it more specific")
-        sel = order[first]
-        i, j = i[sel], j[sel]
-        mid = mids[pm[first]]
+        mid, i, j, start, end, ssum = (np.concatenate(x) for x in zip(*parts)) if len(parts) > 1 else parts[0]
         base_a, base_b = ra_a.offsets[mid], ra_b.offsets[mid]
         # the hull's times: the earlier start's, the later end's (as ``_join`` takes them)
         t0 = np.minimum(ra_a.times[base_a + cm_a.start[i]], ra_b.times[base_b + cm_b.start[j]])
         t1 = np.maximum(ra_a.times[base_a + cm_a.end[i]], ra_b.times[base_b + cm_b.end[j]])
-        return _PairHits(ch_a, ch_b, mid, i, j, start[first], end[first], t0, t1, sa[sel] + sb[sel], base_a, base_b)
+        return _PairHits(ch_a, ch_b, mid, i, j, start, end, t0, t1, ssum, base_a, base_b)
 
     def evaluate_page_json(self, source: MatchSource, *, offset: int = 0, limit: int | None = None,
                            deadline: float | None = None, max_results: int = MAX_RESULTS) -> tuple[list[dict], int]:
@@ -734,6 +718,45 @@ class CompiledQuery:
                 if i not in drop and _resolve(B[j].refs, A[i].labels) is not None and not B[j].refs_unbound(A[i].labels):
                     drop.add(i)
         return [h for i, h in enumerate(A) if i not in drop]
+
+
+def _pair_block(cm_a, cm_b, bound: dict, mids: np.ndarray, fa: np.ndarray, fb: np.ndarray, nb: np.ndarray,
+                per: np.ndarray) -> tuple | None:
+    """``CompiledQuery._open_pair``'s join over motions ``mids`` (both atoms' first rows there
+    ``fa``, ``fb``, the second atom's row count ``nb``, pairs ``per``): every pair in ``_join``'s
+    order (row i of the first atom, then row j of the second), the ``@$label`` references
+    between them checked (``bound``: the atom, 0 or 1, each label is defined in), the hull of
+    the two spans, and per span the first pair with the best score. Returns ``(motion, i, j,
+    start, end, score_sum)`` sorted by motion, start and end, or None when no pair holds."""
+    total = int(per.sum())
+    pm = np.repeat(np.arange(len(mids)), per)
+    q = np.arange(total) - np.repeat(np.cumsum(per) - per, per)
+    nbp = nb[pm]
+    i = fa[pm] + q // nbp
+    j = fb[pm] + q % nbp
+    ok = np.ones(total, dtype=bool)
+    rows = (i, j)
+    labels = ({lab: (s_, e_) for lab, s_, e_ in cm_a.labels}, {lab: (s_, e_) for lab, s_, e_ in cm_b.labels})
+    for side, cm in enumerate((cm_a, cm_b)):
+        for lab, rs, re_ in cm.refs:  # _resolve: the ref's span overlaps its label's
+            other = bound[lab]
+            ls, le = labels[other][lab]
+            x, y = rows[side], rows[other]
+            ok &= (rs[x] <= le[y]) & (ls[y] <= re_[x])
+    keep = np.flatnonzero(ok)
+    if not len(keep):
+        return None
+    i, j, pm = i[keep], j[keep], pm[keep]
+    start = np.minimum(cm_a.start[i], cm_b.start[j])
+    end = np.maximum(cm_a.end[i], cm_b.end[j])
+    sa, sb = cm_a.score[i], cm_b.score[j]
+    score = (sa + sb) / 2
+    # per motion and span, the first pair with the best score, in (start, end) order
+    order = np.lexsort((keep, -score, end, start, pm))
+    pm, start, end = pm[order], start[order], end[order]
+    first = np.flatnonzero(np.r_[True, (pm[1:] != pm[:-1]) | (start[1:] != start[:-1]) | (end[1:] != end[:-1])])
+    sel = order[first]
+    return mids[pm[first]], i[sel], j[sel], start[first], end[first], sa[sel] + sb[sel]
 
 
 class _Lazy:
