@@ -269,7 +269,8 @@ def _format_band(low: int, high: int, alphabet: Alphabet, tolerance: int) -> str
     if names is not None:
         # categorical: a band of several names is an alternation of those names (each
         # symbol's ``Alphabet.label``: its name, sliced out where the band lies in the names)
-        band = names[low:high + 1] if 0 <= low <= high < len(names) else [alphabet.label(v) for v in range(low, high + 1)]
+        inside = 0 <= low <= high < len(names)
+        band = names[low:high + 1] if inside else [alphabet.label(v) for v in range(low, high + 1)]
         return (band[0] if len(band) == 1 else "(" + "|".join(band) + ")") + "+"
     if tolerance <= 0 or alphabet.size <= 1:
         return f"{low}+" if low == high else f"({low}..{high})+"

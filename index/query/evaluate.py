@@ -23,7 +23,7 @@ from typing import Callable, Protocol
 import numpy as np
 from numba import njit
 
-from index.api import Result, make_element_match, make_result
+from index.api import Result, _maker, make_element_match, make_result
 from index.fuse import round_scores
 from index.query import ast
 from index.query.chain import match_chain
@@ -228,6 +228,11 @@ class MotionBest:
         return out
 
 
+#: ``MotionBest(*fields)`` with every field given, its ``__dict__`` filled directly (a frozen
+#: ``__setattr__`` per field was 1 us of each atom's ``motion_best``)
+_make_motion_best = _maker(MotionBest)
+
+
 def _motion_best(motion: np.ndarray, score: np.ndarray, start: np.ndarray, end: np.ndarray, total: int,
                  build, build_fields=None) -> MotionBest:
     """``MotionBest`` from every match sorted by motion, best first within each motion
@@ -235,12 +240,13 @@ def _motion_best(motion: np.ndarray, score: np.ndarray, start: np.ndarray, end: 
     given, their fields as ``MotionBest.fields`` gives them)."""
     if not len(motion):
         e = np.zeros(0, dtype=np.int64)
-        return MotionBest(e, np.zeros(0), e, e, e, total, build, build_fields)
+        return _make_motion_best(e, np.zeros(0), e, e, e, total, build, build_fields)
     first = np.flatnonzero(np.r_[True, motion[1:] != motion[:-1]])
     covered = np.add.reduceat((end - start + 1).astype(np.int64), first)
     fields = None if build_fields is None else (lambda rows, path: build_fields(first[rows], path))
-    return MotionBest(motion[first].astype(np.int64), score[first].astype(np.float64), start[first].astype(np.int64),
-                      end[first].astype(np.int64), covered, int(total), lambda rows: build(first[rows]), fields)
+    return _make_motion_best(motion[first].astype(np.int64), score[first].astype(np.float64),
+                             start[first].astype(np.int64), end[first].astype(np.int64), covered, int(total),
+                             lambda rows: build(first[rows]), fields)
 
 
 class CompiledQuery:
@@ -313,10 +319,10 @@ class CompiledQuery:
             # in row order (the rows are sorted by motion and start): one compiled pass
             best, covered = best_per_motion(cm.motion, cm.start, cm.end, -np.round(cm.score, 6))
             score = round_scores(cm.score[best])  # as Results say (Python's round, compiled)
-            return MotionBest(cm.motion[best], score, cm.start[best], cm.end[best], covered, len(cm.motion),
-                              lambda rows: found.results(best[rows], source.motion_name),
-                              lambda rows, path: found.page(best[rows]).fields(source.motion_name, path,
-                                                                               score[rows].tolist()))
+            return _make_motion_best(cm.motion[best], score, cm.start[best], cm.end[best], covered, len(cm.motion),
+                                     lambda rows: found.results(best[rows], source.motion_name),
+                                     lambda rows, path: found.page(best[rows]).fields(source.motion_name, path,
+                                                                                      score[rows].tolist()))
         if isinstance(found, _PairHits):  # an AND joined as arrays: ranked as arrays, _Hits for the rows read
             ph = found
             neg = -round_scores(ph.score_sum / 2)  # _rank_keys' rounded score
@@ -410,8 +416,10 @@ class CompiledQuery:
         hits kept are returned, as arrays (``_PairHits``: ``motion_best`` ranks them as arrays
         and makes ``_Hit``s only for the rows it reports; a page ``found()``); the general path
         made a ``_Hit`` per row of both atoms in every motion and tested each pair in Python
-        (~3-12 ms on bandai1's label-joined atoms). ``[]``: no pair holds. Both atoms are matched as chains whatever their candidates (the chain matcher
-        is held equal to the plain one), so no regular expression is compiled for them."""
+        (~3-12 ms on bandai1's label-joined atoms). ``[]``: no pair holds. Both atoms are
+        matched as chains whatever their candidates (the chain matcher is held equal to the
+        plain one), so no regular expression is compiled for them. The pairs are made motion
+        after motion in blocks of about ``_BLOCK_PAIRS`` (``_pair_block``)."""
         e = self.tree.expr
         if type(e) is not ast.And or len(e.args) != 2 or any(type(a) is not ast.Atom for a in e.args):
             return None
