@@ -220,6 +220,11 @@ def test_memo_and_clear():
     assert d.anchors(piece, mask).tolist() == [int(np.asarray(sx.run_offsets)[1])]
     d.clear()
     assert d.count(piece) == 2
+    _, flat = _piece("k: 1 2+")  # (not descended: None, from the memo as well)
+    assert d.ranges(flat) is None and d.ranges(flat) is None and d.count(flat) is None
+    small = deep.DeepAnchors(sx, cache_size=1)
+    small.count(piece), small.count(flat)
+    assert len(small._memo) == 1
     deep.warm_up([(np.uint8, False)])
 
 

@@ -436,14 +436,17 @@ class DeepAnchors:
         the piece is not one to descend (``deep_ranges``)."""
         k = piece_key(piece)
         hit = self._memo.get(k)
-        if hit is not None:
+        if hit is None:
+            r = deep_ranges(self._text, self._sa, self._counts, piece, 0)
+            hit = (np.zeros(0, np.int64), np.zeros(0, np.int64), -1) if r is None else (r[0], r[1], int((r[1] - r[0]).sum()))
+            self._memo[k] = hit
+        # (least recently used first out; another thread may empty the memo meanwhile: ``clear``)
+        try:
             self._memo.move_to_end(k)
-            return hit
-        r = deep_ranges(self._text, self._sa, self._counts, piece, 0)
-        hit = (np.zeros(0, np.int64), np.zeros(0, np.int64), -1) if r is None else (r[0], r[1], int((r[1] - r[0]).sum()))
-        self._memo[k] = hit
-        if len(self._memo) > self._size:
-            self._memo.popitem(last=False)
+            while len(self._memo) > self._size:
+                self._memo.popitem(last=False)
+        except KeyError:
+            pass
         return None if hit[2] < 0 else hit
 
     def count(self, piece) -> int | None:
