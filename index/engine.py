@@ -40,6 +40,15 @@ SCAN_ALL_RUNS = 4096
 _MISSING = object()
 
 
+def _recent(cache: OrderedDict, key) -> None:
+    """Mark ``key`` the most recently used entry of ``cache`` (least recently used first out),
+    unless another thread has emptied the cache since it was read (``clear_caches``)."""
+    try:
+        cache.move_to_end(key)
+    except KeyError:
+        pass
+
+
 def _implied(factor, runs: list) -> bool:
     """True when a keyframe factor of one or two elements follows from a run factor: some
     run factor holds, at consecutive elements, subsets of its sets, and for two elements
@@ -113,10 +122,7 @@ class IndexSource:
         ck = (key, tuple(factor), runs)
         hit = self._cache.get(ck, _MISSING)
         if hit is not _MISSING:
-            try:
-                self._cache.move_to_end(ck)
-            except KeyError:  # (emptied by another thread since: ``clear_caches``)
-                pass
+            _recent(self._cache, ck)
             return hit
         self.stats["factor_lookups"] += 1
         suffix = self.files.keys[key].suffix
@@ -228,10 +234,7 @@ class IndexSource:
             f = tuple(factor)
             hit = found.get(f)
             if hit is not None:
-                try:
-                    found.move_to_end(f)  # (least recently used first out)
-                except KeyError:  # (emptied by another thread since: ``clear_caches``)
-                    pass
+                _recent(found, f)  # (least recently used first out)
             else:
                 stats["factor_lookups"] += 1
                 hit = found[f] = suffix.ranges(f, max_states)
@@ -271,14 +274,14 @@ class IndexSource:
 
         no_ints, no_flags = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=bool)
 
-        def rows(factor, mask: np.ndarray | None, bounds, mark: np.ndarray | None, n_motions: int) -> np.ndarray:
+        def rows(factor, mask: np.ndarray | None, bounds, mark: np.ndarray | None, packed: bool) -> np.ndarray:
             # ``occurrences`` as ``suffix.occurrence_rows`` gives them: in one compiled pass
             rs = ranges(factor)
             lo = np.array([a for a, _ in rs], dtype=np.int64)
             hi = np.array([b for _, b in rs], dtype=np.int64)
             least, most = (no_ints, no_ints) if bounds is None else bounds
             return occurrence_rows(sa, run_len, sa_motion, lo, hi, least, most, LEN_CAP,
-                                   no_flags if mask is None else mask, no_flags if mark is None else mark, n_motions)
+                                   no_flags if mask is None else mask, no_flags if mark is None else mark, packed)
 
         try:
             # the run text and run offsets are the suffix index's own (memory-mapped, shared
@@ -459,10 +462,7 @@ class Index:
             raise QueryLimitError(f"query is {len(text)} characters, the limit is {MAX_QUERY_CHARS}")
         hit = self._compiled.get(text)
         if hit is not None:
-            try:
-                self._compiled.move_to_end(text)
-            except KeyError:  # (emptied by another thread since: ``clear_caches``)
-                pass
+            _recent(self._compiled, text)
             return hit
         compiled = compile_query(query, self.alphabets)
         self._compiled[text] = compiled

@@ -473,14 +473,15 @@ def runs_fitting(sa, run_len, sa_motion, lo, hi, least, most, cap):  # pragma: n
 
 
 @njit(cache=True, nogil=True)
-def occurrence_rows(sa, run_len, sa_motion, lo, hi, least, most, cap, mask, mark, n_motions):  # pragma: no cover - compiled
+def occurrence_rows(sa, run_len, sa_motion, lo, hi, least, most, cap, mask, mark, packed):  # pragma: no cover - compiled
     """The suffixes of the ranges ``sa[lo[i]:hi[i]]`` (int64 ``[k]`` each) whose motion is in
     ``mask`` (bool ``[M]``; empty: every motion) and whose runs can hold ``least``..``most``
-    keyframes each (``_runs_fit``; empty: any), in suffix order, as int64 ``position *
-    n_motions + motion`` (``n_motions`` 0: the positions alone); each one's motion is set in
-    ``mark`` (bool ``[M]``; empty: none). One pass over the ranges for what a piece's
-    occurrences need (``chain.piece_starts``, ``chain.joined_starts``): no slice, gather or
-    filter array per step."""
+    keyframes each (``_runs_fit``; empty: any; ``run_len`` is only read then), in suffix
+    order, as int64 ``position << 32 | motion`` when ``packed`` (sorted, they are in text order;
+    ``walk.split_keys``), else the positions; each one's motion is set in ``mark`` (bool
+    ``[M]``; empty: none). One pass over the ranges for what a piece's occurrences or anchors
+    need (``chain.piece_starts``, ``chain.joined_starts``, ``index.query.deep``): no slice,
+    gather or filter array per step."""
     total = 0
     for i in range(lo.shape[0]):
         total += hi[i] - lo[i]
@@ -497,7 +498,7 @@ def occurrence_rows(sa, run_len, sa_motion, lo, hi, least, most, cap, mask, mark
             q = np.int64(sa[x])
             if bounded and not _runs_fit(q, run_len, least, most, cap):
                 continue
-            out[k] = q * n_motions + m if n_motions > 0 else q
+            out[k] = (q << 32) | m if packed else q
             if use_mark:
                 mark[m] = True
             k += 1
@@ -527,7 +528,8 @@ def warm_up(kinds=None) -> None:
             one = np.ones(1, dtype=np.int64)
             runs_fitting(sa, run_len, sa_motion, 0, 1, one, one, LEN_CAP)
             none, flags = np.zeros(0, dtype=np.int64), np.zeros(1, dtype=np.bool_)
-            occurrence_rows(sa, run_len, sa_motion, one - 1, one, none, none, LEN_CAP, flags, flags, 1)
+            for packed in (True, False):
+                occurrence_rows(sa, run_len, sa_motion, one - 1, one, none, none, LEN_CAP, flags, flags, packed)
 
 
 def _merge(ranges: list[tuple[int, int]]) -> list[tuple[int, int]]:

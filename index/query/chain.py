@@ -320,9 +320,9 @@ class RunArrays:
     where a factor of run sets starts and its motion, in any order (``starts_from_index``),
     only those in the motions of ``mask`` when given, and with ``bounds``
     (``Piece.run_bounds``) any that cannot hold them may be left out; ``occurrence_rows``
-    (optional, with it): ``(factor, mask, bounds, mark, n_motions) -> int64`` the same
-    occurrences in one compiled pass as ``position * n_motions + motion`` (``n_motions`` 0:
-    positions), their motions set in ``mark`` (bool ``[M]``) when given
+    (optional, with it): ``(factor, mask, bounds, mark, packed) -> int64`` the same
+    occurrences in one compiled pass, as ``position << 32 | motion`` when ``packed``, else
+    positions, their motions set in ``mark`` (bool ``[M]``) when given
     (``suffix.occurrence_rows``; ``_listed`` makes them from ``occurrences`` without it).
     """
 
@@ -577,7 +577,7 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray | None, mask: 
             mask = _motion_mask(ra, motions)  # (else: in the motions of ``mask``, ``joined_starts``)
         key = _listed(ra, piece, mask, None, True)
         key.sort()  # (run order, and so motion order)
-        pos, runs, mo = split_keys(key, len(ra.offsets) - 1, ra.start)
+        pos, runs, mo = split_keys(key, ra.start)
         if e0.unbounded:
             return pos, runs, mo
         pos, runs, mo = run_keyframes(ra.start, runs, mo, *piece.lead_span)
@@ -609,15 +609,15 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray | None, mask: 
 def _listed(ra: RunArrays, piece: Piece, mask: np.ndarray | None, mark: np.ndarray | None,
             packed: bool) -> np.ndarray:
     """``piece``'s run factor's occurrences in the motions of ``mask`` (None: every motion),
-    with its run bounds, as int64 ``run * M + motion`` (``packed``) or runs, in suffix order;
+    with its run bounds, as int64 ``run << 32 | motion`` (``packed``) or runs, in suffix order;
     their motions set in ``mark`` when given (``RunArrays.occurrence_rows``)."""
-    n = len(ra.offsets) - 1 if packed else 0
     if ra.occurrence_rows is not None:
-        return ra.occurrence_rows(piece.run_factor, mask, piece.run_bounds, mark, n)
+        return ra.occurrence_rows(piece.run_factor, mask, piece.run_bounds, mark, packed)
     runs, mo = ra.occurrences(piece.run_factor, mask, piece.run_bounds)
     if mark is not None:
         mark[mo] = True
-    return runs.astype(np.int64) * n + mo if packed else runs.astype(np.int64)
+    runs = runs.astype(np.int64)
+    return (runs << 32) | mo if packed else runs
 
 
 class _PieceMatches:

@@ -38,6 +38,11 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+#: ``suffix.occurrence_rows``' "none" arguments: no run bounds, no mask or marks, no run lengths
+_NO_INTS = np.zeros(0, dtype=np.int64)
+_NO_FLAGS = np.zeros(0, dtype=bool)
+_NO_LEN = np.zeros(0, dtype=np.uint8)
+
 
 #: intervals alive at one depth before the descent keeps them as they are
 MAX_LIVE = 4096
@@ -338,29 +343,9 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
 
 
 @njit(cache=True, nogil=True)
-def anchor_keys(sa, sa_motion, lo, hi, mask, use_mask):  # pragma: no cover - compiled
-    """One int64 per suffix of the ranges ``sa[lo[i]:hi[i]]`` in the motions of ``mask`` (when
-    ``use_mask``): its position times 2^32 plus its motion (``sa_motion``, read in suffix order
-    next to the positions instead of searched for afterwards), in suffix order; sorted, they
-    are in text order (``stretch_starts``)."""
-    total = 0
-    for i in range(lo.shape[0]):
-        total += hi[i] - lo[i]
-    key = np.empty(total, dtype=np.int64)
-    n = 0
-    for i in range(lo.shape[0]):
-        for x in range(lo[i], hi[i]):
-            m = np.int64(sa_motion[x])
-            if use_mask and not mask[m]:
-                continue
-            key[n] = (np.int64(sa[x]) << 32) | m
-            n += 1
-    return key[:n]
-
-
-@njit(cache=True, nogil=True)
 def stretch_starts(key, sym, lut0, start):  # pragma: no cover - compiled
-    """(keyframes, runs, motions) int64 of sorted ``anchor_keys``: each anchor (the last run
+    """(keyframes, runs, motions) int64 of sorted anchor keys (``suffix.occurrence_rows``,
+    packed: ``position << 32 | motion``): each anchor (the last run
     of a stretch of ``lut0``'s set, a different stretch each) walked back over the run text
     ``sym`` to the first run of its stretch, that run's first keyframe (``start``: each run's,
     ``RunArrays.start``) and the anchor's motion; sorted by run, since the stretches are
@@ -399,12 +384,23 @@ def deep_ranges(text: np.ndarray, sa: np.ndarray, counts: np.ndarray, piece, j: 
     return np.ascontiguousarray(rows[:, 0]), np.ascontiguousarray(rows[:, 1])
 
 
+def anchor_keys(sa: np.ndarray, sa_motion: np.ndarray, lo: np.ndarray, hi: np.ndarray, mask: np.ndarray | None,
+                run_len: np.ndarray | None = None, packed: bool = True) -> np.ndarray:
+    """The suffixes of ``deep_ranges``' ranges in the motions of ``mask`` (bool ``[M]``; None:
+    every motion), in suffix order, as ``suffix.occurrence_rows`` gives them: packed
+    (``position << 32 | motion``) or positions (int64). run_len: the suffix index's (never
+    read here: no run bounds; given, it keeps the kernel at the index's own signature)."""
+    from index.suffix import LEN_CAP, occurrence_rows  # (index.suffix imports this package)
+
+    return occurrence_rows(sa, _NO_LEN if run_len is None else run_len, sa_motion, lo, hi, _NO_INTS, _NO_INTS,
+                           LEN_CAP, _NO_FLAGS if mask is None else mask, _NO_FLAGS, packed)
+
+
 def deep_anchors(sa: np.ndarray, sa_motion: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                 mask: np.ndarray | None = None) -> np.ndarray:
+                 mask: np.ndarray | None = None, run_len: np.ndarray | None = None) -> np.ndarray:
     """The anchor positions (int64, suffix order) of ``deep_ranges``' ranges, only those in
     the motions of ``mask`` (bool ``[M]``) when given."""
-    use = mask is not None
-    return anchor_keys(sa, sa_motion, lo, hi, mask if use else np.zeros(1, dtype=bool), use) >> 32
+    return anchor_keys(sa, sa_motion, lo, hi, mask, run_len, False)
 
 
 def piece_key(piece) -> tuple:
@@ -424,6 +420,7 @@ class DeepAnchors:
         self._text = np.asarray(suffix.text).view(np.ndarray)
         self._sa = np.asarray(suffix.sa).view(np.ndarray)
         self._sa_motion = np.asarray(suffix.sa_motion).view(np.ndarray)
+        self._run_len = np.asarray(suffix.run_len).view(np.ndarray)
         self._counts = np.asarray(suffix.counts, dtype=np.int64).view(np.ndarray)
         self._memo: OrderedDict = OrderedDict()
         self._size = cache_size
@@ -460,7 +457,7 @@ class DeepAnchors:
         r = self.ranges(piece)
         if r is None:
             return None
-        return deep_anchors(self._sa, self._sa_motion, r[0], r[1], mask)
+        return deep_anchors(self._sa, self._sa_motion, r[0], r[1], mask, self._run_len)
 
     def starts(self, piece, mask: np.ndarray | None, sym: np.ndarray, lut0: np.ndarray,
                start: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -469,8 +466,7 @@ class DeepAnchors:
         ``start``: the run text and each run's first keyframe), in the motions of ``mask``
         when given. ``piece`` must descend."""
         lo, hi, _ = self.ranges(piece)
-        use = mask is not None
-        key = anchor_keys(self._sa, self._sa_motion, lo, hi, mask if use else np.zeros(1, dtype=bool), use)
+        key = anchor_keys(self._sa, self._sa_motion, lo, hi, mask, self._run_len)
         key.sort()  # (numpy's sort: several times numba's at 20,000 keys)
         return stretch_starts(key, sym, lut0, start)
 
@@ -554,10 +550,11 @@ def warm_up(kinds=None) -> None:
         syms, ptr, unb = piece_tables(luts, np.array([-1, -1], dtype=np.int64), 2)
         rows = deep_walk(text, sa, counts, luts, syms, ptr, unb, 0, MAX_LIVE, MAX_DEPTH, MAX_WORK, SCAN_BELOW, True)
         lo, hi = np.ascontiguousarray(rows[:, 0]), np.ascontiguousarray(rows[:, 1])
+        run_len = np.zeros(2, dtype=np.uint8)
+        run_len.flags.writeable = writable
         for mdt in (np.uint16, np.uint32):
             sam = np.zeros(2, dtype=mdt)
             sam.flags.writeable = writable
-            for use in (False, True):
-                for sdt in (np.int32, np.int64):  # run starts: int32 below 2^31 keyframes
-                    stretch_starts(anchor_keys(sa, sam, lo, hi, np.ones(1, dtype=bool), use), text, luts[0],
-                                   np.zeros(3, dtype=sdt))
+            for sdt in (np.int32, np.int64):  # run starts: int32 below 2^31 keyframes
+                # (the anchors' own pass is suffix.occurrence_rows, warmed by suffix.warm_up)
+                stretch_starts(anchor_keys(sa, sam, lo, hi, None, run_len), text, luts[0], np.zeros(3, dtype=sdt))

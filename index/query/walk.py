@@ -534,17 +534,18 @@ def set_runs(run_offsets, sym, start, lut, motions, unbounded):  # pragma: no co
 
 
 @njit(cache=True, nogil=True)
-def split_keys(key, n_motions, start):  # pragma: no cover - compiled
-    """(keyframes, runs, motions), int64, of sorted ``run * n_motions + motion`` keys
-    (``chain._listed``): each run's first keyframe ``start[run]``, in one pass."""
+def split_keys(key, start):  # pragma: no cover - compiled
+    """(keyframes, runs, motions), int64, of sorted ``run << 32 | motion`` keys
+    (``chain._listed``, ``suffix.occurrence_rows``): each run's first keyframe
+    ``start[run]``, in one pass."""
     n = key.shape[0]
     pos = np.empty(n, dtype=np.int64)
     runs = np.empty(n, dtype=np.int64)
     mo = np.empty(n, dtype=np.int64)
     for i in range(n):
-        r = key[i] // n_motions
+        r = key[i] >> 32
         runs[i] = r
-        mo[i] = key[i] - r * n_motions
+        mo[i] = key[i] & 0xFFFFFFFF
         pos[i] = start[r]
     return pos, runs, mo
 
@@ -720,7 +721,7 @@ def warm_up(kinds=None) -> None:
     greedy_rows(one, one, one, one)
     run_keyframes(start, one, one, 1, -1)  # (run starts are built in memory: always int32, writable)
     best_per_motion(one, one, one, np.zeros(1))
-    split_keys(one, 1, start)
+    split_keys(one, start)
     ro = np.zeros(1, dtype=np.int32)
     ro.flags.writeable = False  # a view of the memory-mapped suffix array
     for dt, sdt, writable in kinds:
