@@ -213,7 +213,6 @@ _LEAF = (ast.Value, ast.Range, ast.Tolerance, ast.Set)
 
 
 @functools.lru_cache(maxsize=None)
-@functools.lru_cache(maxsize=None)
 def lut_width(size: int) -> int:
     """Entries of an element's table over run values: every value of the run text's dtype
     (``index.suffix.text_dtype``), separator included, so the compiled walk can index it by
@@ -536,8 +535,8 @@ def joined_starts(spec: ChainSpec, ra: RunArrays) -> tuple[np.ndarray, np.ndarra
         runs.sort()
         parts.append(runs)
         mask = mark
-        # (each later lookup keeps only the motions that hold the pieces before it; the
-        # first piece's occurrences are then looked up in the motions that hold them all)
+        # (each later piece is looked up in the motions holding the later pieces before it;
+        # the first piece's occurrences, in the motions that hold every later piece)
     # (an occurrence in a motion without some other piece is never reached: no match there)
     occ = (parts[0] if len(parts) == 1 else np.concatenate(parts)).astype(np.int64)
     ob = np.zeros(len(spec.pieces) + 1, dtype=np.int64)
