@@ -255,12 +255,58 @@ def _before(i, j, rounded, ints, lengths):  # pragma: no cover (compiled)
 
 
 @njit(cache=True, nogil=True)
+def _median_of(keyframes):  # pragma: no cover (compiled; tested against np.median)
+    """``float(np.median(keyframes))`` (int64, not empty) in plain loops: a quickselect of the
+    middle order statistic on a copy (median-of-three pivot, Hoare's partition), and for an
+    even count the largest value before it; the two middle values' mean as numpy's mean adds
+    them in float64. (numba's own sorts and partitions take ten seconds to compile.)"""
+    a = keyframes.copy()
+    n = len(a)
+    k = n // 2
+    lo, hi = 0, n - 1
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if a[mid] < a[lo]:
+            a[mid], a[lo] = a[lo], a[mid]
+        if a[hi] < a[lo]:
+            a[hi], a[lo] = a[lo], a[hi]
+        if a[hi] < a[mid]:
+            a[hi], a[mid] = a[mid], a[hi]
+        pivot = a[mid]
+        i, j = lo, hi
+        while i <= j:
+            while a[i] < pivot:
+                i += 1
+            while a[j] > pivot:
+                j -= 1
+            if i <= j:
+                a[i], a[j] = a[j], a[i]
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            break  # a[k] equals the pivot, and a[:k] holds nothing larger
+    upper = a[k]
+    if n % 2:
+        return float(upper)
+    lower = a[0]
+    for t in range(1, k):  # everything before position k is at most a[k]
+        if a[t] > lower:
+            lower = a[t]
+    return (float(lower) + float(upper)) / 2
+
+
+@njit(cache=True, nogil=True)
 def _rank_rows(motion, score, covered, starts, n_atoms, keyframes, median, alpha):  # pragma: no cover
     """The whole of :func:`rank_best` over every atom's per-motion rows (concatenated in atom
     order; atom ``a`` at ``starts[a]:starts[a + 1]``, its motions ascending and unique): the
     atoms merged by motion, each motion's rows in atom order (so that its scores add up in
     :func:`_rank`'s order): per motion its summed score, discounted by
-    ``max(1, length / median) ** alpha`` (``keyframes`` empty: no discount) and divided by
+    ``max(1, length / median) ** alpha`` (``keyframes`` empty: no discount; ``median`` below 0:
+    ``max(median of keyframes, 1)``, :func:`_median_of`, worked out here) and divided by
     ``n_atoms``, rounded to 6 places as Python rounds (:func:`_round6`), and ranked (a merge
     sort on :func:`_before`).
 
@@ -275,6 +321,8 @@ def _rank_rows(motion, score, covered, starts, n_atoms, keyframes, median, alpha
     this in about a second (its sorts took ten)."""
     atoms = len(starts) - 1
     rows = starts[atoms]
+    if median < 0.0:
+        median = max(_median_of(keyframes), 1.0)
     at = starts[:atoms].copy()
     ints = np.zeros((6 + atoms, rows), dtype=np.int64)
     floats = np.zeros((2, rows))
@@ -363,18 +411,6 @@ def _rank_rows(motion, score, covered, starts, n_atoms, keyframes, median, alpha
     return ranked_ints, ranked_floats, ok
 
 
-def _median(keyframes: np.ndarray) -> float:
-    """``float(np.median(keyframes))`` (the mean of the two middle values of an even count, in
-    float64 as numpy's mean adds them) by one partial sort: np.median's own dispatch was a
-    tenth of the fusion's time."""
-    n = len(keyframes)
-    h = n // 2
-    if n % 2:
-        return float(np.partition(keyframes, h)[h])
-    part = np.partition(keyframes, (h - 1, h))
-    return (float(part[h - 1]) + float(part[h])) / 2
-
-
 def rank_best(bests: Sequence["MotionBest | None"], *, keyframes: np.ndarray | None = None,
               alpha: float = LENGTH_ALPHA) -> dict[str, np.ndarray]:
     """The fusion's ranking (:func:`fuse_results`) of every motion any atom matched, from
@@ -408,7 +444,8 @@ def _rank_best(bests: Sequence["MotionBest | None"], keyframes: np.ndarray | Non
         motion, score, covered = np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0, dtype=np.int64)
         starts = np.zeros(1, dtype=np.int64)
     kf = np.zeros(0, dtype=np.int64) if keyframes is None else np.asarray(keyframes, dtype=np.int64)
-    median = max(_median(kf), 1.0) if len(kf) and len(motion) else 1.0
+    # (median -1: the compiled ranking works out max(median of the keyframes, 1) itself)
+    median = -1.0 if len(kf) and len(motion) else 1.0
     ints, floats, ok = _rank_rows(motion, score, covered, starts, n_atoms, kf, median, float(alpha))
     ids, hits, best_atom, matched, length, exact = ints[:6]
     rows = ints[6:]

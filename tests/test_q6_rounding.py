@@ -41,3 +41,25 @@ def test_round_scores_takes_any_float_array():
     assert round_scores(x).tolist() == [round(v, 6) for v in x.astype(np.float64).tolist()]
     strided = np.linspace(0, 1, 41)[::4]
     assert round_scores(strided).tolist() == [round(v, 6) for v in strided.tolist()]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.integers(0, 10 ** 7), min_size=1, max_size=60), st.booleans())
+def test_the_compiled_median_is_numpys(values, repeated):
+    """The fusion's median of the keyframes per motion, worked out in the compiled ranking
+    (``index.fuse._median_of``), is ``float(np.median(...))`` (ties and repeats included)."""
+    from index.fuse import _median_of
+
+    a = np.array(values * (3 if repeated else 1), dtype=np.int64)
+    before = a.copy()
+    assert _median_of(a) == float(np.median(a))
+    assert a.tolist() == before.tolist()  # (worked on a copy)
+
+
+def test_the_compiled_median_on_many_lengths():
+    from index.fuse import _median_of
+
+    rng = np.random.default_rng(3)
+    for n in list(range(1, 40)) + [173, 174, 1740, 17401]:
+        a = rng.integers(1, 3000, n)
+        assert _median_of(a) == float(np.median(a)), n
