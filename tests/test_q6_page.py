@@ -84,3 +84,14 @@ def test_ranked_rows_are_each_atoms_row_of_the_motion(databases, atoms, which):
         at[at >= len(b.motion)] = 0
         want = np.where(b.motion[at] == ranked["motion"], at, -1)
         assert r.tolist() == want.tolist()
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.integers(0, 6), max_size=40))
+def test_firsts_are_where_equal_runs_begin(values):
+    from index.query.evaluate import _firsts
+
+    m = np.sort(np.array(values, dtype=np.int64))
+    assert _firsts(m).tolist() == np.flatnonzero(np.r_[True, m[1:] != m[:-1]]).tolist()
+    u = np.array(values, dtype=np.int64)  # unsorted too: each change of value
+    assert _firsts(u).tolist() == np.flatnonzero(np.r_[True, u[1:] != u[:-1]]).tolist()

@@ -233,6 +233,15 @@ class MotionBest:
 _make_motion_best = _maker(MotionBest)
 
 
+def _firsts(m: np.ndarray) -> np.ndarray:
+    """Where each run of equal values of ``m`` begins: ``np.flatnonzero(np.r_[True, m[1:] !=
+    m[:-1]])`` without ``np.r_`` (a Python class: 4 us of each call, more run cold)."""
+    new = np.empty(max(len(m), 1), dtype=bool)
+    new[0] = True
+    np.not_equal(m[1:], m[:-1], out=new[1:len(m)])
+    return new.nonzero()[0]
+
+
 def _motion_best(motion: np.ndarray, score: np.ndarray, start: np.ndarray, end: np.ndarray, total: int,
                  build, build_fields=None) -> MotionBest:
     """``MotionBest`` from every match sorted by motion, best first within each motion
@@ -241,7 +250,7 @@ def _motion_best(motion: np.ndarray, score: np.ndarray, start: np.ndarray, end: 
     if not len(motion):
         e = np.zeros(0, dtype=np.int64)
         return _make_motion_best(e, np.zeros(0), e, e, e, total, build, build_fields)
-    first = np.flatnonzero(np.r_[True, motion[1:] != motion[:-1]])
+    first = _firsts(motion)
     covered = np.add.reduceat((end - start + 1).astype(np.int64), first)
     fields = None if build_fields is None else (lambda rows, path: build_fields(first[rows], path))
     return _make_motion_best(motion[first].astype(np.int64), score[first].astype(np.float64),
@@ -317,7 +326,7 @@ class CompiledQuery:
                 raise QueryLimitError(f"query matches more than {max_results} sub-clips; make it more specific")
             # within a motion, _chain_rows' ranking: score (rounded), longer, start, full ties
             # in row order (the rows are sorted by motion and start): one compiled pass
-            best, covered = best_per_motion(cm.motion, cm.start, cm.end, -np.round(cm.score, 6))
+            best, covered = best_per_motion(cm.motion, cm.start, cm.end, -cm.score.round(6))  # (np.round's own)
             score = round_scores(cm.score[best])  # as Results say (Python's round, compiled)
             return _make_motion_best(cm.motion[best], score, cm.start[best], cm.end[best], covered, len(cm.motion),
                                      lambda rows: found.results(best[rows], source.motion_name),
@@ -382,7 +391,7 @@ class CompiledQuery:
                 if isinstance(self.tree.expr, ast.Atom):  # the query is this atom: ranked as arrays
                     return chains[id(a)]
                 m = cm.motion  # sorted
-                cand[id(a)] = set(m[np.r_[True, m[1:] != m[:-1]]].tolist()) if len(m) else set()
+                cand[id(a)] = set(m[_firsts(m)].tolist()) if len(m) else set()
                 continue
             ids = ids.tolist()
             if key_text is not None and ids:
@@ -449,8 +458,11 @@ class CompiledQuery:
         firsts = []
         for cm in (cm_a, cm_b):
             m = cm.motion
-            first = np.flatnonzero(np.r_[True, m[1:] != m[:-1]]) if len(m) else np.zeros(0, dtype=np.int64)
-            firsts.append((m[first], first, np.diff(np.r_[first, len(m)])))
+            first = _firsts(m) if len(m) else np.zeros(0, dtype=np.int64)
+            counts = np.empty(len(first), dtype=np.int64)
+            counts[:-1] = first[1:] - first[:-1]
+            counts[-1:] = len(m) - first[-1:]
+            firsts.append((m[first], first, counts))
         (ua, fa, na), (ub, fb, nb) = firsts
         mids, ia, ib = np.intersect1d(ua, ub, assume_unique=True, return_indices=True)
         na, nb, fa, fb = na[ia], nb[ib], fa[ia], fb[ib]
@@ -505,7 +517,7 @@ class CompiledQuery:
         if total > max_results:
             raise QueryLimitError(f"query matches more than {max_results} sub-clips; make it more specific")
         stop = total if limit is None else offset + limit
-        neg = -np.round(cm.score, 6)
+        neg = -cm.score.round(6)  # (np.round's own)
         rows = None
         if stop * 4 < total:
             # only the page is wanted: rank the rows that can reach it, those whose score is
@@ -762,7 +774,10 @@ def _pair_block(cm_a, cm_b, bound: dict, mids: np.ndarray, fa: np.ndarray, fb: n
     # per motion and span, the first pair with the best score, in (start, end) order
     order = np.lexsort((keep, -score, end, start, pm))
     pm, start, end = pm[order], start[order], end[order]
-    first = np.flatnonzero(np.r_[True, (pm[1:] != pm[:-1]) | (start[1:] != start[:-1]) | (end[1:] != end[:-1])])
+    new = np.empty(len(pm), dtype=bool)  # where a (motion, start, end) begins
+    new[0] = True
+    new[1:] = (pm[1:] != pm[:-1]) | (start[1:] != start[:-1]) | (end[1:] != end[:-1])
+    first = new.nonzero()[0]
     sel = order[first]
     return mids[pm[first]], i[sel], j[sel], start[first], end[first], sa[sel] + sb[sel]
 
