@@ -227,6 +227,26 @@ def test_one_piece_set_chains_from_deep_anchors_are_the_oracles(dbs, q, which):
     _same(index, oracle, q)
 
 
+_run = st.tuples(st.sampled_from([0, 1, 1, 2, 2, 3]), st.sampled_from([1, 1, 1, 2, 2, 3, 4, 254, 255, 256, 300]))
+_db_runs = st.lists(st.lists(_run, min_size=0, max_size=14), min_size=1, max_size=6)
+
+
+@settings(max_examples=150, **_SETTINGS)
+@given(runs=_db_runs, q=st.one_of(joined_chain(), deep_chain()))
+def test_random_databases(tmp_path, runs, q):
+    """On random databases (built and opened as the engine does, one per example: runs of 1
+    to 300 keyframes, empty motions), joined chains and deep-anchored set chains are the
+    oracle's answer."""
+    import tempfile
+
+    db = [_motion(f"r{i}", [v for v, n in m for _ in range(n)]) for i, m in enumerate(runs)]
+    ix = open_index(build_index(db, ALPH, tempfile.mkdtemp(dir=tmp_path) + "/idx"))
+    try:
+        assert _answer(ix, q, limit=MAX_LIMIT) == _answer(Oracle(db, ALPH), q, limit=MAX_LIMIT), q
+    finally:
+        ix.close()
+
+
 def test_the_paths_under_review_are_taken(dbs):
     """The strategies above reach the new paths (else they test the old ones)."""
     index, _, _ = dbs[0]
@@ -521,3 +541,31 @@ def test_clear_caches_while_another_thread_opens_a_key(tmp_path):
         ix.clear_caches()  # raises RuntimeError: dictionary changed size during iteration
     finally:
         ix.close()
+
+
+@pytest.mark.xfail(strict=True, raises=QueryTimeout,
+                   reason="deep._scan reads each small interval's suffixes run after run until the automaton "
+                          "completes or dies, with no bound on the runs read (MAX_WORK counts suffixes, "
+                          "MAX_DEPTH only the trie descent): a bounded element of a wide set keeps every "
+                          "prefix alive to its motion's end, so starts_from_index's deep.count costs "
+                          "suffixes x motion length, outside any deadline")
+def test_deep_anchors_of_a_piece_that_never_completes_are_bounded(tmp_path):
+    """Ten motions of 25,000 runs of 0..2 ending in a 3: ``[0 1]+ 2 [0 1 2]{1,3} 3`` matches
+    a few times; its walk stops after three keyframes of ``[0 1 2]``, but the deep automaton
+    (which ignores the maximum) stays alive up to the 3. Without deep anchors the query
+    takes a few ms; with them ``deep.count`` alone took 1.2-1.8 s here (``deep_ranges(...,
+    scan=False)``: 0.6 ms, the same anchors) and the search runs past a 0.25 s budget."""
+    rng = np.random.default_rng(0)
+    db = [_motion(f"s{m}", (np.cumsum(np.r_[0, rng.integers(1, 3, 24_999)]) % 3).tolist() + [3]) for m in range(10)]
+    alph = {"k": ALPH["k"]}
+    path = build_index(db, alph, tmp_path / "idx")
+    q = "k: [0 1]+ 2 [0 1 2]{1,3} 3"
+    want = _answer(Oracle(db, alph), q, limit=MAX_LIMIT)
+    assert 0 < len(want) < 20
+    with open_index(path) as plain:  # the path before deep anchors: candidates, boundary anchors
+        plain.source.run_arrays("k").deep = None
+        assert _answer(plain, q, limit=MAX_LIMIT, time_budget_s=0.25) == want
+    with open_index(path) as ix:
+        assert _answer(ix, q, limit=MAX_LIMIT, time_budget_s=60.0) == want  # (right, only slow)
+        ix.clear_caches()
+        ix.search(q, limit=MAX_LIMIT, time_budget_s=0.25)  # QueryTimeout: the descent took seconds
