@@ -49,6 +49,15 @@ def _recent(cache: OrderedDict, key) -> None:
         pass
 
 
+def _evict(cache: OrderedDict) -> object | None:
+    """Drop the least recently used entry of ``cache`` and return its value, or None when
+    another thread has emptied the cache meanwhile (``clear_caches``)."""
+    try:
+        return cache.popitem(last=False)[1]
+    except KeyError:
+        return None
+
+
 def _implied(factor, runs: list) -> bool:
     """True when a keyframe factor of one or two elements follows from a run factor: some
     run factor holds, at consecutive elements, subsets of its sets, and for two elements
@@ -101,9 +110,10 @@ class IndexSource:
         """Forget every factor lookup and memoised trie range (``Index.clear_caches``)."""
         self._cache.clear()
         self._cache_bytes = 0
-        for found in self._ranges.values():
+        # (snapshots: another thread's first query on a key may add to these meanwhile)
+        for found in list(self._ranges.values()):
             found.clear()
-        for ra in self._runs.values():
+        for ra in list(self._runs.values()):
             if ra.deep is not None:
                 ra.deep.clear()  # (the deep anchors memoised per piece)
 
@@ -139,7 +149,7 @@ class IndexSource:
         self._cache[ck] = hits
         self._cache_bytes += 0 if hits is None else hits.nbytes
         while self._cache_bytes > CANDIDATE_CACHE_BYTES and len(self._cache) > 1:
-            _, old = self._cache.popitem(last=False)
+            old = _evict(self._cache)
             self._cache_bytes -= 0 if old is None else old.nbytes
         return hits
 
@@ -239,7 +249,7 @@ class IndexSource:
                 stats["factor_lookups"] += 1
                 hit = found[f] = suffix.ranges(f, max_states)
                 if len(found) > COMPILE_CACHE:
-                    found.popitem(last=False)
+                    _evict(found)
             return hit
 
         def anchors(factor, mask: np.ndarray) -> np.ndarray:
@@ -467,7 +477,7 @@ class Index:
         compiled = compile_query(query, self.alphabets)
         self._compiled[text] = compiled
         if len(self._compiled) > COMPILE_CACHE:
-            self._compiled.popitem(last=False)
+            _evict(self._compiled)
         return compiled
 
     def warm(self, keys=None, *, freeze: bool = True) -> float:

@@ -515,12 +515,9 @@ def test_occurrences_in_a_mask_with_their_marks(dbs, q):
                 assert p.tolist() == ra.start[r].astype(np.int64).tolist()
 
 
-# -- bugs found --------------------------------------------------------------------------
+# -- bugs found (and mended: clear_caches iterates snapshots; deep._scan reads at most
+# max_depth runs per suffix and 16 x max_work runs in all) ----------------------------------
 
-@pytest.mark.xfail(strict=True, raises=RuntimeError,
-                   reason="IndexSource.clear_caches iterates self._runs (and self._ranges) while another "
-                          "thread's first query on a key adds to them: RuntimeError 'dictionary changed "
-                          "size during iteration'")
 def test_clear_caches_while_another_thread_opens_a_key(tmp_path):
     """Another thread's first query on key ``w`` builds its run arrays (adding to the source's
     dicts) while ``clear_caches`` goes through them: simulated deterministically by running
@@ -538,17 +535,11 @@ def test_clear_caches_while_another_thread_opens_a_key(tmp_path):
                 ix.source.run_arrays("w")  # what another thread's first query on w does meanwhile
 
         ra.deep = OtherThread()
-        ix.clear_caches()  # raises RuntimeError: dictionary changed size during iteration
+        ix.clear_caches()  # (raised RuntimeError: dictionary changed size during iteration)
     finally:
         ix.close()
 
 
-@pytest.mark.xfail(strict=True, raises=QueryTimeout,
-                   reason="deep._scan reads each small interval's suffixes run after run until the automaton "
-                          "completes or dies, with no bound on the runs read (MAX_WORK counts suffixes, "
-                          "MAX_DEPTH only the trie descent): a bounded element of a wide set keeps every "
-                          "prefix alive to its motion's end, so starts_from_index's deep.count costs "
-                          "suffixes x motion length, outside any deadline")
 def test_deep_anchors_of_a_piece_that_never_completes_are_bounded(tmp_path):
     """Ten motions of 25,000 runs of 0..2 ending in a 3: ``[0 1]+ 2 [0 1 2]{1,3} 3`` matches
     a few times; its walk stops after three keyframes of ``[0 1 2]``, but the deep automaton
@@ -568,4 +559,5 @@ def test_deep_anchors_of_a_piece_that_never_completes_are_bounded(tmp_path):
     with open_index(path) as ix:
         assert _answer(ix, q, limit=MAX_LIMIT, time_budget_s=60.0) == want  # (right, only slow)
         ix.clear_caches()
-        ix.search(q, limit=MAX_LIMIT, time_budget_s=0.25)  # QueryTimeout: the descent took seconds
+        # (was a QueryTimeout: the descent took seconds)
+        assert _answer(ix, q, limit=MAX_LIMIT, time_budget_s=0.25) == want

@@ -51,6 +51,8 @@ MAX_DEPTH = 64
 #: child searches and suffixes read (in intervals finished suffix by suffix) after which the
 #: descent keeps the live intervals: bounds a wide piece's descent (~1 ms at 350 h)
 MAX_WORK = 65_536
+#: runs the suffix-by-suffix finish may read per unit of ``MAX_WORK`` (then it keeps the rest)
+SCAN_READS_PER_WORK = 16
 #: intervals of at most this many suffixes are finished suffix by suffix (reading runs on)
 SCAN_BELOW = 64
 
@@ -165,14 +167,19 @@ def _move(state, v, moves):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _scan(text, sa, small, ns, moves, E, out, nout):  # pragma: no cover - compiled
+def _scan(text, sa, small, ns, moves, E, out, nout, max_depth, max_reads):  # pragma: no cover - compiled
     """Finish the intervals ``small[:ns]`` (rows ``(lo, hi, state, depth)``: the suffixes
     ``sa[lo:hi]`` share their first ``depth`` runs, read into ``state``) suffix by suffix,
     reading each one's runs on; the kept suffixes are appended to ``out`` (rows ``(lo, hi)``,
     neighbours merged). Returns (out, nout). The first run of every suffix is read in one
     pass of independent loads (each a cache miss at a random place of the text, which then
-    overlap), the rest of each suffix's runs after it (the same cache lines)."""
+    overlap), the rest of each suffix's runs after it (the same cache lines). A suffix still
+    alive at ``max_depth`` runs is kept, and once ``max_reads`` runs have been read every
+    suffix left is kept as it is (a superset, as the descent's own budgets: the automaton
+    ignores element maximums, so a bounded element of a wide set, ``[0 1 2]{1,3}``, could
+    otherwise keep a suffix alive to its motion's end)."""
     done = np.int64(1) << (E - 1)
+    reads = 0
     total = 0
     for i in range(ns):
         total += small[i, 1] - small[i, 0]
@@ -194,10 +201,13 @@ def _scan(text, sa, small, ns, moves, E, out, nout):  # pragma: no cover - compi
             v = v0[k]
             k += 1
             st = _move(state, v, moves)
-            while st != 0 and not st & done:
+            d = small[i, 3] + 1
+            while st != 0 and not st & done and d < max_depth and reads < max_reads:
                 p += 1
                 v = text[p]
                 st = _move(st, v, moves)
+                d += 1
+                reads += 1
             if st == 0:
                 continue
             if nout and out[nout - 1, 1] == x:
@@ -337,7 +347,7 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
         out = _room(out, nout)
         out[nout, 0], out[nout, 1] = live[i, 0], live[i, 1]
         nout += 1
-    out, nout = _scan(text, sa, small, ns, moves, E, out, nout)
+    out, nout = _scan(text, sa, small, ns, moves, E, out, nout, max_depth, SCAN_READS_PER_WORK * max_work)
     res = out[:nout]
     return res[np.argsort(res[:, 0])]
 
