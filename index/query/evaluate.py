@@ -950,10 +950,13 @@ class _ChainPage:
         return len(self.mids)
 
     def _columns(self, rounded: bool = True) -> tuple:
-        """(motion ids, keyframes, times, element present ``[E][n]``, scores rounded) as lists
-        (``rounded`` False: None for the scores, which the caller has)."""
-        kf = self.kf
-        return (self.mids.tolist(), kf.tolist(), self.times.tolist(), (kf[2::2] >= 0).tolist(),
+        """(motion ids, keyframes, times, element present ``[E][n]`` or None where every
+        element is present in every row (the common case, told from the keyframe lists),
+        scores rounded) as lists (``rounded`` False: None for the scores, which the caller has)."""
+        K = self.kf.tolist()
+        starts = K[2::2]  # each element's start per row, -1 where it is absent
+        there = None if not starts or min(map(min, starts)) >= 0 else [[x >= 0 for x in r] for r in starts]
+        return (self.mids.tolist(), K, self.times.tolist(), there,
                 [round(x, 6) for x in self.scores.tolist()] if rounded else None)
 
     def results(self, motion_name) -> list[Result]:
@@ -975,7 +978,7 @@ class _ChainPage:
         mk = make_element_match
         cols = [[mk(key, p, x, y, u, v) for x, y, u, v in zip(K[2 * j], K[2 * j + 1], T[2 * j], T[2 * j + 1])]
                 for j, p in enumerate(paths)]
-        if all(map(all, there)):
+        if there is None:
             matches = list(zip(*cols))
         else:  # an element absent (an empty gap) in some row: left out there
             for col, ok in zip(cols[1:], there):
@@ -994,7 +997,7 @@ class _ChainPage:
         cols = [[{"key": key, "path": path, "start_keyframe": x, "end_keyframe": y, "start_time": u, "end_time": v}
                  for x, y, u, v in zip(K[2 * j], K[2 * j + 1], times[2 * j], times[2 * j + 1])]
                 for j, path in enumerate(paths)]
-        if not all(map(all, there)):
+        if there is not None:
             for col, ok in zip(cols[1:], there):
                 col[:] = [c if o else None for c, o in zip(col, ok)]
             matches = [[m for m in row if m is not None] for row in zip(*cols)]
