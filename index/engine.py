@@ -20,6 +20,8 @@ from keys.errors import MotionkeysError
 
 from .api import SearchPage
 from .format import IndexFiles, IndexFormatError, check_key_bounds, read_index
+from .query import QueryLimitError, ast, compile_query
+from .query.chain import starts_from_index
 from .query.sets import as_bitmap, intersect_hits
 from .suffix import LEN_CAP, MAX_STATES, keep_members, occurrence_rows, runs_fitting, unique_ids
 from .suffix import warm_up as suffix_warm_up
@@ -340,8 +342,6 @@ def query_candidates(compiled, source: IndexSource) -> dict[int, np.ndarray | No
     is unchanged, so the results are the same. The root of an AND is computed once over all
     its atoms' factor hits (smallest first), and the atoms that defined it get it as is.
     """
-    from .query import ast
-    from .query.chain import starts_from_index
 
     n = len(source.motion_ids())
     for a in compiled.atoms:
@@ -448,8 +448,6 @@ class Index:
         """A query's start (``search``, ``search_json``, ``motion_best``): the page checked
         against the limits, its deadline (a ``time.monotonic()`` value) set, the query compiled
         (through the cache, with its size limit); ``(compiled, deadline)``."""
-        from .query import QueryLimitError
-
         if not (0 <= limit <= MAX_LIMIT) or offset < 0:
             raise QueryLimitError(f"limit must be in 0..{MAX_LIMIT} and offset >= 0, got limit {limit}, offset {offset}")
         budget = DEFAULT_TIME_BUDGET_S if time_budget_s is None else float(time_budget_s)
@@ -465,8 +463,6 @@ class Index:
         return compiled.motion_best(_Narrowed(self.source, cands), deadline=deadline)
 
     def _compile(self, query: str | dict):
-        from .query import QueryLimitError, compile_query
-
         text = query if isinstance(query, str) else json.dumps(query, sort_keys=True)
         if len(text) > MAX_QUERY_CHARS:
             raise QueryLimitError(f"query is {len(text)} characters, the limit is {MAX_QUERY_CHARS}")

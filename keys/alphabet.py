@@ -1,6 +1,7 @@
 """Alphabets: how a key's continuous value becomes a small integer symbol."""
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,8 +34,9 @@ class Alphabet:
         names = tuple(names)
         return cls(0.0, float(len(names) - 1), 1.0, names)
 
-    @property
+    @functools.cached_property
     def size(self) -> int:
+        # (worked out once: a query reads it several times per atom)
         return int(round((self.max - self.min) / self.inc)) + 1
 
     def symbols(self, values: np.ndarray) -> np.ndarray:
