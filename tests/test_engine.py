@@ -261,7 +261,7 @@ def test_warm_builds_per_key_structures_and_freezes_the_heap():
         from index.query import deep, sets, walk
 
         kernels = [walk.walk_rows, walk.anchor_walk, walk.greedy_rows, walk.motion_of, walk.run_starts,
-                   walk.symbol_counts, walk.single_piece, walk.plain_chain, walk.set_runs, walk.split_keys, sets._raise, sets._mark,
+                   walk.symbol_counts, walk.single_piece, walk.plain_chain, walk.set_runs, walk.split_keys, walk.scan_single_piece, sets._raise, sets._mark,
                    sets._keep, suffix._trie_walk, suffix._length_checked, suffix.occurrence_rows, deep.deep_walk,
                    deep.stretch_starts]
         before = [len(k.signatures) for k in kernels]

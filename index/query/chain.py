@@ -32,16 +32,18 @@ from __future__ import annotations
 
 import functools
 import itertools
+import time
 from dataclasses import dataclass, field
 from typing import Callable, NamedTuple
 
 import numpy as np
 
 from index.query import ast, deep
+from index.query.errors import QueryLimitError, QueryTimeout
 from index.query.regexgen import split_at_gaps
 from index.query.sets import sorted_unique
-from index.query.walk import (anchor_walk, greedy_rows, motion_of, plain_chain, run_keyframes, run_starts, set_runs,
-                              single_piece, split_keys, walk_rows)
+from index.query.walk import (anchor_walk, greedy_rows, motion_of, plain_chain, run_keyframes, run_starts,
+                              scan_single_piece, set_runs, single_piece, split_keys, walk_rows)
 
 #: score weights: the same as compile.py's (imported there from here would be circular)
 GAP_WEIGHT = 0.5
@@ -673,10 +675,6 @@ def match_chain(spec: ChainSpec, ra: RunArrays, motions: np.ndarray, key: str = 
     (``time.monotonic()``) and ``max_matches`` are checked between blocks
     (``QueryTimeout`` / ``QueryLimitError``).
     """
-    import time
-
-    from index.query.errors import QueryLimitError, QueryTimeout
-
     if motions is not None:
         motions = np.asarray(motions, dtype=np.int64)
 
@@ -687,6 +685,13 @@ def match_chain(spec: ChainSpec, ra: RunArrays, motions: np.ndarray, key: str = 
     check_time()
     # (with few runs to walk, an impossible chain is found as fast by walking them)
     nruns = None if motions is None else _candidate_runs(ra, motions)
+    if nruns is not None and nruns <= ANCHOR_MIN_RUNS and len(spec.pieces) == 1 and spec.plain and \
+            spec.pieces[0].elements[0].unbounded:
+        # one plain piece over few runs (a small key's every motion): its stretch starts and
+        # its walk in one compiled call (``walk.scan_single_piece``: set_runs, single_piece)
+        out = _match_plain(spec.pieces[0], ra, None, None, motions)
+        check_time()
+        return out
     joined = None
     if nruns is not None and ra.anchor_count is not None and nruns > ANCHOR_MIN_RUNS and _impossible(spec, ra):
         lo = runs = m_of = np.zeros(0, dtype=np.int64)
@@ -865,15 +870,24 @@ def _match_block(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.ndarra
 
 
 
-def _match_plain(piece: Piece, ra: RunArrays, lo: np.ndarray, runs: np.ndarray, motion: np.ndarray) -> ChainMatches:
+def _match_plain(piece: Piece, ra: RunArrays, lo: np.ndarray | None, runs: np.ndarray | None,
+                 motion: np.ndarray) -> ChainMatches:
     """``_match_block`` of a chain that is one piece with no labels, constraints or open-end
     minimums: the walk, rule 1, the scores and the element spans in one compiled pass
-    (``walk.single_piece``; its rows, scores and spans are ``_match_block``'s)."""
+    (``walk.single_piece``; its rows, scores and spans are ``_match_block``'s). ``lo`` None:
+    the piece's stretch starts found in the runs of the motions ``motion`` in the same call
+    (``walk.scan_single_piece``; an unbounded first element)."""
     luts, mins, maxs, centers = piece.kernel
-    m, st, en, score, es, ee = single_piece(ra.sym, ra.start, ra.symbols, ra.offsets, luts, mins, maxs, centers,
-                                            piece.tol_eps, np.asarray(lo, dtype=np.int64),
-                                            np.asarray(runs, dtype=np.int64), np.asarray(motion, dtype=np.int64),
-                                            GAP_WEIGHT, TOLERANCE_WEIGHT)
+    if lo is None:  # (``motion``: the motions whose runs to start in, ``walk.scan_single_piece``)
+        m, st, en, score, es, ee = scan_single_piece(ra.run_offsets, ra.sym, ra.start, ra.symbols, ra.offsets, luts,
+                                                     mins, maxs, centers, piece.tol_eps,
+                                                     np.ascontiguousarray(motion, dtype=np.int64), GAP_WEIGHT,
+                                                     TOLERANCE_WEIGHT)
+    else:
+        m, st, en, score, es, ee = single_piece(ra.sym, ra.start, ra.symbols, ra.offsets, luts, mins, maxs, centers,
+                                                piece.tol_eps, np.asarray(lo, dtype=np.int64),
+                                                np.asarray(runs, dtype=np.int64), np.asarray(motion, dtype=np.int64),
+                                                GAP_WEIGHT, TOLERANCE_WEIGHT)
     elements = [(el.path, es[k], ee[k]) for k, el in enumerate(piece.elements) if el.path is not None]
     return ChainMatches(m, st, en, score, elements, [], [], (es, ee) if len(elements) == len(es) else None)
 

@@ -551,6 +551,17 @@ def split_keys(key, start):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def scan_single_piece(run_offsets, sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol_eps, motions,
+                      gap_weight, tol_weight):  # pragma: no cover - compiled
+    """``single_piece`` from the starts ``set_runs`` finds in the runs of ``motions`` (the
+    piece's first element unbounded: a stretch start per row), in one compiled call: what
+    ``chain.match_chain`` does for a one-piece chain over few runs (a small key's every motion)."""
+    p0, r0, m0 = set_runs(run_offsets, sym, start, luts[0], motions, True)
+    return single_piece(sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol_eps, p0, r0, m0,
+                        gap_weight, tol_weight)
+
+
+@njit(cache=True, nogil=True)
 def best_per_motion(motion, start, end, neg):  # pragma: no cover - compiled
     """Per motion of rows sorted by motion (int64 ``[n]`` each; ``neg``: float64 ranking
     score, lower first): the row that ranks first there by (``neg``, longer, earlier start),
@@ -744,4 +755,6 @@ def warm_up(kinds=None) -> None:
                     one[:0], one, one, one, 0.5, 0.5)
         for unbounded in (True, False):
             set_runs(run_offsets, sym, start, luts[0], one, unbounded)
+        scan_single_piece(run_offsets, sym, start, symbols, offsets, luts, one + 1, one - 1, one - 1, np.zeros(1), one,
+                          0.5, 0.5)
         symbol_counts(symbols, 1)
