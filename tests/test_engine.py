@@ -262,8 +262,7 @@ def test_warm_builds_per_key_structures_and_freezes_the_heap():
 
         kernels = [walk.walk_rows, walk.anchor_walk, walk.greedy_rows, walk.motion_of, walk.run_starts,
                    walk.symbol_counts, walk.single_piece, walk.plain_chain, walk.set_runs, walk.split_keys, walk.scan_single_piece, sets._raise, sets._mark,
-                   sets._keep, suffix._trie_walk, suffix._length_checked, suffix.occurrence_rows, deep.deep_walk,
-                   deep.stretch_starts]
+                   sets._keep, suffix._trie_walk, suffix._length_checked, suffix.occurrence_rows, deep.deep_walk]
         before = [len(k.signatures) for k in kernels]
         for q in ("support: BF+ RF+ BF+", "disp.right_hand: (3~1)+ (5~1)+ _* (3~1)+", "support: _ BF _",
                   "com_disp: [2..5]+ @#1", "support: BF+ $a AND disp.right_hand: 4+ @$a", "support: BF RF RF BF"):

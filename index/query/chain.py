@@ -578,7 +578,7 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray | None, mask: 
             mask = _motion_mask(ra, motions)  # (else: in the motions of ``mask``, ``joined_starts``)
         key = _listed(ra, piece, mask, None, True)
         key.sort()  # (run order, and so motion order)
-        pos, runs, mo = split_keys(key, ra.start)
+        pos, runs, mo = split_keys(key, ra.start, ra.sym, _NO_LUT)
         if e0.unbounded:
             return pos, runs, mo
         pos, runs, mo = run_keyframes(ra.start, runs, mo, *piece.lead_span)
@@ -916,6 +916,9 @@ def _match_plain_chain(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.
             k += 1
     return ChainMatches(m, st, en, score, elements, [], [])
 
+
+#: ``walk.split_keys``' "not walked back"
+_NO_LUT = np.zeros(0, dtype=bool)
 
 #: ``walk.plain_chain``'s ``occ``/``ob`` when the later pieces are searched run by run (writable,
 #: as the arrays ``joined_starts`` makes: one compiled signature)

@@ -38,6 +38,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from index.query.walk import split_keys
+
 #: ``suffix.occurrence_rows``' "none" arguments: no run bounds, no mask or marks, no run lengths
 _NO_INTS = np.zeros(0, dtype=np.int64)
 _NO_FLAGS = np.zeros(0, dtype=bool)
@@ -352,28 +354,6 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
     return res[np.argsort(res[:, 0])]
 
 
-@njit(cache=True, nogil=True)
-def stretch_starts(key, sym, lut0, start):  # pragma: no cover - compiled
-    """(keyframes, runs, motions) int64 of sorted anchor keys (``suffix.occurrence_rows``,
-    packed: ``position << 32 | motion``): each anchor (the last run
-    of a stretch of ``lut0``'s set, a different stretch each) walked back over the run text
-    ``sym`` to the first run of its stretch, that run's first keyframe (``start``: each run's,
-    ``RunArrays.start``) and the anchor's motion; sorted by run, since the stretches are
-    disjoint and the keys in text order (so the reads go forward through memory)."""
-    n = key.shape[0]
-    pos = np.empty(n, dtype=np.int64)
-    runs = np.empty(n, dtype=np.int64)
-    mo = np.empty(n, dtype=np.int64)
-    for i in range(n):
-        c = key[i] >> 32
-        while c > 0 and lut0[sym[c - 1]]:  # (a separator is in no set)
-            c -= 1
-        runs[i] = c
-        pos[i] = start[c]
-        mo[i] = key[i] & 0xFFFFFFFF
-    return pos, runs, mo
-
-
 def deep_ranges(text: np.ndarray, sa: np.ndarray, counts: np.ndarray, piece, j: int, *,
                 max_live: int = MAX_LIVE, max_depth: int = MAX_DEPTH, max_work: int = MAX_WORK,
                 scan_below: int = SCAN_BELOW, scan: bool = True) -> tuple[np.ndarray, np.ndarray] | None:
@@ -472,13 +452,13 @@ class DeepAnchors:
     def starts(self, piece, mask: np.ndarray | None, sym: np.ndarray, lut0: np.ndarray,
                start: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(keyframes, runs, motions) int64, sorted: where the stretches of element 0's set
-        (``lut0``) that end at ``piece``'s deep anchors begin (``stretch_starts``; ``sym``,
+        (``lut0``) that end at ``piece``'s deep anchors begin (``walk.split_keys``; ``sym``,
         ``start``: the run text and each run's first keyframe), in the motions of ``mask``
         when given. ``piece`` must descend."""
         lo, hi, _ = self.ranges(piece)
         key = anchor_keys(self._sa, self._sa_motion, lo, hi, mask, self._run_len)
         key.sort()  # (numpy's sort: several times numba's at 20,000 keys)
-        return stretch_starts(key, sym, lut0, start)
+        return split_keys(key, start, sym, lut0)
 
 
 def descends(piece) -> bool:
@@ -494,11 +474,11 @@ def anchored_starts(piece, ra, mask: np.ndarray | None, nruns: int | None, full:
     which the piece may match, in the motions of ``mask`` (None: every motion); None when this does not apply (no
     ``ra.deep``, a piece that does not descend) or the anchors are more than ``nruns`` (the
     candidate motions' runs: walking those costs less). full: (keyframes, runs, motions) of
-    the starts instead (``stretch_starts``).
+    the starts instead (``walk.split_keys``).
 
     Boundary 0 is an anchor of every such piece (no condition on the later elements), and
     every deep anchor is one of its anchors: the last run of a stretch of element 0's set
-    (``stretch_starts`` walks it back to the stretch's first run, as ``walk.anchor_walk``
+    (``walk.split_keys`` walks it back to the stretch's first run, as ``walk.anchor_walk``
     does), a different stretch for each. The rest of the piece is not checked again here:
     the deep anchors are those the automaton let through (nearly the matches' own), and the
     piece's walk decides."""
@@ -558,13 +538,6 @@ def warm_up(kinds=None) -> None:
         for a in (text, sa, counts):
             a.flags.writeable = writable
         syms, ptr, unb = piece_tables(luts, np.array([-1, -1], dtype=np.int64), 2)
-        rows = deep_walk(text, sa, counts, luts, syms, ptr, unb, 0, MAX_LIVE, MAX_DEPTH, MAX_WORK, SCAN_BELOW, True)
-        lo, hi = np.ascontiguousarray(rows[:, 0]), np.ascontiguousarray(rows[:, 1])
-        run_len = np.zeros(2, dtype=np.uint8)
-        run_len.flags.writeable = writable
-        for mdt in (np.uint16, np.uint32):
-            sam = np.zeros(2, dtype=mdt)
-            sam.flags.writeable = writable
-            for sdt in (np.int32, np.int64):  # run starts: int32 below 2^31 keyframes
-                # (the anchors' own pass is suffix.occurrence_rows, warmed by suffix.warm_up)
-                stretch_starts(anchor_keys(sa, sam, lo, hi, None, run_len), text, luts[0], np.zeros(3, dtype=sdt))
+        deep_walk(text, sa, counts, luts, syms, ptr, unb, 0, MAX_LIVE, MAX_DEPTH, MAX_WORK, SCAN_BELOW, True)
+        # (the anchors' own passes are suffix.occurrence_rows and walk.split_keys, warmed by
+        # suffix.warm_up and walk.warm_up)

@@ -534,16 +534,23 @@ def set_runs(run_offsets, sym, start, lut, motions, unbounded):  # pragma: no co
 
 
 @njit(cache=True, nogil=True)
-def split_keys(key, start):  # pragma: no cover - compiled
+def split_keys(key, start, sym, lut0):  # pragma: no cover - compiled
     """(keyframes, runs, motions), int64, of sorted ``run << 32 | motion`` keys
-    (``chain._listed``, ``suffix.occurrence_rows``): each run's first keyframe
-    ``start[run]``, in one pass."""
+    (``suffix.occurrence_rows``: ``chain._listed``, the deep anchors), in one pass: each
+    key's run, walked back over the run text ``sym`` while the run before it holds a value
+    of ``lut0``'s set (empty ``lut0``: not walked back; the deep anchors' runs end a stretch
+    of the first element's set, walked back to the stretch's first run, as
+    ``anchor_walk`` does), and that run's first keyframe ``start[run]``. Sorted keys give
+    runs in order (the stretches of distinct anchors are disjoint)."""
     n = key.shape[0]
+    back = lut0.shape[0] > 0
     pos = np.empty(n, dtype=np.int64)
     runs = np.empty(n, dtype=np.int64)
     mo = np.empty(n, dtype=np.int64)
     for i in range(n):
         r = key[i] >> 32
+        while back and r > 0 and lut0[sym[r - 1]]:  # (a separator is in no set)
+            r -= 1
         runs[i] = r
         mo[i] = key[i] & 0xFFFFFFFF
         pos[i] = start[r]
@@ -732,7 +739,6 @@ def warm_up(kinds=None) -> None:
     greedy_rows(one, one, one, one)
     run_keyframes(start, one, one, 1, -1)  # (run starts are built in memory: always int32, writable)
     best_per_motion(one, one, one, np.zeros(1))
-    split_keys(one, start)
     ro = np.zeros(1, dtype=np.int32)
     ro.flags.writeable = False  # a view of the memory-mapped suffix array
     for dt, sdt, writable in kinds:
@@ -758,3 +764,6 @@ def warm_up(kinds=None) -> None:
         scan_single_piece(run_offsets, sym, start, symbols, offsets, luts, one + 1, one - 1, one - 1, np.zeros(1), one,
                           0.5, 0.5)
         symbol_counts(symbols, 1)
+        for lut0 in (luts[0][:0], luts[0]):  # (not walked back: chain._listed; walked back: deep anchors)
+            for st in (start, start.astype(np.int64)):  # run starts: int32 below 2^31 keyframes
+                split_keys(one, st, sym, lut0)
