@@ -45,13 +45,25 @@ def index_sized_keys(monkeypatch):
     monkeypatch.setattr(engine_module, "SCAN_ALL_RUNS", -1)
 
 
-def _motion(name: str, k: list[int]) -> MotionKeys:
+def _motion(name: str, k: list[int], maps: dict = MAPS) -> MotionKeys:
+    """A motion whose keys hold ``k``'s symbols, each mapped through its key's ``maps`` entry
+    (one keyframe every 3 frames at 30 fps)."""
     n = len(k)
     frames = np.arange(n, dtype=np.int64) * 3
     times = frames / 30.0
     seqs = {key: KeySequence(key, frames, times, np.array([m[x] for x in k], dtype=np.int16))
-            for key, m in MAPS.items()}
+            for key, m in maps.items()}
     return MotionKeys(name, max(n, 1) * 3 / 30.0, 30.0, seqs)
+
+
+def widen_suffix_arrays(ix) -> None:
+    """Give every key of ``ix`` an int64 suffix array (as from 2^31 runs) and uint32 suffix
+    motions (as from 65,536 motions), before any key's first use."""
+    for key, ka in list(ix.files.keys.items()):
+        s = ka.suffix
+        wide = dataclasses.replace(s, sa=np.asarray(s.sa).astype(np.int64),
+                                   sa_motion=np.asarray(s.sa_motion).astype(np.uint32))
+        ix.files.keys[key] = dataclasses.replace(ka, suffix=wide)
 
 
 def long_run_database(seed: int) -> list[MotionKeys]:
@@ -202,11 +214,7 @@ def test_int64_suffix_arrays_and_uint32_suffix_motions(tmp_path):
     db = long_run_database(3)
     ix = open_index(build_index(db, ALPH, tmp_path / "idx"))
     try:
-        for key, ka in list(ix.files.keys.items()):
-            s = ka.suffix
-            wide = dataclasses.replace(s, sa=np.asarray(s.sa).astype(np.int64),
-                                       sa_motion=np.asarray(s.sa_motion).astype(np.uint32))
-            ix.files.keys[key] = dataclasses.replace(ka, suffix=wide)
+        widen_suffix_arrays(ix)
         oracle = Oracle(db, ALPH)
         for q in ("k: 1+ 2+", "k: 0 1{1,2}", "w: 255 254+", "k: 2+ _* 0 1", "u: 253{2,} 252"):
             page = ix.search(q, limit=MAX_LIMIT)

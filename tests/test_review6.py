@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import time
 
 import numpy as np
 import pytest
@@ -25,7 +24,10 @@ from index.oracle import Oracle
 from index.query import QueryLimitError, QueryTimeout, compile_query
 from keys.alphabet import Alphabet
 from keys.errors import MotionkeysError
-from keys.sequence import KeySequence, MotionKeys
+from keys.sequence import MotionKeys
+
+import test_review5 as review5  # noqa: E402  (its motions, wide suffix arrays and sized keys)
+from test_review5 import index_sized_keys  # noqa: F401,E402  (autouse here too: no whole-key scans)
 
 #: k: 4 symbols (uint8 run text); w: 256 symbols (uint16 run text: 255 an ordinary value)
 ALPH = {"k": Alphabet(0.0, 3.0, 1.0), "w": Alphabet(0.0, 255.0, 1.0)}
@@ -35,22 +37,8 @@ MAPS = {"k": (0, 1, 2, 3), "w": (254, 255, 253, 0)}
 LENGTHS = (1, 1, 1, 2, 2, 3, 4, 254, 255, 256, 300)
 
 
-@pytest.fixture(autouse=True)
-def index_sized_keys(monkeypatch):
-    """These small databases stand for large ones: a one-atom chain starts from the index or
-    looks candidates up, never scans the whole key (``engine.SCAN_ALL_RUNS``)."""
-    import index.engine as engine_module
-
-    monkeypatch.setattr(engine_module, "SCAN_ALL_RUNS", -1)
-
-
 def _motion(name: str, k: list[int]) -> MotionKeys:
-    n = len(k)
-    frames = np.arange(n, dtype=np.int64) * 3
-    times = frames / 30.0
-    seqs = {key: KeySequence(key, frames, times, np.array([m[x] for x in k], dtype=np.int16))
-            for key, m in MAPS.items()}
-    return MotionKeys(name, max(n, 1) * 3 / 30.0, 30.0, seqs)
+    return review5._motion(name, k, MAPS)
 
 
 def long_runs(seed: int) -> list[MotionKeys]:
@@ -337,11 +325,7 @@ def test_int64_suffix_arrays_and_uint32_suffix_motions(tmp_path):
     db = long_runs(8)
     ix = open_index(build_index(db, ALPH, tmp_path / "idx"))
     try:
-        for key, ka in list(ix.files.keys.items()):
-            s = ka.suffix
-            wide = dataclasses.replace(s, sa=np.asarray(s.sa).astype(np.int64),
-                                       sa_motion=np.asarray(s.sa_motion).astype(np.uint32))
-            ix.files.keys[key] = dataclasses.replace(ka, suffix=wide)
+        review5.widen_suffix_arrays(ix)
         oracle = Oracle(db, ALPH)
         for q in ("k: 1+ _* 2", "k: 1 _{2,} 2{1,2} _* 0+", "w: 255 _* 254+", "k: (1~1)+ 3", "w: (254~1)+ 0",
                   "k: (1~1)+ $a 0 @#1"):
