@@ -271,43 +271,51 @@ def _reference_run_factors(atom) -> list[tuple[frozenset[int], ...]]:
     return chunks
 
 
-def _reference_runs_imply_factors(atom) -> bool:
-    """True when ``atom``'s run factors imply every keyframe factor it can have (the long way,
-    the reference of ``CompiledAtomic.runs_imply_factors``):
-    its pattern is pieces of two or more runs ``V+`` of single values (``BF+ RF+ BF+``),
-    consecutive values different, between unbounded gaps. Every keyframe factor is then one
-    value or two consecutive ones of a piece, and the piece is a run factor
-    (tests/test_query_match.py checks this on random patterns)."""
-    from index.query import ast
+# The tokens of the patterns below, classified by hand (independently of the compiler's walk
+# over the tree): a run of one value, ``V+`` (its value), an unbounded gap, or anything else.
+_RUN_OF = {"0+": 0, "1+": 1, "2+": 2, "3+": 3, "[1]+": 1, "(2~0)+": 2, "0+ $a": 0, "2+ @#1": 2}
+_GAPS = {"_*", "_+", "_{2,}", "_* $b"}
+_NEITHER = ["1{2,}", "1{2,3}", "1", "[^1]", "_", "_{1,2}", "1 @$a", "(1 2)+", "(1 | 2)", "1?", "1*",
+            "[1 2]+", "(1~1)+"]
 
-    if getattr(atom, "edits", 0):
-        return False
-    p = atom.atom.pattern
-    sets = getattr(atom, "_sets", None)
-    if sets is None:
-        return False
-    piece: list = []
-    for it in (p.items if isinstance(p, ast.Seq) else (p,)):
-        while isinstance(it, ast.Tagged):
-            it = it.item
-        if not isinstance(it, ast.Repeat) or it.max is not None:
-            return False
-        item = it.item
-        while isinstance(item, ast.Tagged):
-            item = item.item
-        if isinstance(item, ast.Any):  # an unbounded gap ends a piece
-            if len(piece) == 1:
-                return False
-            piece = []
-            continue
-        if it.min != 1:  # ``4{2,}``: two keyframes of 4, which no run factor says
-            return False
-        s = sets.get(id(item))
-        if s is None or len(s) != 1 or (piece and piece[-1] == s):
-            return False
-        piece.append(s)
-    return len(piece) != 1
 
+def _reference_runs_imply_factors(tokens: list[str], edits: str) -> bool:
+    """The rule ``CompiledAtomic.runs_imply_factors`` implements, read off the pattern's tokens:
+    no edits, and every token a run of one value or an unbounded gap, the gaps cutting the
+    runs into pieces of zero or at least two runs, consecutive runs of a piece of different
+    values (``BF+ RF+ BF+ _* LF+ BF+``). Every keyframe factor is then one value or two
+    consecutive ones of a piece, and the piece is a run factor (tests/test_query_match.py
+    checks that implication on random patterns)."""
+    if edits.strip():
+        return False
+    pieces: list[list[int]] = [[]]
+    for t in tokens:
+        if t in _GAPS:
+            pieces.append([])
+        elif t in _RUN_OF:
+            pieces[-1].append(_RUN_OF[t])
+        else:
+            return False
+    return all(len(p) != 1 and all(a != b for a, b in zip(p, p[1:])) for p in pieces)
+
+
+@settings(max_examples=800, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.sampled_from(sorted(_RUN_OF) + sorted(_GAPS) + _NEITHER), min_size=1, max_size=7),
+       st.sampled_from(["", "", " ~1"]))
+def test_runs_imply_factors_is_the_token_rule(tokens, edits):
+    atom = _compiled(" ".join(tokens) + edits)
+    if atom is None:
+        return
+    assert atom.runs_imply_factors == _reference_runs_imply_factors(tokens, edits), (tokens, edits)
+
+
+def test_runs_imply_factors_token_rule_examples():
+    assert _reference_runs_imply_factors(["1+", "2+", "_*", "3+", "0+"], "")
+    assert _reference_runs_imply_factors(["_*", "0+ $a", "2+ @#1", "_+"], "")
+    assert not _reference_runs_imply_factors(["1+", "2+"], " ~1")
+    assert not _reference_runs_imply_factors(["1+", "[1]+"], "")  # the same value twice
+    assert not _reference_runs_imply_factors(["1+", "2+", "_*", "3+"], "")  # a piece of one run
+    assert not _reference_runs_imply_factors(["1+", "1*"], "")
 
 
 @settings(max_examples=800, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
@@ -317,7 +325,6 @@ def test_run_factors_are_the_reference_walks(pattern, edits):
     if atom is None:
         return
     assert atom.run_factors == tuple(_reference_run_factors(atom)), pattern
-    assert atom.runs_imply_factors == _reference_runs_imply_factors(atom), pattern
 
 
 def test_run_factors_examples():
