@@ -468,8 +468,12 @@ def _rank_best(bests: Sequence["MotionBest | None"], keyframes: np.ndarray | Non
 def warm() -> None:
     """Load (or, on a machine's first run, compile: ~1 s) the fusion's compiled ranking, as a
     server worker does before it reports ready, so that the first ``fuse`` does not pay for it.
-    An empty ranking passes the same argument types as every real one."""
+    An empty ranking passes the same argument types as every real one. Also the prepared
+    atoms' compiled scan (``index.query.prepared``) for the index's usual array types."""
     rank_best([None])
+    from index.query import prepared
+
+    prepared.warm_up([(np.uint8, np.uint8, False), (np.uint16, np.uint16, False)])
 
 
 def fuse_best(bests: Sequence["MotionBest | None"], *, limit: int = 100, keyframes: np.ndarray | None = None,
@@ -580,9 +584,41 @@ def motion_best_fn(searcher) -> "Callable[[Any, float | None], MotionBest] | Non
     (``index.query.evaluate.MotionBest``): its own ``motion_best`` method (``index.engine.Index``,
     ``index.oracle.Oracle``), else None (the searcher only answers pages: a remote client, a fake)."""
     own = getattr(searcher, "motion_best", None)
-    if callable(own):
+    if not callable(own):
+        return None
+    prepared = _prepared_fn(searcher)
+    if prepared is None:
         return lambda q, budget: own(q, time_budget_s=budget)
-    return None
+
+    def best(q, budget):
+        got = prepared(q, budget) if type(q) is str else None
+        return got if got is not None else own(q, time_budget_s=budget)
+
+    return best
+
+
+def _prepared_fn(searcher) -> "Callable[[str, float | None], MotionBest | None] | None":
+    """For an ``index.engine.Index`` (exactly: a subclass may answer differently), its
+    ``motion_best`` of an atom of the prepared shape (``index.query.prepared``: the atoms
+    perform writes, on a small key) without the general compile, as ``fn(text, budget)``,
+    None where the atom is not of that shape (the caller asks ``motion_best`` then); None
+    for any other searcher. The same results, limits and errors as ``Index.motion_best``."""
+    from index import engine
+    from index.query import prepared
+
+    if type(searcher) is not engine.Index:
+        return None
+    alphabets, source = searcher.alphabets, searcher.source
+    default, max_chars, scan_all = engine.DEFAULT_TIME_BUDGET_S, engine.MAX_QUERY_CHARS, engine.SCAN_ALL_RUNS
+    match = prepared.motion_best
+
+    def fn(text: str, budget: float | None):
+        if len(text) > max_chars:
+            return None  # (Index.motion_best's QueryLimitError)
+        deadline = time.monotonic() + (default if budget is None else float(budget))
+        return match(text, alphabets, source, deadline, scan_all)
+
+    return fn
 
 
 def fuse_search(searcher: Searcher, atoms: Sequence[Any], *, limit: int = 100,

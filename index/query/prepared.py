@@ -1,0 +1,210 @@
+"""Prepared atoms: the fixed shape of the atoms a performance sends, matched without the
+general compile.
+
+``capture.querybuild`` writes most of a fused search's atoms in one shape: a key, then one
+to a few unbounded runs of a value, a categorical name or a tolerance band
+(``action.head: still+ moving+ still+``, ``disp.head: (0~1)+ (4~1)+ (0~1)+``). For a query
+that is one such atom on a key of few runs (``index.engine.SCAN_ALL_RUNS``: every key of a
+small database, bandai1's 174 clips), the general path parses the text, validates and
+compiles it, builds its chain's tables (``chain.chain_spec``) and scans every motion's runs
+with ``walk.scan_single_piece``, then takes each motion's best match (``walk.best_per_motion``)
+and rounds its score. Each step is near its Python floor, and together they are ~70 us of
+which the scan is 12. Here the shape is recognised from the text itself (one regular
+expression, the values looked up in the key's alphabet), and the tables, the scan, the best
+match per motion and the rounding are one compiled call (:func:`_scan_best`) over the same
+kernels with the same arguments, so the result is the general path's, row for row
+(tests/test_s7_prepared.py holds them equal on random atoms and databases).
+
+Nothing is kept between queries: a text of this shape is read afresh every time (what a
+new performance sends), only the shape's reader is made once. Any text that is not exactly
+of the shape, any value the alphabet does not hold, a key of many runs or a handful of
+motions, goes to the general path (:func:`motion_best` returns None), which also raises
+every error, so an error names the atom as it always did.
+"""
+from __future__ import annotations
+
+import re
+import time
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit
+
+from index.fuse import _round6_rows
+from index.query.chain import ANCHOR_MIN_RUNS, GAP_WEIGHT, TOLERANCE_WEIGHT, ChainMatches, lut_width
+from index.query.errors import QueryTimeout
+from index.query.evaluate import CHAIN_MIN_MOTIONS_ALONE, MAX_RESULTS, _ChainHits, chain_motion_best
+from index.query.validate import MAX_REPEAT
+from index.query.walk import best_per_motion, scan_single_piece
+
+#: elements of a prepared atom, at most (perform writes 1-3; more: the general path)
+MAX_ELEMENTS = 32
+
+_NAME = r"(?!(?:AND|OR|NOT|WITHIN)(?![A-Za-z0-9_.\-]))[A-Za-z][A-Za-z0-9_.\-]*"  # parse._WORD: not a keyword
+_ELEMENT = rf"(?:({_NAME})|(\d+)|\((\d+)~(\d+)\))\+"
+#: the whole shape: ``key: E+ E+ ...``, one space between elements, nothing else
+_SHAPE = re.compile(rf"({_NAME}): ((?:{_ELEMENT} )*{_ELEMENT})")
+_ELEMENTS = re.compile(_ELEMENT)
+
+
+class PreparedAtom(NamedTuple):
+    """An atom of the prepared shape, as read from its text: its key and per element
+    ``(name, symbol, center, eps)`` with exactly one of a categorical ``name`` (str), an
+    integer ``symbol`` or a tolerance band ``(center~eps)`` given (the others None)."""
+
+    key: str
+    elements: tuple
+
+
+def read_shape(text: str) -> PreparedAtom | None:
+    """The prepared atom of ``text``, or None when the text is not exactly of the shape
+    ``key: E+ E+ ...`` (``E``: a name, an integer or ``(c~e)``; single spaces; 1 to
+    ``MAX_ELEMENTS`` elements). What the values mean is the alphabet's (:func:`spec_of`)."""
+    m = _SHAPE.fullmatch(text)
+    if m is None:
+        return None
+    found = _ELEMENTS.findall(text, m.start(2))
+    if len(found) > MAX_ELEMENTS:
+        return None
+    els = tuple((n or None, int(v) if v else None, int(c) if c else None, int(e) if e else None)
+                for n, v, c, e in found)
+    return PreparedAtom(m.group(1), els)
+
+
+def spec_of(atom: PreparedAtom, alphabet) -> np.ndarray | None:
+    """int64 ``[4, E]``: per element the least and greatest symbol of its set, its tolerance
+    center (-1: none measured) and eps, as ``validate.symbol_set`` and ``chain.chain_spec``
+    make them of the element; None when a value is not the alphabet's (a name on a numeric
+    key, a symbol or band outside it: the general path's error)."""
+    names, size = alphabet.names, alphabet.size
+    cols = []
+    for name, sym, c, e in atom.elements:
+        if name is not None:
+            if names is None or name not in names:
+                return None
+            v = names.index(name)
+            cols.append((v, v, -1, 0))
+        elif names is not None:
+            return None
+        elif sym is not None:
+            if not 0 <= sym < size:
+                return None
+            cols.append((sym, sym, -1, 0))
+        else:
+            if not (0 <= c < size and 0 <= e <= MAX_REPEAT):
+                return None
+            cols.append((max(0, c - e), min(size - 1, c + e), c if e > 0 else -1, e))
+    return np.array(cols, dtype=np.int64).T.copy()
+
+
+@njit(cache=True, nogil=True)
+def _scan_best(run_offsets, sym, start, symbols, offsets, spec, width, gap_weight, tol_weight):  # pragma: no cover
+    """The prepared atom ``spec`` (:func:`spec_of`) matched in every motion, in one call:
+    its element tables (``width`` entries each, ``chain.lut_width``), its one-piece scan
+    over every motion's runs (``walk.scan_single_piece``, as ``chain.match_chain`` calls it
+    for such a chain), each motion's best match (``walk.best_per_motion`` on the scores
+    rounded as numpy's ``round(6)``) and those scores rounded as Python rounds
+    (``fuse._round6_rows``). Returns (motion, start, end, score, element starts, element
+    ends: every match, as the scan's), (best row per motion, covered keyframes, rounded
+    best scores, rounding done)."""
+    E = spec.shape[1]
+    luts = np.zeros((E, width), dtype=np.bool_)
+    mins = np.ones(E, dtype=np.int64)
+    maxs = np.empty(E, dtype=np.int64)
+    centers = np.empty(E, dtype=np.int64)
+    eps = np.empty(E, dtype=np.float64)
+    for e in range(E):
+        for v in range(spec[0, e], spec[1, e] + 1):
+            luts[e, v] = True
+        maxs[e] = -1
+        centers[e] = spec[2, e]
+        eps[e] = spec[3, e]
+    motions = np.arange(run_offsets.shape[0] - 1)
+    m, st, en, score, es, ee = scan_single_piece(run_offsets, sym, start, symbols, offsets, luts, mins, maxs, centers,
+                                                 eps, motions, gap_weight, tol_weight)
+    n = score.shape[0]
+    neg = np.empty(n, dtype=np.float64)
+    for i in range(n):
+        neg[i] = -(np.rint(score[i] * 1e6) / 1e6)  # numpy's round(6): rint(x * 10 ** 6) / 10 ** 6
+    rows, covered = best_per_motion(m, st, en, neg)
+    best = np.empty(rows.shape[0], dtype=np.float64)
+    for g in range(rows.shape[0]):
+        best[g] = score[rows[g]]
+    rounded, ok = _round6_rows(best)
+    return m, st, en, score, es, ee, rows, covered, rounded, ok
+
+
+class _AtomRef(NamedTuple):
+    """What a chain atom's page needs of its atom (``evaluate._ChainPage``): its key and
+    its index in the query (a prepared query is one atom: 0)."""
+
+    key: str
+    index: int
+
+
+#: element paths of a sequence's top-level items (``compile._PATHS``: "0", "1", ...)
+_PATHS = tuple(str(i) for i in range(MAX_ELEMENTS))
+
+
+def motion_best(text: str, alphabets: dict, source, deadline: float | None, scan_all_runs: int):
+    """``CompiledQuery.motion_best`` of the one-atom query ``text`` on ``source`` (an
+    ``index.engine.IndexSource``: ``files``, ``ensure_sound``, ``run_arrays``,
+    ``motion_name``) when the text is a prepared atom (:func:`read_shape`) on a key of at
+    most ``scan_all_runs`` run positions (``index.engine.SCAN_ALL_RUNS``), over which the
+    general path scans every motion; else None (the caller takes the general path, which
+    also raises every error). ``deadline``: a ``time.monotonic()`` value, checked before and
+    after the scan (``QueryTimeout``, as ``chain.match_chain`` checks it)."""
+    atom = read_shape(text)
+    if atom is None:
+        return None
+    key = atom.key
+    alphabet = alphabets.get(key)
+    if alphabet is None or key not in source.files.keys:
+        return None
+    spec = spec_of(atom, alphabet)
+    if spec is None:
+        return None
+    source.ensure_sound(key)  # (the general path's bounds check, once per key)
+    ra = source.run_arrays(key)
+    motions = len(ra.run_offsets) - 1
+    # (the general path's conditions for one compiled scan of every motion: a small key,
+    # enough motions to match as arrays, few runs)
+    if len(ra.sym) > scan_all_runs or motions < CHAIN_MIN_MOTIONS_ALONE or len(ra.sym) - motions > ANCHOR_MIN_RUNS:
+        return None
+    if deadline is not None and time.monotonic() > deadline:
+        raise QueryTimeout(f"query ran past its time budget matching key {key!r}")
+    m, st, en, score, es, ee, best, covered, rounded, ok = _scan_best(
+        ra.run_offsets, ra.sym, ra.start, ra.symbols, ra.offsets, spec, lut_width(alphabet.size), GAP_WEIGHT,
+        TOLERANCE_WEIGHT)
+    if deadline is not None and time.monotonic() > deadline:
+        raise QueryTimeout(f"query ran past its time budget matching key {key!r}")
+    if len(m) > MAX_RESULTS:
+        return None  # (the general path's QueryLimitError)
+    if not ok:  # a score out of the compiled rounding's range: Python's round
+        rounded = np.array([round(x, 6) for x in score[best].tolist()], dtype=np.float64)
+    E = spec.shape[1]
+    if E > 1:  # a sequence: every element reported, under its path
+        elements = [(_PATHS[k], es[k], ee[k]) for k in range(E)]
+        cm = ChainMatches(m, st, en, score, elements, [], [], (es, ee))
+    else:  # one element is the whole atom: nothing more reported
+        cm = ChainMatches(m, st, en, score, [], [], [], None)
+    found = _ChainHits(_AtomRef(key, 0), cm, ra)
+    return chain_motion_best(found, source.motion_name, best, m[best], rounded, st[best], en[best], covered)
+
+
+def warm_up(kinds=None) -> None:
+    """Compile (or load) :func:`_scan_best` for the argument types an index passes (``kinds``
+    as ``walk.warm_up``'s: (run text dtype, keyframe symbols dtype, writable); default uint8
+    and uint16, writable and read-only), with int32 run starts (built in memory)."""
+    if kinds is None:
+        kinds = [(dt, dt, w) for dt in (np.uint8, np.uint16) for w in (True, False)]
+    start = np.array([0, 1, 1], dtype=np.int32)
+    spec = np.array([[0], [0], [-1], [0]], dtype=np.int64)
+    for dt, sdt, writable in kinds:
+        # (one motion of one run: run text, keyframe symbols, keyframe and run offsets)
+        arrays = (np.zeros(2, dtype=dt), np.zeros(1, dtype=sdt), np.array([0, 1], dtype=np.int64),
+                  np.array([0, 2], dtype=np.int64))
+        for a in arrays:
+            a.flags.writeable = writable
+        sym, symbols, offsets, run_offsets = arrays
+        _scan_best(run_offsets, sym, start, symbols, offsets, spec, 2, 0.5, 0.5)
