@@ -42,8 +42,8 @@ from index.query import ast, deep
 from index.query.errors import QueryLimitError, QueryTimeout
 from index.query.regexgen import split_at_gaps
 from index.query.sets import sorted_unique
-from index.query.walk import (anchor_walk, greedy_rows, motion_of, plain_chain, run_keyframes, run_starts,
-                              scan_single_piece, set_runs, single_piece, split_keys, walk_rows)
+from index.query.walk import (anchor_walk, greedy_rows, marked_keys, marked_runs, motion_of, plain_chain,
+                              run_keyframes, run_starts, scan_single_piece, set_runs, single_piece, split_keys, walk_rows)
 
 #: score weights: the same as compile.py's (imported there from here would be circular)
 GAP_WEIGHT = 0.5
@@ -521,29 +521,57 @@ def starts_from_index(spec: ChainSpec, ra: RunArrays) -> bool:
     return True
 
 
-def joined_starts(spec: ChainSpec, ra: RunArrays) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def joined_starts(spec: ChainSpec, ra: RunArrays) -> tuple:
     """For a plain chain of several pieces started from the index (``starts_from_index``):
-    (bool ``[M]`` the motions holding every later piece's run factor, the later pieces' runs
-    where each can start (their factors' occurrences, sorted per piece, one int64 array), and
-    the bounds of each piece's share of it (``walk.plain_chain``'s ``occ``/``ob``: piece ``i``'s
-    at ``ob[i]:ob[i + 1]``, empty for the first))."""
+    (the first piece's starts (keyframes, runs, motions, as ``piece_starts``), the later
+    pieces' runs where each can start (their factors' occurrences, sorted per piece, one int64
+    array), and the bounds of each piece's share of it (``walk.plain_chain``'s ``occ``/``ob``:
+    piece ``i``'s at ``ob[i]:ob[i + 1]``, empty for the first)), all cut to the motions that
+    hold every piece: a match needs each of them, so no occurrence elsewhere is ever reached.
+
+    Each piece's occurrences are listed in the motions that hold the pieces listed before it,
+    rarest factor first (``RunArrays.anchor_count``, memoised with the trie ranges), so the
+    last list's motions are those holding every piece; the earlier lists are then cut to
+    them (``walk.marked_keys``) and only what survives is sorted (a later piece's runs as
+    int32: twice as fast)."""
+    pieces = spec.pieces
+    n_m = len(ra.offsets) - 1
+    order = sorted(range(len(pieces)), key=lambda i: ra.anchor_count(pieces[i].run_factor))
+    keys: list = [None] * len(pieces)
     mask = None
+    for i in order:
+        mark = np.zeros(n_m, dtype=bool)
+        keys[i] = _listed(ra, pieces[i], mask, mark, True)
+        mask = mark
+        if not len(keys[i]):
+            break
+    last = order[-1]
+    ob = np.zeros(len(pieces) + 1, dtype=np.int64)
+    if any(k is None or not len(k) for k in keys):  # some piece occurs in none of the others' motions
+        return _NO_RUNS, _NO_RUNS, _NO_RUNS, _NO_RUNS, ob
     parts = []
-    small = len(ra.sym) < 1 << 31  # (then the positions are sorted as int32: twice as fast)
-    for p in spec.pieces[1:]:
-        mark = np.zeros(len(ra.offsets) - 1, dtype=bool)
-        runs = _listed(ra, p, mask, mark, False)
-        runs = runs.astype(np.int32) if small else runs
+    for i in range(1, len(pieces)):
+        runs = (keys[i] >> 32).astype(np.int32) if i == last else marked_runs(keys[i], mask)
         runs.sort()
         parts.append(runs)
-        mask = mark
-        # (each later piece is looked up in the motions holding the later pieces before it;
-        # the first piece's occurrences, in the motions that hold every later piece)
-    # (an occurrence in a motion without some other piece is never reached: no match there)
     occ = (parts[0] if len(parts) == 1 else np.concatenate(parts)).astype(np.int64)
-    ob = np.zeros(len(spec.pieces) + 1, dtype=np.int64)
     ob[2:] = list(itertools.accumulate(len(x) for x in parts))
-    return mask, occ, ob
+    key = keys[0] if last == 0 else marked_keys(keys[0], mask)
+    return (*_keyed_starts(pieces[0], ra, key, True, spec.before), occ, ob)
+
+
+def _keyed_starts(piece: Piece, ra: RunArrays, key: np.ndarray, first: bool, before: int) -> tuple:
+    """``piece_starts``' (keyframes, runs, motions) from the ``run << 32 | motion`` keys of its
+    run factor's occurrences (``_listed``; sorted here)."""
+    key.sort()  # (run order, and so motion order)
+    pos, runs, mo = split_keys(key, ra.start, ra.sym, _NO_LUT)
+    if piece.elements[0].unbounded:
+        return pos, runs, mo
+    pos, runs, mo = run_keyframes(ra.start, runs, mo, *piece.lead_span)
+    if first and before:
+        keep = pos - ra.offsets[mo] >= before
+        pos, runs, mo = pos[keep], runs[keep], mo[keep]
+    return pos, runs, mo
 
 
 def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray | None, mask: np.ndarray | None, first: bool,
@@ -576,16 +604,7 @@ def piece_starts(piece: Piece, ra: RunArrays, motions: np.ndarray | None, mask: 
         # (with run bounds, only occurrences whose stored run lengths can hold the piece)
         if motions is not None and mask is None:
             mask = _motion_mask(ra, motions)  # (else: in the motions of ``mask``, ``joined_starts``)
-        key = _listed(ra, piece, mask, None, True)
-        key.sort()  # (run order, and so motion order)
-        pos, runs, mo = split_keys(key, ra.start, ra.sym, _NO_LUT)
-        if e0.unbounded:
-            return pos, runs, mo
-        pos, runs, mo = run_keyframes(ra.start, runs, mo, *piece.lead_span)
-        if first and before:
-            keep = pos - ra.offsets[mo] >= before
-            pos, runs, mo = pos[keep], runs[keep], mo[keep]
-        return pos, runs, mo
+        return _keyed_starts(piece, ra, _listed(ra, piece, mask, None, True), first, before)
     runs = None
     if ra.anchors is not None and e0.unbounded and nruns > ANCHOR_MIN_RUNS:
         runs = _anchored_starts(piece, ra, _motion_mask(ra, motions) if mask is None else mask, nruns)
@@ -696,10 +715,10 @@ def match_chain(spec: ChainSpec, ra: RunArrays, motions: np.ndarray, key: str = 
     if nruns is not None and ra.anchor_count is not None and nruns > ANCHOR_MIN_RUNS and _impossible(spec, ra):
         lo = runs = m_of = np.zeros(0, dtype=np.int64)
     else:
-        mask = None
         if motions is None and len(spec.pieces) > 1:
-            mask, *joined = joined_starts(spec, ra)
-        lo, runs, m_of = piece_starts(spec.pieces[0], ra, motions, mask, True, spec.before, nruns)
+            lo, runs, m_of, *joined = joined_starts(spec, ra)
+        else:
+            lo, runs, m_of = piece_starts(spec.pieces[0], ra, motions, None, True, spec.before, nruns)
     if len(lo) <= BLOCK_STARTS:
         out = _match_block(spec, ra, lo, runs, m_of, local_labels, joined)
         check_time()

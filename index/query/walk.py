@@ -354,6 +354,16 @@ def plain_chain(sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol_
     prev_end = -1
     unbounded0 = maxs[0] < 0
     has_occ = ob.shape[0] > 0
+    # the places the walk reads, touched first in loops whose loads are independent (the
+    # memory system serves many at once; in the walk's loop, each waits on the last)
+    touched = 0
+    for i in range(n):
+        touched += sym[r0[i]] + offsets[m0[i] + 1]
+    if has_occ:
+        for a in range(ob[1], ob[P]):
+            touched += sym[occ[a]] + start[occ[a]]
+    if touched < 0:
+        n = 0
     ptr = ob[:-1].copy() if has_occ else np.zeros(1, dtype=np.int64)  # per piece: where its search left off
     for i in range(n):
         m = m0[i]
@@ -558,6 +568,33 @@ def split_keys(key, start, sym, lut0):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def marked_keys(key, mark):  # pragma: no cover - compiled
+    """The ``run << 32 | motion`` keys (int64) whose motion is set in ``mark`` (bool ``[M]``),
+    in their order: a piece's occurrences cut to the motions that hold every piece of its
+    chain (``chain.joined_starts``), before they are sorted."""
+    out = np.empty(key.shape[0], dtype=np.int64)
+    k = 0
+    for i in range(key.shape[0]):
+        if mark[key[i] & 0xFFFFFFFF]:
+            out[k] = key[i]
+            k += 1
+    return out[:k]
+
+
+@njit(cache=True, nogil=True)
+def marked_runs(key, mark):  # pragma: no cover - compiled
+    """``marked_keys``' runs alone, as int32 (``key >> 32``: a run position, below 2^31):
+    a later piece's occurrences, which sort twice as fast so (``chain.joined_starts``)."""
+    out = np.empty(key.shape[0], dtype=np.int32)
+    k = 0
+    for i in range(key.shape[0]):
+        if mark[key[i] & 0xFFFFFFFF]:
+            out[k] = key[i] >> 32
+            k += 1
+    return out[:k]
+
+
+@njit(cache=True, nogil=True)
 def scan_single_piece(run_offsets, sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol_eps, motions,
                       gap_weight, tol_weight):  # pragma: no cover - compiled
     """``single_piece`` from the starts ``set_runs`` finds in the runs of ``motions`` (the
@@ -739,6 +776,8 @@ def warm_up(kinds=None) -> None:
     greedy_rows(one, one, one, one)
     run_keyframes(start, one, one, 1, -1)  # (run starts are built in memory: always int32, writable)
     best_per_motion(one, one, one, np.zeros(1))
+    marked_keys(one, np.ones(1, dtype=np.bool_))
+    marked_runs(one, np.ones(1, dtype=np.bool_))
     ro = np.zeros(1, dtype=np.int32)
     ro.flags.writeable = False  # a view of the memory-mapped suffix array
     for dt, sdt, writable in kinds:
