@@ -135,7 +135,7 @@ def test_read_shape_refuses_anything_else(text):
 def test_spec_of_is_the_general_sets():
     alph = golden.ALPHABETS["disp.right_hand"]  # 10 symbols
     spec = prepared.spec_of(prepared.read_shape("disp.right_hand: (0~2)+ 4+ (9~1)+ (5~0)+"), alph)
-    assert spec.tolist() == [[0, 4, 8, 5], [2, 4, 9, 5], [0, -1, 9, -1], [2, 0, 1, 0]]
+    assert spec.reshape(-1, 4).T.tolist() == [[0, 4, 8, 5], [2, 4, 9, 5], [0, -1, 9, -1], [2, 0, 1, 0]]
     for bad in ("disp.right_hand: 10+", "disp.right_hand: (10~1)+", "disp.right_hand: BF+",
                 "disp.right_hand: (3~1001)+"):
         assert prepared.spec_of(prepared.read_shape(bad), alph) is None

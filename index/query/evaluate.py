@@ -258,16 +258,19 @@ def _motion_best(motion: np.ndarray, score: np.ndarray, start: np.ndarray, end: 
                              lambda rows: build(first[rows]), fields)
 
 
-def chain_motion_best(found: "_ChainHits", motion_name, best: np.ndarray, motion: np.ndarray, score: np.ndarray,
-                      start: np.ndarray, end: np.ndarray, covered: np.ndarray) -> MotionBest:
-    """``MotionBest`` of a chain atom's matches ``found`` from the row of each motion's best
-    match (``best``, int64 ``[m]``: ``walk.best_per_motion``'s), that row's motion, score
-    (rounded as Results say), start and end, and the keyframes the motion's matches cover:
-    its Results and page fields made from those rows when read. (``CompiledQuery.motion_best``
+def chain_motion_best(found: "Callable[[], _ChainHits]", total: int, motion_name, best: np.ndarray,
+                      motion: np.ndarray, score: np.ndarray, start: np.ndarray, end: np.ndarray,
+                      covered: np.ndarray) -> MotionBest:
+    """``MotionBest`` of a chain atom's ``total`` matches (``found()``: them as a
+    ``_ChainHits``, asked for when a page is read) from the row of each motion's best match
+    (``best``, int64 ``[m]``: ``walk.best_per_motion``'s), that row's motion, score (rounded
+    as Results say), start and end, and the keyframes the motion's matches cover: its
+    Results and page fields made from those rows when read. (``CompiledQuery.motion_best``
     and the prepared atoms' path, ``index.query.prepared``, share it.)"""
-    return _make_motion_best(motion, score, start, end, covered, len(found.cm.motion),
-                             lambda rows: found.results(best[rows], motion_name),
-                             lambda rows, path: found.page(best[rows]).fields(motion_name, path, score[rows].tolist()))
+    return _make_motion_best(motion, score, start, end, covered, total,
+                             lambda rows: found().results(best[rows], motion_name),
+                             lambda rows, path: found().page(best[rows]).fields(motion_name, path,
+                                                                                score[rows].tolist()))
 
 
 class CompiledQuery:
@@ -340,8 +343,8 @@ class CompiledQuery:
             # in row order (the rows are sorted by motion and start): one compiled pass
             best, covered = best_per_motion(cm.motion, cm.start, cm.end, -cm.score.round(6))  # (np.round's own)
             score = round_scores(cm.score[best])  # as Results say (Python's round, compiled)
-            return chain_motion_best(found, source.motion_name, best, cm.motion[best], score, cm.start[best],
-                                     cm.end[best], covered)
+            return chain_motion_best(lambda: found, len(cm.motion), source.motion_name, best, cm.motion[best], score,
+                                     cm.start[best], cm.end[best], covered)
         if isinstance(found, _PairHits):  # an AND joined as arrays: ranked as arrays, _Hits for the rows read
             ph = found
             neg = -round_scores(ph.score_sum / 2)  # _rank_keys' rounded score

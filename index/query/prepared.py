@@ -40,11 +40,11 @@ from index.query.walk import best_per_motion, scan_single_piece
 #: elements of a prepared atom, at most (perform writes 1-3; more: the general path)
 MAX_ELEMENTS = 32
 
-_NAME = r"(?!(?:AND|OR|NOT|WITHIN)(?![A-Za-z0-9_.\-]))[A-Za-z][A-Za-z0-9_.\-]*"  # parse._WORD: not a keyword
-_ELEMENT = rf"(?:({_NAME})|(\d+)|\((\d+)~(\d+)\))\+"
+_KEYWORD = r"(?:AND|OR|NOT|WITHIN)"
+_NAME = r"[A-Za-z][A-Za-z0-9_.\-]*"  # parse._WORD's identifier (a keyword is refused where it stands)
+_ELEMENT = rf"(?:(?!{_KEYWORD}\+){_NAME}|\d+|\(\d+~\d+\))\+"
 #: the whole shape: ``key: E+ E+ ...``, one space between elements, nothing else
-_SHAPE = re.compile(rf"({_NAME}): ((?:{_ELEMENT} )*{_ELEMENT})")
-_ELEMENTS = re.compile(_ELEMENT)
+_SHAPE = re.compile(rf"(?!{_KEYWORD}:){_NAME}: (?:{_ELEMENT} )*{_ELEMENT}")
 
 
 class PreparedAtom(NamedTuple):
@@ -60,41 +60,49 @@ def read_shape(text: str) -> PreparedAtom | None:
     """The prepared atom of ``text``, or None when the text is not exactly of the shape
     ``key: E+ E+ ...`` (``E``: a name, an integer or ``(c~e)``; single spaces; 1 to
     ``MAX_ELEMENTS`` elements). What the values mean is the alphabet's (:func:`spec_of`)."""
-    m = _SHAPE.fullmatch(text)
-    if m is None:
+    if _SHAPE.fullmatch(text) is None:
         return None
-    found = _ELEMENTS.findall(text, m.start(2))
-    if len(found) > MAX_ELEMENTS:
+    key, body = text.split(": ", 1)  # (a key holds no ':', an element no space)
+    tokens = body.split(" ")
+    if len(tokens) > MAX_ELEMENTS:
         return None
-    els = tuple((n or None, int(v) if v else None, int(c) if c else None, int(e) if e else None)
-                for n, v, c, e in found)
-    return PreparedAtom(m.group(1), els)
+    els = []
+    for tok in tokens:  # (each token is one of the three forms and ends with '+': the shape says so)
+        c = tok[0]
+        if c == "(":
+            center, eps = tok[1:-2].split("~")
+            els.append((None, None, int(center), int(eps)))
+        elif c.isdigit():
+            els.append((None, int(tok[:-1]), None, None))
+        else:
+            els.append((tok[:-1], None, None, None))
+    return PreparedAtom(key, tuple(els))
 
 
 def spec_of(atom: PreparedAtom, alphabet) -> np.ndarray | None:
-    """int64 ``[4, E]``: per element the least and greatest symbol of its set, its tolerance
-    center (-1: none measured) and eps, as ``validate.symbol_set`` and ``chain.chain_spec``
-    make them of the element; None when a value is not the alphabet's (a name on a numeric
-    key, a symbol or band outside it: the general path's error)."""
+    """int64 ``[4 E]``: per element (in order) the least and greatest symbol of its set, its
+    tolerance center (-1: none measured) and eps, as ``validate.symbol_set`` and
+    ``chain.chain_spec`` make them of the element; None when a value is not the alphabet's (a
+    name on a numeric key, a symbol or band outside it: the general path's error)."""
     names, size = alphabet.names, alphabet.size
-    cols = []
+    flat: list = []
     for name, sym, c, e in atom.elements:
         if name is not None:
             if names is None or name not in names:
                 return None
             v = names.index(name)
-            cols.append((v, v, -1, 0))
+            flat += (v, v, -1, 0)
         elif names is not None:
             return None
         elif sym is not None:
             if not 0 <= sym < size:
                 return None
-            cols.append((sym, sym, -1, 0))
+            flat += (sym, sym, -1, 0)
         else:
             if not (0 <= c < size and 0 <= e <= MAX_REPEAT):
                 return None
-            cols.append((max(0, c - e), min(size - 1, c + e), c if e > 0 else -1, e))
-    return np.array(cols, dtype=np.int64).T.copy()
+            flat += (max(0, c - e), min(size - 1, c + e), c if e > 0 else -1, e)
+    return np.array(flat, dtype=np.int64)
 
 
 @njit(cache=True, nogil=True)
@@ -104,34 +112,51 @@ def _scan_best(run_offsets, sym, start, symbols, offsets, spec, width, gap_weigh
     over every motion's runs (``walk.scan_single_piece``, as ``chain.match_chain`` calls it
     for such a chain), each motion's best match (``walk.best_per_motion`` on the scores
     rounded as numpy's ``round(6)``) and those scores rounded as Python rounds
-    (``fuse._round6_rows``). Returns (motion, start, end, score, element starts, element
-    ends: every match, as the scan's), (best row per motion, covered keyframes, rounded
-    best scores, rounding done)."""
-    E = spec.shape[1]
+    (``fuse._round6_rows``). Returns (int64 ``[3 + 2E, n]``: every match's motion, start and
+    end, its elements' starts and ends (the scan's rows); float64 ``[n]`` their scores;
+    int64 ``[5, m]``: per matched motion its best row, the motion, that match's start and
+    end, the keyframes all its matches cover; float64 ``[m]`` the best scores rounded;
+    whether the rounding was done). (Few arrays: each returned costs a boxing.)"""
+    E = spec.shape[0] // 4
     luts = np.zeros((E, width), dtype=np.bool_)
     mins = np.ones(E, dtype=np.int64)
     maxs = np.empty(E, dtype=np.int64)
     centers = np.empty(E, dtype=np.int64)
     eps = np.empty(E, dtype=np.float64)
     for e in range(E):
-        for v in range(spec[0, e], spec[1, e] + 1):
+        for v in range(spec[4 * e], spec[4 * e + 1] + 1):
             luts[e, v] = True
         maxs[e] = -1
-        centers[e] = spec[2, e]
-        eps[e] = spec[3, e]
+        centers[e] = spec[4 * e + 2]
+        eps[e] = spec[4 * e + 3]
     motions = np.arange(run_offsets.shape[0] - 1)
     m, st, en, score, es, ee = scan_single_piece(run_offsets, sym, start, symbols, offsets, luts, mins, maxs, centers,
                                                  eps, motions, gap_weight, tol_weight)
     n = score.shape[0]
+    rows = np.empty((3 + 2 * E, n), dtype=np.int64)
     neg = np.empty(n, dtype=np.float64)
     for i in range(n):
+        rows[0, i] = m[i]
+        rows[1, i] = st[i]
+        rows[2, i] = en[i]
+        for e in range(E):
+            rows[3 + e, i] = es[e, i]
+            rows[3 + E + e, i] = ee[e, i]
         neg[i] = -(np.rint(score[i] * 1e6) / 1e6)  # numpy's round(6): rint(x * 10 ** 6) / 10 ** 6
-    rows, covered = best_per_motion(m, st, en, neg)
-    best = np.empty(rows.shape[0], dtype=np.float64)
-    for g in range(rows.shape[0]):
-        best[g] = score[rows[g]]
-    rounded, ok = _round6_rows(best)
-    return m, st, en, score, es, ee, rows, covered, rounded, ok
+    first, covered = best_per_motion(m, st, en, neg)
+    g = first.shape[0]
+    best = np.empty((5, g), dtype=np.int64)
+    top = np.empty(g, dtype=np.float64)
+    for k in range(g):
+        r = first[k]
+        best[0, k] = r
+        best[1, k] = m[r]
+        best[2, k] = st[r]
+        best[3, k] = en[r]
+        best[4, k] = covered[k]
+        top[k] = score[r]
+    rounded, ok = _round6_rows(top)
+    return rows, score, best, rounded, ok
 
 
 class _AtomRef(NamedTuple):
@@ -173,23 +198,27 @@ def motion_best(text: str, alphabets: dict, source, deadline: float | None, scan
         return None
     if deadline is not None and time.monotonic() > deadline:
         raise QueryTimeout(f"query ran past its time budget matching key {key!r}")
-    m, st, en, score, es, ee, best, covered, rounded, ok = _scan_best(
-        ra.run_offsets, ra.sym, ra.start, ra.symbols, ra.offsets, spec, lut_width(alphabet.size), GAP_WEIGHT,
-        TOLERANCE_WEIGHT)
+    rows, score, best, rounded, ok = _scan_best(ra.run_offsets, ra.sym, ra.start, ra.symbols, ra.offsets, spec,
+                                                lut_width(alphabet.size), GAP_WEIGHT, TOLERANCE_WEIGHT)
     if deadline is not None and time.monotonic() > deadline:
         raise QueryTimeout(f"query ran past its time budget matching key {key!r}")
-    if len(m) > MAX_RESULTS:
+    if score.shape[0] > MAX_RESULTS:
         return None  # (the general path's QueryLimitError)
     if not ok:  # a score out of the compiled rounding's range: Python's round
-        rounded = np.array([round(x, 6) for x in score[best].tolist()], dtype=np.float64)
-    E = spec.shape[1]
-    if E > 1:  # a sequence: every element reported, under its path
-        elements = [(_PATHS[k], es[k], ee[k]) for k in range(E)]
-        cm = ChainMatches(m, st, en, score, elements, [], [], (es, ee))
-    else:  # one element is the whole atom: nothing more reported
-        cm = ChainMatches(m, st, en, score, [], [], [], None)
-    found = _ChainHits(_AtomRef(key, 0), cm, ra)
-    return chain_motion_best(found, source.motion_name, best, m[best], rounded, st[best], en[best], covered)
+        rounded = np.array([round(x, 6) for x in score[best[0]].tolist()], dtype=np.float64)
+
+    def found() -> _ChainHits:  # the matches as the general path holds them, made when a page is read
+        E = len(spec) // 4
+        if E > 1:  # a sequence: every element reported, under its path
+            es, ee = rows[3:3 + E], rows[3 + E:]
+            cm = ChainMatches(rows[0], rows[1], rows[2], score, [(_PATHS[k], es[k], ee[k]) for k in range(E)], [], [],
+                              (es, ee))
+        else:  # one element is the whole atom: nothing more reported
+            cm = ChainMatches(rows[0], rows[1], rows[2], score, [], [], [], None)
+        return _ChainHits(_AtomRef(key, 0), cm, ra)
+
+    return chain_motion_best(found, score.shape[0], source.motion_name, best[0], best[1], rounded, best[2], best[3],
+                             best[4])
 
 
 def warm_up(kinds=None) -> None:
@@ -199,7 +228,7 @@ def warm_up(kinds=None) -> None:
     if kinds is None:
         kinds = [(dt, dt, w) for dt in (np.uint8, np.uint16) for w in (True, False)]
     start = np.array([0, 1, 1], dtype=np.int32)
-    spec = np.array([[0], [0], [-1], [0]], dtype=np.int64)
+    spec = np.array([0, 0, -1, 0], dtype=np.int64)
     for dt, sdt, writable in kinds:
         # (one motion of one run: run text, keyframe symbols, keyframe and run offsets)
         arrays = (np.zeros(2, dtype=dt), np.zeros(1, dtype=sdt), np.array([0, 1], dtype=np.int64),
