@@ -586,39 +586,41 @@ def motion_best_fn(searcher) -> "Callable[[Any, float | None], MotionBest] | Non
     own = getattr(searcher, "motion_best", None)
     if not callable(own):
         return None
-    prepared = _prepared_fn(searcher)
+    prepared = _prepared_parts(searcher)
     if prepared is None:
         return lambda q, budget: own(q, time_budget_s=budget)
 
     def best(q, budget):
-        got = prepared(q, budget) if type(q) is str else None
+        got = _prepared_best(prepared, q, budget)
         return got if got is not None else own(q, time_budget_s=budget)
 
     return best
 
 
-def _prepared_fn(searcher) -> "Callable[[str, float | None], MotionBest | None] | None":
-    """For an ``index.engine.Index`` (exactly: a subclass may answer differently), its
+def _prepared_parts(searcher) -> tuple | None:
+    """For an ``index.engine.Index`` (exactly: a subclass may answer differently), what its
     ``motion_best`` of an atom of the prepared shape (``index.query.prepared``: the atoms
-    perform writes, on a small key) without the general compile, as ``fn(text, budget)``,
-    None where the atom is not of that shape (the caller asks ``motion_best`` then); None
-    for any other searcher. The same results, limits and errors as ``Index.motion_best``."""
+    perform writes, on a small key) needs, without the general compile: ``(prepared.motion_best,
+    alphabets, source, default budget, most query characters, index.engine.SCAN_ALL_RUNS)``
+    (:func:`_prepared_best` asks it); None for any other searcher."""
+    cls = type(searcher)
+    if cls.__name__ != "Index" or cls.__module__ != "index.engine":  # (no import of the engine here)
+        return None
     from index import engine
     from index.query import prepared
 
-    if type(searcher) is not engine.Index:
-        return None
-    alphabets, source = searcher.alphabets, searcher.source
-    default, max_chars, scan_all = engine.DEFAULT_TIME_BUDGET_S, engine.MAX_QUERY_CHARS, engine.SCAN_ALL_RUNS
-    match = prepared.motion_best
+    return (prepared.motion_best, searcher.alphabets, searcher.source, engine.DEFAULT_TIME_BUDGET_S,
+            engine.MAX_QUERY_CHARS, engine.SCAN_ALL_RUNS)
 
-    def fn(text: str, budget: float | None):
-        if len(text) > max_chars:
-            return None  # (Index.motion_best's QueryLimitError)
-        deadline = time.monotonic() + (default if budget is None else float(budget))
-        return match(text, alphabets, source, deadline, scan_all)
 
-    return fn
+def _prepared_best(parts: tuple, query, budget: float | None) -> "MotionBest | None":
+    """``Index.motion_best(query, time_budget_s=budget)`` by the prepared path (``parts``:
+    :func:`_prepared_parts`), or None where the query is not a prepared atom (the caller asks
+    ``motion_best`` then): the same results, limits and errors."""
+    match, alphabets, source, default, max_chars, scan_all = parts
+    if type(query) is not str or len(query) > max_chars:
+        return None  # (a JSON tree; a text past Index.motion_best's QueryLimitError)
+    return match(query, alphabets, source, time.monotonic() + (default if budget is None else float(budget)), scan_all)
 
 
 def fuse_search(searcher: Searcher, atoms: Sequence[Any], *, limit: int = 100,
@@ -648,6 +650,8 @@ def fuse_search(searcher: Searcher, atoms: Sequence[Any], *, limit: int = 100,
     t0 = time.perf_counter()
     deadline = None if time_budget_s is None else time.monotonic() + float(time_budget_s)
     best_fn = motion_best_fn(searcher) if per_motion else None
+    # (an Index's prepared atoms asked here directly: motion_best_fn's, without its calls)
+    prepared = _prepared_parts(searcher) if best_fn is not None else None
     pages, bests, times = [], [], []
     for i, atom in enumerate(atoms):
         # the budget is shared: each atom gets what the ones before it left (a spent budget
@@ -658,7 +662,13 @@ def fuse_search(searcher: Searcher, atoms: Sequence[Any], *, limit: int = 100,
                 pages.append(searcher.search(atom, limit=atom_limit, time_budget_s=budget))
             else:
                 ta = time.perf_counter()
-                bests.append(best_fn(atom, budget))
+                if prepared is None:
+                    got = best_fn(atom, budget)
+                else:
+                    got = _prepared_best(prepared, atom, budget)
+                    if got is None:
+                        got = searcher.motion_best(atom, time_budget_s=budget)
+                bests.append(got)
                 times.append((time.perf_counter() - ta) * 1000.0)
         except MotionkeysError as exc:
             raise AtomError(i, len(atoms), atom, exc) from exc

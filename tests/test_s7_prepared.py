@@ -56,6 +56,12 @@ def shaped_atom(draw, alphabets):
     return f"{key}: {' '.join(els)}"
 
 
+def _prepared(index):
+    """The prepared path of ``index`` as ``fn(text, budget)`` (None: not prepared)."""
+    parts = fuse._prepared_parts(index)
+    return lambda q, budget: fuse._prepared_best(parts, q, budget)
+
+
 def _equal_best(a, b):
     for f in ("motion", "score", "start", "end", "covered"):
         x, y = getattr(a, f), getattr(b, f)
@@ -73,7 +79,7 @@ def _equal_best(a, b):
 def test_prepared_equals_general_motion_best(indexes, data, which):
     index = indexes[which]
     q = data.draw(shaped_atom(index.alphabets))
-    fn = fuse._prepared_fn(index)
+    fn = _prepared(index)
     try:
         ref = index.motion_best(q)  # the general path (Index.motion_best compiles)
     except Exception as exc:  # a bad value: the prepared path leaves it to the general one
@@ -102,7 +108,7 @@ def test_fused_search_with_prepared_atoms_equals_general(indexes, data, which, l
 
     got = run()
     with monkeypatch_module.context() as mp:
-        mp.setattr(fuse, "_prepared_fn", lambda searcher: None)
+        mp.setattr(fuse, "_prepared_parts", lambda searcher: None)
         ref = run()
     assert got == ref
 
@@ -148,7 +154,7 @@ def test_spec_of_is_the_general_sets():
 ])
 def test_a_bad_atom_is_one_error_naming_it(indexes, atom, where):
     index = indexes[0]
-    assert fuse._prepared_fn(index)(atom, None) is None  # left to the general path ...
+    assert _prepared(index)(atom, None) is None  # left to the general path ...
     with pytest.raises(AtomError) as err:  # ... whose error names the atom
         fuse_search(index, ["support: BF+", atom], limit=5, keyframes=motion_keyframes(index))
     assert err.value.atom == 1 and atom[:20] in str(err.value) and where in str(err.value)
@@ -173,7 +179,7 @@ def test_only_an_index_itself_is_prepared(indexes):
     class Sub(type(indexes[0])):
         pass
 
-    assert fuse._prepared_fn(object()) is None
+    assert fuse._prepared_parts(object()) is None
     sub = object.__new__(Sub)
     sub.__dict__.update(indexes[0].__dict__)
-    assert fuse._prepared_fn(sub) is None
+    assert fuse._prepared_parts(sub) is None and fuse._prepared_parts(indexes[0]) is not None

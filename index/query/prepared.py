@@ -48,12 +48,11 @@ _SHAPE = re.compile(rf"(?!{_KEYWORD}:){_NAME}: (?:{_ELEMENT} )*{_ELEMENT}")
 
 
 class PreparedAtom(NamedTuple):
-    """An atom of the prepared shape, as read from its text: its key and per element
-    ``(name, symbol, center, eps)`` with exactly one of a categorical ``name`` (str), an
-    integer ``symbol`` or a tolerance band ``(center~eps)`` given (the others None)."""
+    """An atom of the prepared shape, as read from its text: its key and its elements'
+    texts without their ``+`` (each a name, an integer or ``(center~eps)``)."""
 
     key: str
-    elements: tuple
+    elements: list
 
 
 def read_shape(text: str) -> PreparedAtom | None:
@@ -63,20 +62,10 @@ def read_shape(text: str) -> PreparedAtom | None:
     if _SHAPE.fullmatch(text) is None:
         return None
     key, body = text.split(": ", 1)  # (a key holds no ':', an element no space)
-    tokens = body.split(" ")
+    tokens = body[:-1].split("+ ")  # (every element ends with '+': the shape says so)
     if len(tokens) > MAX_ELEMENTS:
         return None
-    els = []
-    for tok in tokens:  # (each token is one of the three forms and ends with '+': the shape says so)
-        c = tok[0]
-        if c == "(":
-            center, eps = tok[1:-2].split("~")
-            els.append((None, None, int(center), int(eps)))
-        elif c.isdigit():
-            els.append((None, int(tok[:-1]), None, None))
-        else:
-            els.append((tok[:-1], None, None, None))
-    return PreparedAtom(key, tuple(els))
+    return PreparedAtom(key, tokens)
 
 
 def spec_of(atom: PreparedAtom, alphabet) -> np.ndarray | None:
@@ -86,22 +75,26 @@ def spec_of(atom: PreparedAtom, alphabet) -> np.ndarray | None:
     name on a numeric key, a symbol or band outside it: the general path's error)."""
     names, size = alphabet.names, alphabet.size
     flat: list = []
-    for name, sym, c, e in atom.elements:
-        if name is not None:
-            if names is None or name not in names:
+    for tok in atom.elements:
+        c = tok[0]
+        if names is not None:  # categorical: names only
+            if c == "(" or c.isdigit() or tok not in names:
                 return None
-            v = names.index(name)
+            v = names.index(tok)
             flat += (v, v, -1, 0)
-        elif names is not None:
-            return None
-        elif sym is not None:
-            if not 0 <= sym < size:
-                return None
-            flat += (sym, sym, -1, 0)
-        else:
+        elif c == "(":  # a tolerance band (c~e)
+            center, _, eps = tok[1:-1].partition("~")
+            c, e = int(center), int(eps)
             if not (0 <= c < size and 0 <= e <= MAX_REPEAT):
                 return None
             flat += (max(0, c - e), min(size - 1, c + e), c if e > 0 else -1, e)
+        elif c.isdigit():  # an integer symbol
+            v = int(tok)
+            if not 0 <= v < size:
+                return None
+            flat += (v, v, -1, 0)
+        else:  # a name on a numeric key
+            return None
     return np.array(flat, dtype=np.int64)
 
 
