@@ -649,9 +649,9 @@ def fuse_search(searcher: Searcher, atoms: Sequence[Any], *, limit: int = 100,
     """
     t0 = time.perf_counter()
     deadline = None if time_budget_s is None else time.monotonic() + float(time_budget_s)
-    best_fn = motion_best_fn(searcher) if per_motion else None
     # (an Index's prepared atoms asked here directly: motion_best_fn's, without its calls)
-    prepared = _prepared_parts(searcher) if best_fn is not None else None
+    prepared = _prepared_parts(searcher) if per_motion else None
+    best_fn = searcher.motion_best if prepared is not None else motion_best_fn(searcher) if per_motion else None
     pages, bests, times = [], [], []
     for i, atom in enumerate(atoms):
         # the budget is shared: each atom gets what the ones before it left (a spent budget

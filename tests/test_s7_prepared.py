@@ -28,7 +28,10 @@ WIDE = {**golden.ALPHABETS, "wide": Alphabet(0.0, 299.0, 1.0)}
 
 @pytest.fixture(scope="module")
 def indexes(tmp_path_factory):
-    """Seeded databases, built once: three of the golden keys, one with the wide key too."""
+    """Seeded databases, built once: three of the golden keys, one with the wide key too.
+    The compiled scan is loaded first, as a server's ``fuse.warm`` loads it (compiling it
+    inside a query would spend the query's time budget)."""
+    fuse.warm()
     out = []
     for seed, motions, run_p, alph in ((21, 12, 0.6, golden.ALPHABETS), (22, 30, 0.3, golden.ALPHABETS),
                                        (23, 20, 0.8, WIDE)):
@@ -183,3 +186,53 @@ def test_only_an_index_itself_is_prepared(indexes):
     sub = object.__new__(Sub)
     sub.__dict__.update(indexes[0].__dict__)
     assert fuse._prepared_parts(sub) is None and fuse._prepared_parts(indexes[0]) is not None
+
+
+def _reference_scan(ra, spec: np.ndarray):
+    """What the general path computes for a prepared atom's spec on run arrays ``ra``: the
+    chain matcher's one-piece scan (``walk.scan_single_piece``, as ``chain._match_plain``
+    calls it), ``walk.best_per_motion`` on numpy's rounded scores, Python's ``round``."""
+    from index.query.chain import GAP_WEIGHT, TOLERANCE_WEIGHT, lut_width
+    from index.query.walk import best_per_motion, scan_single_piece
+
+    E = len(spec) // 4
+    sp = spec.reshape(E, 4)
+    luts = np.zeros((E, lut_width(ra.size)), dtype=bool)
+    for e, (lo, hi, _, _) in enumerate(sp.tolist()):
+        luts[e, lo:hi + 1] = True
+    ones = np.ones(E, dtype=np.int64)
+    m, st, en, score, es, ee = scan_single_piece(
+        ra.run_offsets, ra.sym, ra.start, ra.symbols, ra.offsets, luts, ones, -ones, np.ascontiguousarray(sp[:, 2]),
+        sp[:, 3].astype(np.float64), np.arange(len(ra.run_offsets) - 1, dtype=np.int64), GAP_WEIGHT, TOLERANCE_WEIGHT)
+    best, covered = best_per_motion(m, st, en, -score.round(6))
+    return (np.vstack([m, st, en, es, ee]), score, np.vstack([best, m[best], st[best], en[best], covered]),
+            [round(x, 6) for x in score[best].tolist()])
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2 ** 32 - 1), size=st.sampled_from([2, 3, 5, 10, 300]), motions=st.integers(1, 12),
+       run_p=st.floats(0.0, 0.9), data=st.data())
+def test_scan_kernel_equals_the_chain_matchers_kernels(seed, size, motions, run_p, data):
+    from index.query.chain import RunArrays, lut_width
+
+    rng = np.random.default_rng(seed)
+    lengths = rng.integers(0, 25, size=motions)
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    fresh = rng.integers(0, min(size, 6), size=int(offsets[-1]))  # (few values: long stretches and overlaps)
+    keep = rng.random(len(fresh)) < run_p
+    symbols = np.where(keep, np.roll(fresh, 1), fresh).astype(np.uint8 if size < 255 else np.uint16)
+    ra = RunArrays.from_symbols(symbols, offsets, np.arange(len(symbols)) / 30.0, size)
+    E = data.draw(st.integers(1, 4))
+    spec = []
+    for _ in range(E):
+        lo = data.draw(st.integers(0, min(size, 6) - 1))
+        hi = data.draw(st.integers(lo, min(size - 1, lo + 2)))
+        tol = data.draw(st.booleans())
+        spec += [lo, hi, (lo + hi) // 2 if tol else -1, max(hi - lo, 1) if tol else 0]
+    spec = np.array(spec, dtype=np.int64)
+    rows, score, best, rounded, ok = prepared._scan_best(ra.run_offsets, ra.sym, ra.start, ra.symbols, ra.offsets,
+                                                         spec, lut_width(size), 0.5, 0.5)
+    r_rows, r_score, r_best, r_rounded = _reference_scan(ra, spec)
+    assert ok and rows.tolist() == r_rows.tolist() and score.tolist() == r_score.tolist()
+    assert best.tolist() == r_best.tolist() and rounded.tolist() == r_rounded
+    assert rows.flags.c_contiguous and best.flags.c_contiguous

@@ -35,7 +35,6 @@ from index.query.chain import ANCHOR_MIN_RUNS, GAP_WEIGHT, TOLERANCE_WEIGHT, Cha
 from index.query.errors import QueryTimeout
 from index.query.evaluate import CHAIN_MIN_MOTIONS_ALONE, MAX_RESULTS, _ChainHits, chain_motion_best
 from index.query.validate import MAX_REPEAT
-from index.query.walk import best_per_motion, scan_single_piece
 
 #: elements of a prepared atom, at most (perform writes 1-3; more: the general path)
 MAX_ELEMENTS = 32
@@ -101,53 +100,141 @@ def spec_of(atom: PreparedAtom, alphabet) -> np.ndarray | None:
 @njit(cache=True, nogil=True)
 def _scan_best(run_offsets, sym, start, symbols, offsets, spec, width, gap_weight, tol_weight):  # pragma: no cover
     """The prepared atom ``spec`` (:func:`spec_of`) matched in every motion, in one call:
-    its element tables (``width`` entries each, ``chain.lut_width``), its one-piece scan
-    over every motion's runs (``walk.scan_single_piece``, as ``chain.match_chain`` calls it
-    for such a chain), each motion's best match (``walk.best_per_motion`` on the scores
-    rounded as numpy's ``round(6)``) and those scores rounded as Python rounds
-    (``fuse._round6_rows``). Returns (int64 ``[3 + 2E, n]``: every match's motion, start and
-    end, its elements' starts and ends (the scan's rows); float64 ``[n]`` their scores;
-    int64 ``[5, m]``: per matched motion its best row, the motion, that match's start and
-    end, the keyframes all its matches cover; float64 ``[m]`` the best scores rounded;
-    whether the rounding was done). (Few arrays: each returned costs a boxing.)"""
+    what ``chain.match_chain`` does for such a chain over few runs (``walk.scan_single_piece``:
+    from the first run of every stretch of the first element's set, ``walk.set_runs``, the
+    walk, rule 1, the score and the element spans of ``walk.single_piece``), then each
+    motion's best match (``walk.best_per_motion``, on the scores rounded as numpy's
+    ``round(6)``) and those scores rounded as Python rounds (``fuse._round6_rows``).
+
+    Written out for this shape (every element an unbounded run ``S+``, one piece, no
+    labels or constraints): the stretch starts are walked as they are found, so none of
+    the scan's intermediate arrays is made; the statements are ``single_piece``'s for
+    ``maxs`` -1 and ``mins`` 1, in the same order, so every float is the same
+    (tests/test_s7_prepared.py holds it to those kernels and to the general path).
+
+    Returns (int64 ``[3 + 2E, n]``: every match's motion, start and end, its elements'
+    starts and ends (the scan's rows, in order); float64 ``[n]`` their scores; int64 ``[5,
+    m]``: per matched motion its best row, the motion, that match's start and end, the
+    keyframes all its matches cover; float64 ``[m]`` the best scores rounded; whether the
+    rounding was done). (Few arrays: each returned costs a boxing.)"""
     E = spec.shape[0] // 4
     luts = np.zeros((E, width), dtype=np.bool_)
-    mins = np.ones(E, dtype=np.int64)
-    maxs = np.empty(E, dtype=np.int64)
     centers = np.empty(E, dtype=np.int64)
     eps = np.empty(E, dtype=np.float64)
     for e in range(E):
         for v in range(spec[4 * e], spec[4 * e + 1] + 1):
             luts[e, v] = True
-        maxs[e] = -1
         centers[e] = spec[4 * e + 2]
         eps[e] = spec[4 * e + 3]
-    motions = np.arange(run_offsets.shape[0] - 1)
-    m, st, en, score, es, ee = scan_single_piece(run_offsets, sym, start, symbols, offsets, luts, mins, maxs, centers,
-                                                 eps, motions, gap_weight, tol_weight)
-    n = score.shape[0]
+    M = run_offsets.shape[0] - 1
+    n = 0  # stretch starts (set_runs' count): a bound on the matches
+    for mo in range(M):
+        prev = False
+        for r in range(run_offsets[mo], run_offsets[mo + 1] - 1):
+            inn = luts[0, sym[r]]
+            if inn and not prev:
+                n += 1
+            prev = inn
     rows = np.empty((3 + 2 * E, n), dtype=np.int64)
-    neg = np.empty(n, dtype=np.float64)
-    for i in range(n):
-        rows[0, i] = m[i]
-        rows[1, i] = st[i]
-        rows[2, i] = en[i]
-        for e in range(E):
-            rows[3 + e, i] = es[e, i]
-            rows[3 + E + e, i] = ee[e, i]
-        neg[i] = -(np.rint(score[i] * 1e6) / 1e6)  # numpy's round(6): rint(x * 10 ** 6) / 10 ** 6
-    first, covered = best_per_motion(m, st, en, neg)
-    g = first.shape[0]
-    best = np.empty((5, g), dtype=np.int64)
+    score = np.empty(n, dtype=np.float64)
+    dev = np.empty(E, dtype=np.int64)
+    k = 0
+    for mo in range(M):
+        prev = False
+        prev_end = -1
+        base = offsets[mo]
+        for r0 in range(run_offsets[mo], run_offsets[mo + 1] - 1):
+            inn = luts[0, sym[r0]]
+            fresh = inn and not prev
+            prev = inn
+            if not fresh:
+                continue
+            p = np.int64(start[r0])
+            r = r0
+            lo = p
+            good = True
+            for e in range(E):
+                rows[3 + e, k] = p
+                t = 0
+                d = 0
+                c = centers[e]
+                while luts[e, sym[r]]:  # (an unbounded run takes whole runs: it ends where its set does)
+                    rend = np.int64(start[r + 1])
+                    take = rend - p
+                    if c >= 0:
+                        v = sym[r] - c
+                        d += take * (v if v >= 0 else -v)
+                    t += take
+                    p += take
+                    r += 1
+                rows[3 + E + e, k] = rows[3 + e, k] + t
+                dev[e] = d
+                if t < 1:
+                    good = False
+                    break
+            if not good:
+                continue
+            # rule 1: leftmost, non-overlapping; a match whose interval of starts [lo, hi]
+            # reaches past the previous match's end starts there (its first element shrinks)
+            hi = lo + (rows[3 + E, k] - rows[3, k]) - 1
+            q = lo
+            if lo < prev_end:
+                if hi < prev_end:
+                    continue
+                q = prev_end
+                rows[3, k] = q
+                if centers[0] >= 0:
+                    d = 0
+                    for x in range(q, rows[3 + E, k]):
+                        v = np.int64(symbols[x]) - centers[0]
+                        d += v if v >= 0 else -v
+                    dev[0] = d
+            prev_end = p
+            tol = 0.0
+            for e in range(E):
+                if eps[e] > 0:
+                    tol = tol + dev[e] / eps[e]
+            penalty = gap_weight * 0 + tol_weight * tol + 0.0
+            s = 1.0 - penalty / (p - q)
+            score[k] = s if s > 0.0 else 0.0
+            rows[0, k] = mo
+            rows[1, k] = q - base
+            rows[2, k] = p - 1 - base
+            for e in range(E):
+                rows[3 + e, k] -= base
+                rows[3 + E + e, k] -= base + 1
+            k += 1
+    if k < n:  # (a compact copy: the page's gathers take C-contiguous rows)
+        rows = rows[:, :k].copy()
+        score = score[:k].copy()
+    # each motion's best row: best_per_motion's order (rounded score down, longer, earlier)
+    g = 0
+    for i in range(k):
+        if i == 0 or rows[0, i] != rows[0, i - 1]:
+            g += 1
+    best = np.zeros((5, g), dtype=np.int64)
     top = np.empty(g, dtype=np.float64)
-    for k in range(g):
-        r = first[k]
-        best[0, k] = r
-        best[1, k] = m[r]
-        best[2, k] = st[r]
-        best[3, k] = en[r]
-        best[4, k] = covered[k]
-        top[k] = score[r]
+    j = -1
+    nb = 0.0
+    for i in range(k):
+        ni = -(np.rint(score[i] * 1e6) / 1e6)  # numpy's round(6): rint(x * 10 ** 6) / 10 ** 6
+        if i == 0 or rows[0, i] != rows[0, i - 1]:
+            j += 1
+            best[0, j] = i
+            nb = ni
+        else:
+            b = best[0, j]
+            if ni < nb or (ni == nb and (rows[1, i] - rows[2, i] < rows[1, b] - rows[2, b] or (
+                    rows[1, i] - rows[2, i] == rows[1, b] - rows[2, b] and rows[1, i] < rows[1, b]))):
+                best[0, j] = i
+                nb = ni
+        best[4, j] += rows[2, i] - rows[1, i] + 1
+    for j in range(g):
+        b = best[0, j]
+        best[1, j] = rows[0, b]
+        best[2, j] = rows[1, b]
+        best[3, j] = rows[2, b]
+        top[j] = score[b]
     rounded, ok = _round6_rows(top)
     return rows, score, best, rounded, ok
 
