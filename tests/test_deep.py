@@ -83,7 +83,8 @@ _runs = st.lists(st.tuples(st.integers(0, 5), st.integers(1, 3)), min_size=1, ma
 _motions = st.lists(_runs.map(lambda rs: [v for v, n in rs for _ in range(n)]), min_size=1, max_size=6)
 #: budgets small enough to cut the descent short at every point it checks one
 _budgets = st.sampled_from([{}, dict(max_live=1), dict(max_depth=3), dict(max_work=3), dict(scan_below=0),
-                            dict(scan_below=10 ** 9), dict(scan=False), dict(max_live=2, scan_below=1)])
+                            dict(scan_below=10 ** 9), dict(scan=False), dict(max_live=2, scan_below=1),
+                            dict(max_states=3), dict(max_states=4, scan_below=0)])
 
 
 @settings(max_examples=300, deadline=None)

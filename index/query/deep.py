@@ -20,11 +20,13 @@ minimums and maximums are not consulted: the automaton accepts every run sequenc
 cover (and more), so the suffixes it keeps are a superset of the anchors that match, and the
 piece's own walk decides as before. A suffix-array interval is kept as soon as the last
 element can end in its last run (the rest of the text is then free), dropped when no element
-can hold its last run, and otherwise narrowed by one more run (per child symbol, one read at
-the interval's next suffix and, when the child is there, a gallop to each of its ends).
-Intervals of few suffixes are finished by reading each suffix's runs in turn (cheaper than
-the searches; all of them at the end, their first runs read in one pass); the automaton's
-moves are a table per element and run value. When more than ``max_live`` intervals are alive
+can hold its last run, and otherwise narrowed by one more run (its first and last suffix's
+next runs read; one value: the interval is its one child; else, per value the state can
+move on between those two, a gallop to each end of its child). Intervals of few suffixes
+are finished by reading each suffix's runs in turn (cheaper than the searches; all of them
+at the end, their first runs read in one pass). The automaton is made deterministic and
+dense first (``_automaton``: its states are sets of elements, numbered; a move is one table
+read, and each state lists the run values it can move on). When more than ``max_live`` intervals are alive
 at one depth, the depth reaches ``max_depth`` or the work ``max_work``, the live ones are
 kept as they are (a superset: every match passes through one of them).
 
@@ -56,7 +58,7 @@ MAX_WORK = 65_536
 #: runs the suffix-by-suffix finish may read per unit of ``MAX_WORK`` (then it keeps the rest)
 SCAN_READS_PER_WORK = 16
 #: intervals of at most this many suffixes are finished suffix by suffix (reading runs on)
-SCAN_BELOW = 64
+SCAN_BELOW = 256
 
 
 def piece_tables(luts: np.ndarray, maxs: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -154,22 +156,114 @@ def _moves(luts, unbounded, syms):  # pragma: no cover - compiled
     return out
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _move(state, v, moves):  # pragma: no cover - compiled
-    """``_step(state, v, ...)`` from the table ``_moves``: one row per element of the state
-    (nearly always one)."""
-    out = np.int64(0)
-    e = 0
-    while state:
-        if state & 1:
-            out |= moves[e, v]
-        state >>= 1
-        e += 1
-    return out
+#: live states of the dense automaton (``_automaton``) beyond which a new state is kept as
+#: "done" (its intervals kept as they are: a superset; only pieces of many bounded elements of
+#: overlapping sets reach it, whose states are sets of elements)
+MAX_STATES = 256
+
+#: the dense automaton's states: no element can hold the runs read (dropped), the last element
+#: can end in the last run (kept), the start (after the anchor run: the next run must leave
+#: element ``j``'s set); live states are numbered from ``_LIVE0`` on
+_DEAD, _DONE, _START, _LIVE0 = 0, 1, 2, 3
 
 
 @njit(cache=True, nogil=True)
-def _scan(text, sa, small, ns, moves, E, out, nout, max_depth, max_reads):  # pragma: no cover - compiled
+def _automaton(luts, unbounded, syms, j, max_states):  # pragma: no cover - compiled
+    """The piece's automaton over runs (``_moves``) made deterministic and dense, from the
+    start state (boundary ``j``'s anchor run read), for ``deep_walk``'s inner loops: a move is
+    one table read ``table[state, cls[v]]`` instead of a loop over the state's elements.
+
+    Returns (cls int32 ``[width]``: each run value's class (values whose table column is the
+    same share one; 0: in no element's set, the separator included); table int32
+    ``[states, classes]``: the next state (``_DEAD``, ``_DONE`` or a live one); cand int64 and
+    cptr int64 ``[states + 1]``: per state the run values with a move that is not
+    ``_DEAD``, increasing, at ``cand[cptr[s]:cptr[s + 1]]``). A state is the set of elements
+    the last run read can end in (a bitmask), numbered as first reached; past
+    ``max_states`` states a new one is ``_DONE``."""
+    E, width = luts.shape
+    moves = _moves(luts, unbounded, syms)
+    done = np.int64(1) << (E - 1)
+    # the distinct values of the sets, increasing, and their classes (distinct move columns)
+    mark = np.zeros(width, dtype=np.bool_)
+    for q in range(syms.shape[0]):
+        mark[syms[q]] = True
+    vals = np.flatnonzero(mark)
+    cls = np.zeros(width, dtype=np.int32)
+    rep = np.empty(vals.shape[0] + 1, dtype=np.int64)  # a value of each class (class 0: none)
+    ncls = 1
+    for q in range(vals.shape[0]):
+        v = vals[q]
+        k = 1
+        while k < ncls:
+            u = rep[k]
+            same = luts[j, u] == luts[j, v]
+            for e in range(E):
+                if moves[e, u] != moves[e, v]:
+                    same = False
+                    break
+            if same:
+                break
+            k += 1
+        if k == ncls:
+            rep[ncls] = v
+            ncls += 1
+        cls[v] = k
+    masks = np.empty(16, dtype=np.int64)
+    masks[_START] = np.int64(1) << j
+    table = np.zeros((16, ncls), dtype=np.int32)
+    n = _LIVE0
+    i = _START
+    while i < n:
+        for k in range(1, ncls):
+            v = rep[k]
+            if i == _START and luts[j, v]:
+                continue  # the anchor run is the last of element j's stretch
+            out = np.int64(0)
+            st = masks[i]
+            e = 0
+            while st:
+                if st & 1:
+                    out |= moves[e, v]
+                st >>= 1
+                e += 1
+            if out == 0:
+                continue
+            if out & done:
+                table[i, k] = _DONE
+                continue
+            t = _LIVE0
+            while t < n and masks[t] != out:
+                t += 1
+            if t == n:
+                if n >= max_states:
+                    table[i, k] = _DONE  # (too many states: kept as they are, a superset)
+                    continue
+                if n == masks.shape[0]:
+                    grown = np.empty(2 * n, dtype=np.int64)
+                    grown[:n] = masks
+                    masks = grown
+                    gt = np.zeros((2 * n, ncls), dtype=np.int32)
+                    gt[:n] = table[:n]
+                    table = gt
+                masks[n] = out
+                n += 1
+            table[i, k] = t
+        i += 1
+    cptr = np.zeros(n + 1, dtype=np.int64)
+    cand = np.empty(max(1, n * vals.shape[0]), dtype=np.int64)
+    m = 0
+    for i in range(n):
+        if i >= _START:
+            for q in range(vals.shape[0]):
+                if table[i, cls[vals[q]]] != _DEAD:
+                    cand[m] = vals[q]
+                    m += 1
+        cptr[i + 1] = m
+    return cls, table[:n], cand[:m], cptr
+
+
+@njit(cache=True, nogil=True)
+def _scan(text, sa, small, ns, cls, table, out, nout, max_depth, max_reads):  # pragma: no cover - compiled
     """Finish the intervals ``small[:ns]`` (rows ``(lo, hi, state, depth)``: the suffixes
     ``sa[lo:hi]`` share their first ``depth`` runs, read into ``state``) suffix by suffix,
     reading each one's runs on; the kept suffixes are appended to ``out`` (rows ``(lo, hi)``,
@@ -179,8 +273,8 @@ def _scan(text, sa, small, ns, moves, E, out, nout, max_depth, max_reads):  # pr
     alive at ``max_depth`` runs is kept, and once ``max_reads`` runs have been read every
     suffix left is kept as it is (a superset, as the descent's own budgets: the automaton
     ignores element maximums, so a bounded element of a wide set, ``[0 1 2]{1,3}``, could
-    otherwise keep a suffix alive to its motion's end)."""
-    done = np.int64(1) << (E - 1)
+    otherwise keep a suffix alive to its motion's end). cls/table: ``_automaton``'s (a row's
+    state is one of its live states)."""
     reads = 0
     total = 0
     for i in range(ns):
@@ -200,17 +294,15 @@ def _scan(text, sa, small, ns, moves, E, out, nout, max_depth, max_reads):  # pr
         state = small[i, 2]
         for x in range(small[i, 0], small[i, 1]):
             p = first[k]
-            v = v0[k]
+            st = table[state, cls[v0[k]]]
             k += 1
-            st = _move(state, v, moves)
             d = small[i, 3] + 1
-            while st != 0 and not st & done and d < max_depth and reads < max_reads:
+            while st >= _LIVE0 and d < max_depth and reads < max_reads:
                 p += 1
-                v = text[p]
-                st = _move(st, v, moves)
+                st = table[st, cls[text[p]]]
                 d += 1
                 reads += 1
-            if st == 0:
+            if st == _DEAD:
                 continue
             if nout and out[nout - 1, 1] == x:
                 out[nout - 1, 1] = x + 1
@@ -219,22 +311,6 @@ def _scan(text, sa, small, ns, moves, E, out, nout, max_depth, max_reads):  # pr
                 out[nout, 0], out[nout, 1] = x, x + 1
                 nout += 1
     return out, nout
-
-
-@njit(cache=True, nogil=True)
-def _child(text, sa, plo, phi, depth, c):  # pragma: no cover - compiled
-    """The child ``(a, b)`` of the trie node ``sa[plo:phi]`` (depth ``depth``) whose next run
-    is ``c``, empty when ``a >= b``; every suffix from ``b`` on has a larger symbol there (a
-    caller asking for the children in increasing order starts the next search at ``b``).
-    Reads the symbol at ``plo`` first: larger, and the child is empty for one read; else its
-    start (when not at ``plo``) and its end are found by galloping from ``plo``, cheaper than
-    a binary search over the node when the child is small next to it."""
-    if plo >= phi or text[sa[plo] + depth] > c:
-        return plo, plo
-    a = _gallop(text, sa, plo, phi, depth, c - 1)  # the first suffix whose symbol is >= c
-    if a >= phi or text[sa[a] + depth] != c:
-        return a, a
-    return a, _gallop(text, sa, a, phi, depth, c)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -262,34 +338,31 @@ def _gallop(text, sa, a, phi, depth, c):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_depth, max_work, scan_below,
-              scan):  # pragma: no cover - compiled
+              scan, max_states):  # pragma: no cover - compiled
     """The suffix-array ranges (int64 rows ``(lo, hi)``, sorted, disjoint) of the anchors of
     boundary ``j`` (a run of element ``j``'s set, then one of element ``j + 1``'s outside it)
     whose following runs the piece's automaton (``_step``) does not reject; see the module
     docstring. text/sa/counts: the key's suffix index (``KeySuffixIndex``); luts: bool
     ``[E, width]``; syms/ptr/unbounded: ``piece_tables``. Needs ``1 <= j + 1 < E <= 62`` and
     element ``j`` unbounded (``chain._anchored_starts``' boundaries). scan: finish intervals
-    of at most ``scan_below`` suffixes suffix by suffix (else keep them as they are)."""
-    E = luts.shape[0]
-    sep = np.iinfo(text.dtype).max
-    done = np.int64(1) << (E - 1)
-    moves = _moves(luts, unbounded, syms)
+    of at most ``scan_below`` suffixes suffix by suffix (else keep them as they are).
+    max_states: ``_automaton``'s bound on its live states."""
+    cls, table, cand, cptr = _automaton(luts, unbounded, syms, j, max_states)
     out = np.empty((64, 2), dtype=np.int64)
     nout = 0
     # live intervals at the current depth, rows (lo, hi, state); depth 1: the root's children
-    # of element j's set (the anchor run), whose next run must leave that set
+    # of element j's set (the anchor run), whose next run must leave that set (``_START``)
     live = np.empty((ptr[j + 1] - ptr[j] + 1, 3), dtype=np.int64)
     nl = 0
     for q in range(ptr[j], ptr[j + 1]):
         c = syms[q]
         if counts[c] < counts[c + 1]:
-            live[nl, 0], live[nl, 1], live[nl, 2] = counts[c], counts[c + 1], np.int64(1) << j
+            live[nl, 0], live[nl, 1], live[nl, 2] = counts[c], counts[c + 1], _START
             nl += 1
     depth = 1
     work = 0  # child searches and suffixes read so far
     small = np.empty((64, 4), dtype=np.int64)
     ns = 0
-    seen = np.zeros(luts.shape[1], dtype=np.bool_)
     while nl:
         if depth > 1 and (nl > max_live or depth >= max_depth or work > max_work):
             break  # too wide, too deep or out of budget: the live ones are kept as they are
@@ -308,31 +381,41 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
                 small[ns, 0], small[ns, 1], small[ns, 2], small[ns, 3] = lo, hi, st, depth
                 ns += 1
                 continue
-            # the symbols a next run may hold: the state's elements' sets and their next ones'
-            # (marked, then taken in increasing order: no allocation per node)
-            cmin, cmax = sep, -1
-            for s in range(E):
-                if (st >> s) & 1:
-                    for q in range(ptr[s], ptr[min(s + 2, E)]):
-                        c = syms[q]
-                        if not (depth == 1 and luts[j, c]):
-                            seen[c] = True
-                            cmin, cmax = min(cmin, c), max(cmax, c)
-            plo = lo
-            for c in range(cmin, cmax + 1):
-                if not seen[c]:
-                    continue
-                seen[c] = False
-                nst = _move(st, c, moves)
-                if nst == 0:
-                    continue
-                a, b = _child(text, sa, plo, hi, depth, c)
-                work += 1
-                plo = b
-                if a < b:
+            # a child per run value the state can move on (increasing), searched between the
+            # node's first and last suffix's values (the others are empty: not searched)
+            c0, c1 = cptr[st], cptr[st + 1]
+            work += c1 - c0
+            f = text[sa[lo] + depth]
+            last = text[sa[hi - 1] + depth]
+            if f == last:  # one child: the whole node
+                nst = table[st, cls[f]]
+                if nst != _DEAD:
                     new = _room(new, nn)
-                    new[nn, 0], new[nn, 1], new[nn, 2] = a, b, 0 if nst & done else nst
+                    new[nn, 0], new[nn, 1], new[nn, 2] = lo, hi, 0 if nst == _DONE else nst
                     nn += 1
+                continue
+            plo = lo
+            for q in range(c0, c1):
+                c = cand[q]
+                if c < f:
+                    continue
+                if c > last:
+                    break
+                if c == f:
+                    a = lo
+                else:
+                    a = _gallop(text, sa, plo, hi, depth, c - 1)  # the first suffix at or above c
+                    if a >= hi:
+                        break
+                    if text[sa[a] + depth] != c:
+                        plo = a
+                        continue
+                b = hi if c == last else _gallop(text, sa, a, hi, depth, c)
+                plo = b
+                nst = table[st, cls[c]]
+                new = _room(new, nn)
+                new[nn, 0], new[nn, 1], new[nn, 2] = a, b, 0 if nst == _DONE else nst
+                nn += 1
         # children the last run completed (state 0) or kept as they were (-1) are finished
         nl = 0
         for i in range(nn):
@@ -349,14 +432,15 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
         out = _room(out, nout)
         out[nout, 0], out[nout, 1] = live[i, 0], live[i, 1]
         nout += 1
-    out, nout = _scan(text, sa, small, ns, moves, E, out, nout, max_depth, SCAN_READS_PER_WORK * max_work)
+    out, nout = _scan(text, sa, small, ns, cls, table, out, nout, max_depth, SCAN_READS_PER_WORK * max_work)
     res = out[:nout]
     return res[np.argsort(res[:, 0])]
 
 
 def deep_ranges(text: np.ndarray, sa: np.ndarray, counts: np.ndarray, piece, j: int, *,
                 max_live: int = MAX_LIVE, max_depth: int = MAX_DEPTH, max_work: int = MAX_WORK,
-                scan_below: int = SCAN_BELOW, scan: bool = True) -> tuple[np.ndarray, np.ndarray] | None:
+                scan_below: int = SCAN_BELOW, scan: bool = True,
+                max_states: int = MAX_STATES) -> tuple[np.ndarray, np.ndarray] | None:
     """The deep anchors of boundary ``j`` of ``piece`` (``chain.Piece``) as suffix-array
     ranges ``(lo, hi)`` (int64 ``[k]`` each, sorted, disjoint; each inside one of the ranges
     of ``suffix.ranges((S_j, S_{j+1} - S_j))``), or None when the piece is not one this
@@ -370,7 +454,7 @@ def deep_ranges(text: np.ndarray, sa: np.ndarray, counts: np.ndarray, piece, j: 
     size = len(counts) - 1
     syms, ptr, unbounded = piece_tables(luts, maxs, size)
     rows = deep_walk(text, sa, np.asarray(counts, dtype=np.int64), luts, syms, ptr, unbounded, j,
-                     max_live, max_depth, max_work, scan_below, scan)
+                     max_live, max_depth, max_work, scan_below, scan, max_states)
     return np.ascontiguousarray(rows[:, 0]), np.ascontiguousarray(rows[:, 1])
 
 
@@ -538,6 +622,7 @@ def warm_up(kinds=None) -> None:
         for a in (text, sa, counts):
             a.flags.writeable = writable
         syms, ptr, unb = piece_tables(luts, np.array([-1, -1], dtype=np.int64), 2)
-        deep_walk(text, sa, counts, luts, syms, ptr, unb, 0, MAX_LIVE, MAX_DEPTH, MAX_WORK, SCAN_BELOW, True)
+        deep_walk(text, sa, counts, luts, syms, ptr, unb, 0, MAX_LIVE, MAX_DEPTH, MAX_WORK, SCAN_BELOW, True,
+                  MAX_STATES)
         # (the anchors' own passes are suffix.occurrence_rows and walk.split_keys, warmed by
         # suffix.warm_up and walk.warm_up)
