@@ -23,7 +23,7 @@ from .format import IndexFiles, IndexFormatError, check_key_bounds, read_index
 from .query import QueryLimitError, ast, compile_query
 from .query.chain import starts_from_index
 from .query.sets import as_bitmap, intersect_hits
-from .suffix import LEN_CAP, MAX_STATES, keep_members, occurrence_rows, runs_fitting, unique_ids
+from .suffix import LEN_CAP, MAX_STATES, joined_rows, keep_members, occurrence_rows, runs_fitting, unique_ids
 from .suffix import warm_up as suffix_warm_up
 
 #: limits every query runs under (the server may pass a smaller time budget)
@@ -295,6 +295,26 @@ class IndexSource:
             return occurrence_rows(sa, run_len, sa_motion, lo, hi, least, most, LEN_CAP,
                                    no_flags if mask is None else mask, no_flags if mark is None else mark, packed)
 
+        n_motions = len(self._offsets) - 1
+
+        def joined(factors, bounds, order) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            # several factors' occurrences in the motions holding all of them, in one
+            # compiled call (``suffix.joined_rows``): each factor's ranges and run bounds
+            lo, hi, rp, least, most, bp = [], [], [0], [], [], [0]
+            for f, b in zip(factors, bounds):
+                for a, z in ranges(f):
+                    lo.append(a)
+                    hi.append(z)
+                rp.append(len(lo))
+                if b is not None:
+                    least.extend(b[0].tolist())
+                    most.extend(b[1].tolist())
+                bp.append(len(least))
+            i64 = np.int64
+            return joined_rows(sa, run_len, sa_motion, np.array(lo, dtype=i64), np.array(hi, dtype=i64),
+                               np.array(rp, dtype=i64), np.array(least, dtype=i64), np.array(most, dtype=i64),
+                               np.array(bp, dtype=i64), np.array(order, dtype=i64), n_motions, LEN_CAP)
+
         try:
             # the run text and run offsets are the suffix index's own (memory-mapped, shared
             # by every process); only the run starts are built here
@@ -304,7 +324,8 @@ class IndexSource:
                 run_offsets=np.asarray(suffix.run_offsets).view(np.ndarray),
                 run_len=np.asarray(suffix.run_len).view(np.ndarray),
                 anchors=anchors, anchor_count=lambda factor: sum(b - a for a, b in ranges(factor)),
-                occurrences=occurrences, occurrence_rows=rows, deep=DeepAnchors(suffix))
+                occurrences=occurrences, occurrence_rows=rows, joined_rows=joined,
+                deep=DeepAnchors(suffix))
         except ValueError as exc:
             raise MotionkeysError(f"key {key!r}: the index's run text does not match its symbols ({exc}); "
                                   "rebuild it") from None
@@ -516,6 +537,7 @@ class Index:
             sx = self.files.keys[k].suffix
             for a in (sx.text, sx.sa, sx.lcp, sx.sa_motion, sx.run_len):
                 _touch(a)
+            sx.grams  # noqa: B018 - the two- and three-run factors' ranges (a few ms per key)
             self.source.ensure_sound(k)  # a damaged key refuses the index here, before any query
             self.source.run_arrays(k)
             self.source.key_text(k)

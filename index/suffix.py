@@ -47,6 +47,10 @@ MAX_STATES = 64
 LEN_CAP = 255
 #: suffixes a keyframe lookup checks run lengths for, at most
 LENGTH_CHECK_MAX = 8192
+#: alphabets up to these sizes get a table of every two-run (three-run) factor's suffix range
+#: (``KeySuffixIndex.grams``: (size + 1) * size**(g - 1) int64 each, a few ms to build)
+GRAM2_MAX_SIZE = 64
+GRAM3_MAX_SIZE = 16
 
 
 def text_dtype(alphabet_size: int) -> np.dtype:
@@ -208,8 +212,32 @@ class KeySuffixIndex:
         returns those nodes: every match passes through one of them, so the answer stays a
         superset (it just filters on a prefix of the factor).
         """
+        exact = _run_symbols(factor, len(self.counts) - 1)
+        if exact is not None:
+            # one run per element (single values, neighbours different): one range, its
+            # first two or three runs read from ``grams``, the rest by binary search
+            if exact == ():
+                return []
+            b2, b3 = self.grams
+            lo, hi = _exact_range(self._text_view, self._sa_view, self._counts_view, b2, b3,
+                                  np.array(exact, dtype=np.int64))
+            return [(lo, hi)] if lo < hi else []
         lo, hi, _, _, fin = self._walk_nodes(factor, max_states)
         return _merge(list(zip(lo[fin].tolist(), hi[fin].tolist())))
+
+    @cached_property
+    def grams(self) -> tuple[np.ndarray, np.ndarray]:
+        """(b2, b3): the suffix ranges of every factor of two and of three runs, the trie's
+        first levels after the root (``counts``), so that a lookup of a factor of single
+        values starts that deep (``ranges``). b2 int64 ``[size * (size + 1)]``: the suffixes
+        starting with runs ``(a, b)`` are ``b2[a * (size + 1) + b]`` up to the next entry
+        (``b = size``: where ``a`` followed by its motion's separator begins); b3 the same for
+        ``(a, b, c)`` at ``(a * size + b) * (size + 1) + c``. Empty above ``GRAM2_MAX_SIZE`` /
+        ``GRAM3_MAX_SIZE`` symbols. Built on first use (``Index.warm``) by binary searches:
+        ~1-4 ms per key at 350 h."""
+        size = len(self.counts) - 1
+        g = 3 if size <= GRAM3_MAX_SIZE else 2 if size <= GRAM2_MAX_SIZE else 1
+        return _gram_bounds(self._text_view, self._sa_view, self._counts_view, size, g)
 
     def _walk(self, factor, max_states: int) -> list[tuple[int, int, tuple]]:
         """The trie walk behind ``ranges``: finished nodes ``(lo, hi, counts)``, where
@@ -421,6 +449,84 @@ def _trie_walk(text, sa, counts, syms, ptr, max_states):  # pragma: no cover - c
     return node[:n, 0].copy(), node[:n, 1].copy(), node[:n, 2].copy(), node[:n, 3].copy(), fin[:nf]
 
 
+def _run_symbols(factor, size: int) -> tuple | None:
+    """The factor's symbols when every set of it is one symbol and neighbours differ (each
+    element is then exactly one run of the text: a plain pattern of runs), ``()`` when some
+    symbol lies outside the alphabet (it occurs nowhere); else None (the trie walk's case)."""
+    out = []
+    prev = -1
+    for st in factor:
+        if len(st) != 1:
+            return None
+        (c,) = st
+        if c == prev:
+            return None
+        prev = c
+        out.append(c)
+    if len(out) < 2:
+        return None
+    return tuple(out) if all(0 <= c < size for c in out) else ()
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _lower(text, sa, a, b, depth, c):  # pragma: no cover - compiled
+    """The first suffix of ``sa[a:b]`` (sorted at ``depth``) whose run at ``depth`` is >= c."""
+    while a < b:
+        h = (a + b) >> 1
+        if text[sa[h] + depth] < c:
+            a = h + 1
+        else:
+            b = h
+    return a
+
+
+@njit(cache=True, nogil=True)
+def _gram_bounds(text, sa, counts, size, g):  # pragma: no cover - compiled
+    """``KeySuffixIndex.grams`` for levels up to ``g`` (2 or 3; 1: none)."""
+    b2 = np.zeros(size * (size + 1) if g >= 2 else 0, dtype=np.int64)
+    b3 = np.zeros(size * size * (size + 1) if g >= 3 else 0, dtype=np.int64)
+    if g < 2:
+        return b2, b3
+    for a in range(size):
+        lo, hi = counts[a], counts[a + 1]
+        for b in range(size + 1):
+            lo = _lower(text, sa, lo, hi, 1, b)
+            b2[a * (size + 1) + b] = lo
+    if g < 3:
+        return b2, b3
+    for a in range(size):
+        for b in range(size):
+            i = a * (size + 1) + b
+            lo, hi = b2[i], b2[i + 1]
+            for c in range(size + 1):
+                lo = _lower(text, sa, lo, hi, 2, c)
+                b3[(a * size + b) * (size + 1) + c] = lo
+    return b2, b3
+
+
+@njit(cache=True, nogil=True)
+def _exact_range(text, sa, counts, b2, b3, syms):  # pragma: no cover - compiled
+    """The suffix range ``(lo, hi)`` of the runs ``syms`` (each inside the alphabet, at least
+    two, neighbours different): its first two or three runs' range from the tables
+    (``_gram_bounds``; the counts without them), then two binary searches per further run."""
+    size = counts.shape[0] - 1
+    k = syms.shape[0]
+    if b3.shape[0] > 0 and k >= 3:
+        i = (syms[0] * size + syms[1]) * (size + 1) + syms[2]
+        lo, hi, d = b3[i], b3[i + 1], 3
+    elif b2.shape[0] > 0:
+        i = syms[0] * (size + 1) + syms[1]
+        lo, hi, d = b2[i], b2[i + 1], 2
+    else:
+        lo, hi, d = counts[syms[0]], counts[syms[0] + 1], 1
+    while d < k and lo < hi:
+        c = syms[d]
+        lo = _lower(text, sa, lo, hi, d, c)
+        hi = _lower(text, sa, lo, hi, d, c + 1)
+        d += 1
+    return lo, hi
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _runs_fit(p, run_len, least, most, cap):  # pragma: no cover - compiled
     """Whether the runs from run position ``p`` can hold ``least[i]``..``most[i]`` keyframes
@@ -505,6 +611,71 @@ def occurrence_rows(sa, run_len, sa_motion, lo, hi, least, most, cap, mask, mark
     return out[:k]
 
 
+@njit(cache=True, nogil=True)
+def joined_rows(sa, run_len, sa_motion, lo, hi, rp, least, most, bp, order, n_motions, cap):  # pragma: no cover - compiled
+    """The occurrences of several run factors (a chain's pieces, ``chain.joined_keys``) in
+    the motions that hold all of them: factor ``i``'s ranges are ``sa[lo[r]:hi[r]]`` for ``r``
+    in ``rp[i]:rp[i + 1]``, its run bounds ``least``/``most`` ``[bp[i]:bp[i + 1]]`` (empty:
+    any; see ``occurrence_rows``). The factors are listed in ``order`` (rarest first), each
+    only in the motions every factor before it was found in (a byte per motion: how many
+    factors were found there so far, so at most 254 factors), then the earlier lists are cut
+    to the motions holding every factor (the last list's all are).
+
+    Returns (factor 0's ``position << 32 | motion`` keys, int64; the other factors' positions,
+    int32 (below 2^31), factor after factor; their bounds ``[F + 1]``, factor ``i``'s at
+    ``ob[i]:ob[i + 1]``, empty for factor 0), each factor's in suffix order (unsorted)."""
+    F = rp.shape[0] - 1
+    stamp = np.zeros(n_motions, dtype=np.uint8)
+    total = 0
+    for r in range(lo.shape[0]):
+        total += hi[r] - lo[r]
+    found = np.empty(total, dtype=np.int64)  # every list's keys, in ``order``
+    fp = np.zeros(F + 1, dtype=np.int64)
+    ob = np.zeros(F + 1, dtype=np.int64)
+    k = 0
+    for t in range(F):
+        i = order[t]
+        lb, mb = least[bp[i]:bp[i + 1]], most[bp[i]:bp[i + 1]]
+        bounded = lb.shape[0] > 0
+        for r in range(rp[i], rp[i + 1]):
+            for x in range(lo[r], hi[r]):
+                m = np.int64(sa_motion[x])
+                if stamp[m] < t:  # (>= t: found by every factor before; t + 1: by this one too)
+                    continue
+                q = np.int64(sa[x])
+                if bounded and not _runs_fit(q, run_len, lb, mb, cap):
+                    continue
+                found[k] = (q << 32) | m
+                stamp[m] = t + 1
+                k += 1
+        fp[t + 1] = k
+        if k == fp[t]:  # none: no motion holds every factor
+            return found[:0], np.zeros(0, dtype=np.int32), ob
+    rank = np.empty(F, dtype=np.int64)  # where each factor comes in ``order``
+    for t in range(F):
+        rank[order[t]] = t
+    t0 = rank[0]
+    key = np.empty(fp[t0 + 1] - fp[t0], dtype=np.int64)
+    pos = np.empty(k - key.shape[0], dtype=np.int32)
+    n = 0
+    for i in range(F):  # the lists, factor after factor, in the motions holding every factor
+        t = rank[i]
+        last = t == F - 1
+        for x in range(fp[t], fp[t + 1]):
+            if last or stamp[found[x] & 0xFFFFFFFF] == F:
+                if i == 0:
+                    key[n] = found[x]
+                else:
+                    pos[n] = found[x] >> 32
+                n += 1
+        if i == 0:
+            key = key[:n]
+            n = 0
+        else:
+            ob[i + 1] = n
+    return key, pos[:n], ob
+
+
 def warm_up(kinds=None) -> None:
     """Compile (or load the cached compilation of) the trie walk for the text types asked
     for: ``kinds`` holds ``(text dtype, writable)`` pairs (default: uint8 and uint16, writable
@@ -519,6 +690,8 @@ def warm_up(kinds=None) -> None:
         for a in (text, sa, counts):
             a.flags.writeable = writable
         _trie_walk(text, sa, counts, np.zeros(2, dtype=np.int64), np.array([0, 1, 2], dtype=np.int64), 64)
+        b2, b3 = _gram_bounds(text, sa, counts, 1, 3)
+        _exact_range(text, sa, counts, b2, b3, np.zeros(2, dtype=np.int64))
         run_len = np.zeros(2, dtype=np.uint8)
         run_len.flags.writeable = writable
         for mdt in (np.uint16, np.uint32):  # motions per suffix: uint16 below 65,536 motions
@@ -530,6 +703,9 @@ def warm_up(kinds=None) -> None:
             none, flags = np.zeros(0, dtype=np.int64), np.zeros(1, dtype=np.bool_)
             for packed in (True, False):
                 occurrence_rows(sa, run_len, sa_motion, one - 1, one, none, none, LEN_CAP, flags, flags, packed)
+            two = np.array([0, 1, 2], dtype=np.int64)
+            joined_rows(sa, run_len, sa_motion, np.zeros(2, dtype=np.int64), np.ones(2, dtype=np.int64), two, one,
+                        one, np.array([0, 1, 1], dtype=np.int64), two[:2], 1, LEN_CAP)
 
 
 def _merge(ranges: list[tuple[int, int]]) -> list[tuple[int, int]]:

@@ -43,7 +43,8 @@ from index.query.errors import QueryLimitError, QueryTimeout
 from index.query.regexgen import split_at_gaps
 from index.query.sets import sorted_unique
 from index.query.walk import (anchor_walk, greedy_rows, marked_keys, marked_runs, motion_of, plain_chain,
-                              run_keyframes, run_starts, scan_single_piece, set_runs, single_piece, split_keys, walk_rows)
+                              run_keyframes, run_starts, runs_chain, scan_single_piece, set_runs, single_piece,
+                              split_keys, walk_rows)
 
 #: score weights: the same as compile.py's (imported there from here would be circular)
 GAP_WEIGHT = 0.5
@@ -201,6 +202,22 @@ class ChainSpec:
         return not self.before and not self.after and all(p.plain for p in self.pieces)
 
     @functools.cached_property
+    def whole_runs(self) -> np.ndarray | None:
+        """int64 ``[P]``: each piece's runs, when every element is one unbounded run of one
+        value with no tolerance measured (``v+``) and a piece's neighbouring values differ
+        (``3+ 0+ 7+ _* 0+ 3+ 0+``): then each element is one whole run of its piece's run
+        factor's occurrence (``walk.runs_chain``); else None."""
+        if not self.plain:
+            return None
+        for p in self.pieces:
+            prev = None
+            for e in p.elements:
+                if e.min != 1 or e.max is not None or e.tol is not None or len(e.symbols) != 1 or e.symbols == prev:
+                    return None
+                prev = e.symbols
+        return np.array([len(p.elements) for p in self.pieces], dtype=np.int64)
+
+    @functools.cached_property
     def chain_kernel(self) -> tuple:
         """Every piece's ``kernel`` and ``tol_eps`` concatenated, the pieces' element bounds and
         gap minimums: ``walk.plain_chain``'s arguments (made on first use)."""
@@ -339,6 +356,10 @@ class RunArrays:
     anchor_count: Callable | None = None
     occurrences: Callable | None = None
     occurrence_rows: Callable | None = None
+    #: optional ``(factors, bounds, order) -> (key, positions, bounds)``: several factors'
+    #: occurrences in the motions holding all of them (``suffix.joined_rows``, with its
+    #: ``rp``/``bp`` made from each factor's trie ranges and ``Piece.run_bounds``)
+    joined_rows: Callable | None = None
     #: optional ``index.query.deep.DeepAnchors`` of the key's suffix index: a piece's stretch
     #: starts from the suffix array descended along the piece (``_anchored_starts``)
     deep: object | None = None
@@ -527,16 +548,30 @@ def joined_starts(spec: ChainSpec, ra: RunArrays) -> tuple:
     pieces' runs where each can start (their factors' occurrences, sorted per piece, one int64
     array), and the bounds of each piece's share of it (``walk.plain_chain``'s ``occ``/``ob``:
     piece ``i``'s at ``ob[i]:ob[i + 1]``, empty for the first)), all cut to the motions that
-    hold every piece: a match needs each of them, so no occurrence elsewhere is ever reached.
+    hold every piece (``joined_keys``)."""
+    key, occ, ob = joined_keys(spec, ra)
+    return (*_keyed_starts(spec.pieces[0], ra, key, True, spec.before, True), occ.astype(np.int64), ob)
+
+
+def joined_keys(spec: ChainSpec, ra: RunArrays) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``joined_starts``' lists with the first piece's occurrences as they are listed:
+    (its sorted ``run << 32 | motion`` keys, occ (int32), ob). A match needs every piece, so
+    no occurrence in a motion without all of them is ever reached.
 
     Each piece's occurrences are listed in the motions that hold the pieces listed before it,
     rarest factor first (``RunArrays.anchor_count``, memoised with the trie ranges), so the
     last list's motions are those holding every piece; the earlier lists are then cut to
-    them (``walk.marked_keys``) and only what survives is sorted (a later piece's runs as
-    int32: twice as fast)."""
+    them and only what survives is sorted (a later piece's runs as int32: twice as fast). One
+    compiled call where the run arrays have ``joined_rows`` (``suffix.joined_rows``)."""
     pieces = spec.pieces
-    n_m = len(ra.offsets) - 1
     order = sorted(range(len(pieces)), key=lambda i: ra.anchor_count(pieces[i].run_factor))
+    if ra.joined_rows is not None and len(pieces) < 255:
+        key, occ, ob = ra.joined_rows([p.run_factor for p in pieces], [p.run_bounds for p in pieces], order)
+        key.sort()  # (run order, and so motion order)
+        for i in range(1, len(pieces)):
+            occ[ob[i]:ob[i + 1]].sort()
+        return key, occ, ob
+    n_m = len(ra.offsets) - 1
     keys: list = [None] * len(pieces)
     mask = None
     for i in order:
@@ -548,22 +583,25 @@ def joined_starts(spec: ChainSpec, ra: RunArrays) -> tuple:
     last = order[-1]
     ob = np.zeros(len(pieces) + 1, dtype=np.int64)
     if any(k is None or not len(k) for k in keys):  # some piece occurs in none of the others' motions
-        return _NO_RUNS, _NO_RUNS, _NO_RUNS, _NO_RUNS, ob
+        return _NO_RUNS, _NO_RUNS.astype(np.int32), ob
     parts = []
     for i in range(1, len(pieces)):
         runs = (keys[i] >> 32).astype(np.int32) if i == last else marked_runs(keys[i], mask)
         runs.sort()
         parts.append(runs)
-    occ = (parts[0] if len(parts) == 1 else np.concatenate(parts)).astype(np.int64)
+    occ = parts[0] if len(parts) == 1 else np.concatenate(parts)
     ob[2:] = list(itertools.accumulate(len(x) for x in parts))
     key = keys[0] if last == 0 else marked_keys(keys[0], mask)
-    return (*_keyed_starts(pieces[0], ra, key, True, spec.before), occ, ob)
-
-
-def _keyed_starts(piece: Piece, ra: RunArrays, key: np.ndarray, first: bool, before: int) -> tuple:
-    """``piece_starts``' (keyframes, runs, motions) from the ``run << 32 | motion`` keys of its
-    run factor's occurrences (``_listed``; sorted here)."""
     key.sort()  # (run order, and so motion order)
+    return key, occ, ob
+
+
+def _keyed_starts(piece: Piece, ra: RunArrays, key: np.ndarray, first: bool, before: int,
+                  is_sorted: bool = False) -> tuple:
+    """``piece_starts``' (keyframes, runs, motions) from the ``run << 32 | motion`` keys of its
+    run factor's occurrences (``_listed``), sorted here unless ``is_sorted``."""
+    if not is_sorted:
+        key.sort()  # (run order, and so motion order)
     pos, runs, mo = split_keys(key, ra.start, ra.sym, _NO_LUT)
     if piece.elements[0].unbounded:
         return pos, runs, mo
@@ -716,6 +754,11 @@ def match_chain(spec: ChainSpec, ra: RunArrays, motions: np.ndarray, key: str = 
         lo = runs = m_of = np.zeros(0, dtype=np.int64)
     else:
         if motions is None and len(spec.pieces) > 1:
+            if spec.whole_runs is not None:
+                # every element one run of one value: matched from the occurrences alone
+                out = _match_runs_chain(spec, ra, *joined_keys(spec, ra))
+                check_time()
+                return out
             lo, runs, m_of, *joined = joined_starts(spec, ra)
         else:
             lo, runs, m_of = piece_starts(spec.pieces[0], ra, motions, None, True, spec.before, nruns)
@@ -911,6 +954,32 @@ def _match_plain(piece: Piece, ra: RunArrays, lo: np.ndarray | None, runs: np.nd
     return ChainMatches(m, st, en, score, elements, [], [], (es, ee) if len(elements) == len(es) else None)
 
 
+def _match_runs_chain(spec: ChainSpec, ra: RunArrays, key: np.ndarray, occ: np.ndarray,
+                      ob: np.ndarray) -> ChainMatches:
+    """``_match_plain_chain`` of a chain whose every element is one whole run of one value
+    (``ChainSpec.whole_runs``), from its pieces' occurrences (``joined_keys``): the same rows,
+    scores and spans, in one compiled pass that reads only run starts (``walk.runs_chain``)."""
+    *_, gap_min = spec.chain_kernel
+    m, st, en, score, es, ee, gs, ge = runs_chain(ra.start, ra.offsets, key, spec.whole_runs, occ, ob, gap_min,
+                                                  GAP_WEIGHT)
+    return ChainMatches(m, st, en, score, _chain_elements(spec, es, ee, gs, ge), [], [])
+
+
+def _chain_elements(spec: ChainSpec, es, ee, gs, ge) -> list:
+    """The reported ``(path, starts, ends)`` of a plain chain's rows: each gap before its piece,
+    then the piece's elements (``walk.plain_chain``'s ``[E, k]`` and ``[P - 1, k]`` spans)."""
+    elements = []
+    k = 0
+    for i, piece in enumerate(spec.pieces):
+        if i and piece.gap_path is not None:
+            elements.append((piece.gap_path, gs[i - 1], ge[i - 1]))
+        for el in piece.elements:
+            if el.path is not None:
+                elements.append((el.path, es[k], ee[k]))
+            k += 1
+    return elements
+
+
 def _match_plain_chain(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.ndarray,
                        motion: np.ndarray, joined: list | None = None) -> ChainMatches:
     """``_match_block`` of a plain chain of several pieces (``ChainSpec.plain``): the pieces
@@ -924,16 +993,7 @@ def _match_plain_chain(spec: ChainSpec, ra: RunArrays, lo: np.ndarray, runs: np.
         ra.sym, ra.start, ra.symbols, ra.offsets, luts, mins, maxs, centers, eps, bounds, gap_min, occ, ob,
         np.asarray(lo, dtype=np.int64), np.asarray(runs, dtype=np.int64), np.asarray(motion, dtype=np.int64),
         GAP_WEIGHT, TOLERANCE_WEIGHT)
-    elements = []
-    k = 0
-    for i, piece in enumerate(spec.pieces):
-        if i and piece.gap_path is not None:
-            elements.append((piece.gap_path, gs[i - 1], ge[i - 1]))
-        for el in piece.elements:
-            if el.path is not None:
-                elements.append((el.path, es[k], ee[k]))
-            k += 1
-    return ChainMatches(m, st, en, score, elements, [], [])
+    return ChainMatches(m, st, en, score, _chain_elements(spec, es, ee, gs, ge), [], [])
 
 
 #: ``walk.split_keys``' "not walked back"

@@ -507,6 +507,141 @@ def plain_chain(sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol_
 
 
 @njit(cache=True, nogil=True)
+def runs_chain(start, offsets, key, runs, occ, ob, gap_min, gap_weight):  # pragma: no cover - compiled
+    """``plain_chain`` for a chain whose every element is one run of one value (``v+``, each
+    piece's values all different from their neighbours: ``chain.ChainSpec.whole_runs``),
+    started from its pieces' run factor occurrences: the same rows, scores and spans.
+
+    Such a piece matches at every occurrence of its run factor and nowhere else, element
+    ``e`` taking run ``e`` of the occurrence whole (the occurrence's values are the elements'
+    and each run ends where the value changes), so no run value is read: the spans are run
+    starts. key: the first piece's occurrences, sorted ``run << 32 | motion``; runs: int64
+    ``[P]`` each piece's runs; occ/ob: the later pieces' occurrence runs (int32), sorted per
+    piece (``plain_chain``'s; ``chain.joined_keys``). A later piece goes at its first occurrence at or after the run
+    holding the previous piece's end plus its gap (from there if inside it); rule 1 and the
+    score are ``plain_chain``'s (no tolerance measured)."""
+    n = key.shape[0]
+    P = runs.shape[0]
+    E = 0
+    for j in range(P):
+        E += runs[j]
+    motion = np.empty(n, dtype=np.int64)
+    st = np.empty(n, dtype=np.int64)
+    en = np.empty(n, dtype=np.int64)
+    score = np.empty(n, dtype=np.float64)
+    es = np.empty((E, n), dtype=np.int64)
+    ee = np.empty((E, n), dtype=np.int64)
+    gs = np.empty((max(P - 1, 0), n), dtype=np.int64)
+    ge = np.empty((max(P - 1, 0), n), dtype=np.int64)
+    fail = np.empty(P, dtype=np.int64)  # per later piece, in this motion: from where it failed
+    ptr = np.empty(P, dtype=np.int64)  # per later piece: where its merge left off
+    where = np.empty(P, dtype=np.int64)  # per piece of this row: its occurrence's first run
+    qs = np.empty(P, dtype=np.int64)  # and its first keyframe
+    for j in range(P):
+        ptr[j] = ob[j]
+    # the run starts the rows read, touched first in independent loads (the memory system
+    # serves many at once; in the row loop each waits on the last)
+    touched = 0
+    for i in range(n):
+        touched += start[key[i] >> 32] + offsets[(key[i] & 0xFFFFFFFF) + 1]
+    if P > 1:
+        for a in range(ob[1], ob[P]):
+            touched += start[occ[a]]
+    if touched < 0:
+        n = 0
+    k = 0
+    cur_m = -1
+    prev_end = -1
+    k0 = runs[0]
+    for i in range(n):
+        r = key[i] >> 32
+        m = key[i] & 0xFFFFFFFF
+        if m != cur_m:
+            cur_m = m
+            prev_end = -1
+            for j in range(P):
+                fail[j] = offsets[m + 1] + 1
+        lo = np.int64(start[r])
+        if lo < prev_end and start[r + 1] - 1 < prev_end:
+            continue  # rule 1: every start of its first run lies inside the previous match
+        mend = offsets[m + 1]
+        where[0] = r
+        qs[0] = lo
+        p = np.int64(start[r + k0])
+        rr = r + k0  # the run after the piece (its end keyframe's run)
+        ok = True
+        gaps = 0
+        for j in range(1, P):
+            x = p + gap_min[j]
+            if x >= fail[j] or x >= mend:
+                ok = False
+                break
+            while start[rr + 1] <= x:  # the run holding x (a separator starts at mend > x)
+                rr += 1
+            a = ptr[j]
+            if a > ob[j] and occ[a - 1] >= rr:  # (behind: a binary search from the start)
+                a, b = ob[j], a
+                while a < b:
+                    mid = (a + b) >> 1
+                    if occ[mid] < rr:
+                        a = mid + 1
+                    else:
+                        b = mid
+            while a < ob[j + 1] and occ[a] < rr:
+                a += 1
+            ptr[j] = a
+            if a == ob[j + 1] or start[occ[a]] >= mend:  # (none left in this motion)
+                fail[j] = x
+                ok = False
+                break
+            ro = occ[a]
+            q = np.int64(start[ro])
+            if q < x:
+                q = x
+            where[j] = ro
+            qs[j] = q
+            gaps += q - p
+            p = np.int64(start[ro + runs[j]])
+            rr = ro + runs[j]
+        if not ok:
+            continue
+        # rule 1, as ``plain_chain``: the first element's interval of starts is its run's
+        hi = np.int64(start[r + 1]) - 1
+        q0 = lo
+        if lo < prev_end:
+            if hi < prev_end:
+                continue
+            q0 = prev_end
+            qs[0] = q0
+        prev_end = p
+        tol = 0.0
+        penalty = gap_weight * gaps + tol * 0.5 + 0.0
+        sc = 1.0 - penalty / (p - q0)
+        score[k] = sc if sc > 0.0 else 0.0
+        base = offsets[m]
+        motion[k] = m
+        st[k] = q0 - base
+        en[k] = p - 1 - base
+        e = 0
+        for j in range(P):
+            w = where[j]
+            for t in range(runs[j]):
+                es[e, k] = (qs[j] if t == 0 else np.int64(start[w + t])) - base
+                ee[e, k] = np.int64(start[w + t + 1]) - base - 1
+                e += 1
+            if j:
+                prev = np.int64(start[where[j - 1] + runs[j - 1]])
+                if qs[j] > prev:
+                    gs[j - 1, k] = prev - base
+                    ge[j - 1, k] = qs[j] - base - 1
+                else:
+                    gs[j - 1, k] = -1
+                    ge[j - 1, k] = -1
+        k += 1
+    return motion[:k], st[:k], en[:k], score[:k], es[:, :k], ee[:, :k], gs[:, :k], ge[:, :k]
+
+
+@njit(cache=True, nogil=True)
 def set_runs(run_offsets, sym, start, lut, motions, unbounded):  # pragma: no cover - compiled
     """The places where a piece whose first element has the set ``lut`` can start, in the
     runs of ``motions`` (sorted int64): with ``unbounded`` the first run of every stretch of
@@ -798,6 +933,8 @@ def warm_up(kinds=None) -> None:
         bounds = np.array([0, 1], dtype=np.int64)
         plain_chain(sym, start, symbols, offsets, luts, one + 1, one - 1, one - 1, np.zeros(1), bounds, one, one,
                     one[:0], one, one, one, 0.5, 0.5)
+        for st in (start, start.astype(np.int64)):  # run starts: int32 below 2^31 keyframes
+            runs_chain(st, offsets, one[:0], one, np.zeros(1, dtype=np.int32), bounds, one, 0.5)
         for unbounded in (True, False):
             set_runs(run_offsets, sym, start, luts[0], one, unbounded)
         scan_single_piece(run_offsets, sym, start, symbols, offsets, luts, one + 1, one - 1, one - 1, np.zeros(1), one,
