@@ -341,12 +341,20 @@ def _atom_text(key: str, lows: list[int], highs: list[int], alphabet: Alphabet, 
                still_mirror: str | None, label: str) -> str:
     """:func:`build_atom`'s text from its window's segments (their value bands
     ``lows[i]..highs[i]``; ``tol`` 0 for a categorical key)."""
-    runs = [_format_band(lo, hi, alphabet, tol) for lo, hi in zip(lows, highs)]
+    names = alphabet.names
+    if names is not None:  # (a single name inside the names, most categorical segments: its name)
+        n = len(names)
+        runs = [names[lo] + "+" if lo == hi and 0 <= lo < n else _format_band(lo, hi, alphabet, tol)
+                for lo, hi in zip(lows, highs)]
+    elif tol > 0 and alphabet.size > 1:  # (a numeric key's band around its centre)
+        runs = [f"({(lo + hi) // 2}~{tol})+" for lo, hi in zip(lows, highs)]
+    else:
+        runs = [_format_band(lo, hi, alphabet, tol) for lo, hi in zip(lows, highs)]
     if still_mirror is not None:
         runs[len(runs) // 2] += f" ${label}"
     body = " ".join(runs)
     # the language allows at most MAX_EDITS, and fewer than the pattern's minimum length
-    k = min(int(math.floor(params.edits * len(runs))), MAX_EDITS, len(runs) - 1)
+    k = min(int(math.floor(params.edits * len(runs))), MAX_EDITS, len(runs) - 1) if params.edits else 0
     if params.open_ends or params.combine == "soft" or still_mirror is not None:
         body = f"_* {body} _*"
     atom = f"{key}: {body}" + (f" ~{k}" if k > 0 else "")
