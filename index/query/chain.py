@@ -267,50 +267,103 @@ def chain_spec(items: list, sets: dict, size: int, before: int, after: int) -> C
     """The chain form of an atom's core (``items``: (path, node) of its top level, as
     ``CompiledAtomic._top_items``), or None when the core is not a chain. Unbounded gaps
     and bounded gaps next to them merge into one gap (``regexgen.split_at_gaps``, as the
-    plain matcher's pieces). (Each piece's tables are filled as its elements are read, and
-    the piece is made from them (``Piece.made``): a query's chain is built on its first
-    use, ~3 us per element.)"""
+    plain matcher's pieces).
+
+    Built in one pass over the elements (a query's chain is made on its first use): one
+    table for every element (``[E, lut_width]``, each piece's a block of its rows) and one
+    array of the integer rows, filled as the elements are read, so ``ChainSpec.chain_kernel``
+    is those arrays as they are; each piece's ``run_factor`` (and ``run_bounds`` when every
+    element is ``v+``) and the chain's ``whole_runs`` are worked out on the way, as their
+    properties would (``Piece.made``, ``ChainSpec.made``)."""
     pieces, gaps = split_at_gaps(items)
-    out = []
     width = lut_width(size)
-    Tol = ast.Tolerance
-    for chunk, (gmin, gpath) in zip(pieces, gaps):
+    E = 0
+    for chunk in pieces:
         if not chunk:
             return None
-        n = len(chunk)
-        luts = np.zeros((n, width), dtype=bool)  # one table per piece, a row per element
-        rows: list = []
-        cols: list = []
-        ints: list = [0] * (3 * n)  # mins, maxs, centers
-        eps = [0.0] * n
-        els = []
-        plain = True
-        for i, (path, node) in enumerate(chunk):
+        E += len(chunk)
+    luts = np.zeros((E, width), dtype=bool)  # one row per element, piece after piece
+    flat = luts.reshape(-1)
+    ints: list = [0] * (3 * E)  # mins, maxs, centers
+    eps = [0.0] * E
+    Tol = ast.Tolerance
+    shaped = []  # per piece: its elements' (path, label, at, item, lo, hi, symbols)
+    g = 0
+    whole = True  # every element ``v+`` of one value, neighbours in a piece different
+    for chunk in pieces:
+        rows = []
+        prev = None
+        for path, node in chunk:
             shape = _shape(node)
             if shape is None:
                 return None
             label, at, item, lo, hi = shape
             sym = sets[id(item)]
-            k = len(cols)
-            cols.extend(x for x in sym if 0 <= x < size)
-            rows.extend([i] * (len(cols) - k))
-            tol = None
+            if type(sym) is not frozenset:
+                sym = frozenset(sym)
+            base = g * width
+            for x in sym:
+                if 0 <= x < size:
+                    flat[base + x] = True
             if type(item) is Tol and item.eps > 0:
-                tol = (item.center, item.eps)
-                ints[2 * n + i] = item.center
-                eps[i] = item.eps
+                ints[2 * E + g] = item.center
+                eps[g] = item.eps
+                whole = False
             else:
-                ints[2 * n + i] = -1
-            ints[i] = lo
-            ints[n + i] = -1 if hi is None else hi
+                ints[2 * E + g] = -1
+            ints[g] = lo
+            ints[E + g] = -1 if hi is None else hi
+            if whole and (lo != 1 or hi is not None or len(sym) != 1 or sym == prev or label is not None or at):
+                whole = False
+            prev = sym
+            rows.append((path, label, at, item, lo, hi, sym))
+            g += 1
+        shaped.append(rows)
+    ints_a = np.array(ints, dtype=np.int64).reshape(3, E)
+    eps_a = np.array(eps, dtype=np.float64)
+    out = []
+    b0 = 0
+    lut_rows = list(luts)  # (each element's row of the table, made at once)
+    for rows, (gmin, gpath) in zip(shaped, gaps):
+        b1 = b0 + len(rows)
+        els = []
+        plain = True
+        vals: list | None = []  # the run factor's values (None: not single values)
+        free = True  # every element ``v+`` (then no run bounds)
+        for i, (path, label, at, item, lo, hi, sym) in enumerate(rows):
+            tol = (item.center, item.eps) if eps[b0 + i] > 0 else None
             if label is not None or at:
                 plain = False
-            els.append(Element(luts[i], sym if type(sym) is frozenset else frozenset(sym), lo, hi, path or None,
-                               tol, label, tuple(at)))
-        luts[rows, cols] = True  # (every element's symbols at once: one assignment per piece)
-        out.append(Piece.made(tuple(els), gmin, gpath, luts, np.array(ints, dtype=np.int64).reshape(3, n),
-                              np.array(eps, dtype=np.float64), plain))
-    return ChainSpec(tuple(out), before, after, size)
+            if lo != 1 or hi is not None:
+                free = False
+            if vals is not None:
+                if len(sym) != 1:
+                    vals = None
+                elif not vals or vals[-1] != sym:
+                    vals.append(sym)
+            els.append(Element(lut_rows[b0 + i], sym, lo, hi, path or None, tol, label, tuple(at)))
+        whole_chain = len(shaped) == 1
+        piece = Piece.made(tuple(els), gmin, gpath, luts if whole_chain else luts[b0:b1],
+                           ints_a if whole_chain else ints_a[:, b0:b1].copy(),  # (each row contiguous)
+                           eps_a if whole_chain else eps_a[b0:b1], plain)
+        if vals is not None:
+            piece.__dict__["run_factor"] = tuple(vals)
+            if free and len(vals) == len(rows):
+                # (``run_bounds``: a run per element, "at least one keyframe" says nothing more)
+                piece.__dict__["run_bounds"] = None
+        out.append(piece)
+        b0 = b1
+    spec = ChainSpec(tuple(out), before, after, size)
+    # (``chain_kernel``'s concatenations are these arrays: the pieces' blocks, in order)
+    P = len(shaped)
+    # (one array for the pieces' bounds, gap minimums and run counts: ``chain_kernel``'s
+    # and ``whole_runs``' are views of it)
+    lens = [len(r) for r in shaped]
+    small = np.array([0, *itertools.accumulate(lens), *(gm for gm, _ in gaps), *lens], dtype=np.int64)
+    spec.__dict__["chain_kernel"] = (luts, ints_a[0], ints_a[1], ints_a[2], eps_a, small[:P + 1],
+                                     small[P + 1:2 * P + 1])
+    spec.__dict__["whole_runs"] = small[2 * P + 1:] if whole and not before and not after else None
+    return spec
 
 
 @dataclass
