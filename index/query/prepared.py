@@ -30,7 +30,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from index.fuse import _round6_rows
+from index.fuse import _round6
 from index.query.chain import ANCHOR_MIN_RUNS, GAP_WEIGHT, TOLERANCE_WEIGHT, ChainMatches, lut_width
 from index.query.errors import QueryTimeout
 from index.query.evaluate import CHAIN_MIN_MOTIONS_ALONE, MAX_RESULTS, _ChainHits, chain_motion_best
@@ -104,7 +104,7 @@ def _scan_best(run_offsets, sym, start, symbols, offsets, spec, width, gap_weigh
     from the first run of every stretch of the first element's set, ``walk.set_runs``, the
     walk, rule 1, the score and the element spans of ``walk.single_piece``), then each
     motion's best match (``walk.best_per_motion``, on the scores rounded as numpy's
-    ``round(6)``) and those scores rounded as Python rounds (``fuse._round6_rows``).
+    ``round(6)``) and those scores rounded as Python rounds (``fuse.round_scores``).
 
     Written out for this shape (every element an unbounded run ``S+``, one piece, no
     labels or constraints): the stretch starts are walked as they are found, so none of
@@ -229,14 +229,19 @@ def _scan_best(run_offsets, sym, start, symbols, offsets, spec, width, gap_weigh
                 best[0, j] = i
                 nb = ni
         best[4, j] += rows[2, i] - rows[1, i] + 1
+    ok = True
     for j in range(g):
         b = best[0, j]
         best[1, j] = rows[0, b]
         best[2, j] = rows[1, b]
         best[3, j] = rows[2, b]
-        top[j] = score[b]
-    rounded, ok = _round6_rows(top)
-    return rows, score, best, rounded, ok
+        # rounded as Python rounds (fuse.round_scores: 0 kept as it is, the rest by fuse._round6,
+        # inlined: a compiled call into another module's cache could outlive an edit of it)
+        top[j] = v = score[b]
+        if v != 0.0:
+            top[j], exact = _round6(v)
+            ok = ok and exact
+    return rows, score, best, top, ok
 
 
 class _AtomRef(NamedTuple):
