@@ -289,6 +289,10 @@ def _scan(text, sa, small, ns, cls, table, out, nout, max_depth, max_reads):  # 
     v0 = np.empty(total, dtype=text.dtype)
     for k in range(total):
         v0[k] = text[first[k]]
+    if out.shape[0] < nout + total:  # room for every suffix at once (no check per row kept)
+        grown = np.empty((nout + total, 2), dtype=out.dtype)
+        grown[:nout] = out[:nout]
+        out = grown
     k = 0
     for i in range(ns):
         state = small[i, 2]
@@ -307,7 +311,6 @@ def _scan(text, sa, small, ns, cls, table, out, nout, max_depth, max_reads):  # 
             if nout and out[nout - 1, 1] == x:
                 out[nout - 1, 1] = x + 1
             else:
-                out = _room(out, nout)
                 out[nout, 0], out[nout, 1] = x, x + 1
                 nout += 1
     return out, nout
