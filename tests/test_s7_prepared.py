@@ -15,7 +15,7 @@ from index import fuse
 from index.build import build_index
 from index.engine import SCAN_ALL_RUNS, open_index
 from index.fuse import AtomError, fuse_search, motion_keyframes
-from index.query import QueryTimeout, prepared
+from index.query import QueryTimeout, QueryValueError, prepared
 from keys.alphabet import Alphabet
 
 import test_engine as engine_tests  # noqa: E402  (its golden databases' maker)
@@ -36,7 +36,9 @@ def indexes(tmp_path_factory):
     for seed, motions, run_p, alph in ((21, 12, 0.6, golden.ALPHABETS), (22, 30, 0.3, golden.ALPHABETS),
                                        (23, 20, 0.8, WIDE)):
         db = golden.synthetic_database(seed, motions=motions, max_keyframes=30, run_p=run_p, alphabets=alph)
-        out.append(open_index(build_index(db, alph, tmp_path_factory.mktemp(f"s7p{seed}") / "idx")))
+        ix = open_index(build_index(db, alph, tmp_path_factory.mktemp(f"s7p{seed}") / "idx"))
+        ix.warm(freeze=False)  # (the general path's kernels too: a compile inside a query spends its budget)
+        out.append(ix)
     yield out
     for ix in out:
         ix.close()
@@ -85,7 +87,7 @@ def test_prepared_equals_general_motion_best(indexes, data, which):
     fn = _prepared(index)
     try:
         ref = index.motion_best(q)  # the general path (Index.motion_best compiles)
-    except Exception as exc:  # a bad value: the prepared path leaves it to the general one
+    except QueryValueError as exc:  # a bad value: the prepared path leaves it to the general one
         assert fn(q, None) is None, (q, exc)
         return
     got = fn(q, None)
@@ -236,3 +238,20 @@ def test_scan_kernel_equals_the_chain_matchers_kernels(seed, size, motions, run_
     assert ok and rows.tolist() == r_rows.tolist() and score.tolist() == r_score.tolist()
     assert best.tolist() == r_best.tolist() and rounded.tolist() == r_rounded
     assert rows.flags.c_contiguous and best.flags.c_contiguous
+
+
+def test_a_json_tree_or_a_long_text_takes_the_general_path(indexes):
+    index = indexes[0]
+    parts = fuse._prepared_parts(index)
+    tree = {"atom": {"key": "support", "pattern": "BF+"}}
+    assert fuse._prepared_best(parts, tree, None) is None
+    assert fuse._prepared_best(parts, "support: " + "BF+ RF+ " * 600 + "BF+", None) is None
+
+
+def test_motion_best_fn_of_an_index_takes_the_prepared_path(indexes, monkeypatch):
+    index = indexes[2]
+    best = fuse.motion_best_fn(index)
+    q = "support: BF+ RF+"
+    ref = index.motion_best(q)
+    monkeypatch.setattr(type(index), "motion_best", lambda *a, **k: pytest.fail("asked the general path"))
+    _equal_best(best(q, None), ref)
