@@ -243,3 +243,35 @@ def test_warm_compiles_the_new_kernels(dbs):
         assert ix.search(q, limit=10).total >= 0
     assert [len(k.signatures) for k in kernels] == before
     assert all(k.signatures for k in kernels[:1] + kernels[3:])
+
+
+_rank_rows = st.lists(st.tuples(st.sampled_from([0.0, -0.0, 0.125, 0.5, 0.5, 1.0, 0.333333]), st.integers(0, 3),
+                                st.integers(0, 6), st.integers(0, 4)), max_size=80)
+
+
+@settings(max_examples=300, **_SETTINGS)
+@given(rows=_rank_rows, k=st.integers(0, 90))
+def test_rank_rows_is_lexsorts_order(rows, k):
+    """``walk.rank_rows`` (a heap of the ``k`` best, ``_chain_rows``' ranking) gives the first
+    ``k`` rows of ``np.lexsort((start, motion, start - end, neg))``: ties in score, length,
+    motion and start (-0.0 and 0.0 equal) kept in row order."""
+    from index.query.walk import rank_rows
+
+    score = np.array([r[0] for r in rows], dtype=np.float64)
+    motion = np.array([r[1] for r in rows], dtype=np.int64)
+    start = np.array([r[2] for r in rows], dtype=np.int64)
+    end = start + np.array([r[3] for r in rows], dtype=np.int64)
+    neg = -score.round(6)
+    want = np.lexsort((start, motion, start - end, neg))[:k]
+    assert rank_rows(neg, start, end, motion, k).tolist() == want.tolist()
+
+
+def test_pages_are_the_ranked_list_cut(dbs):
+    """Every page (offset, limit) of a chain atom is the full ranked list's slice."""
+    ix, _ = dbs[0]
+    for q in ("k: 0+ 1+ _* 2+", "k: 1+ _* 0+", "k: [0 1]+ 2+"):
+        full = [r.to_json() for r in ix.search(q, limit=MAX_LIMIT).results]
+        assert len(full) > 20, q
+        for offset, limit in ((0, 1), (0, 7), (3, 5), (10, 100), (len(full) - 2, 10), (len(full) + 3, 4), (5, 0)):
+            page = [r.to_json() for r in ix.search(q, offset=offset, limit=limit).results]
+            assert page == full[offset:offset + limit], (q, offset, limit)

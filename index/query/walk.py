@@ -770,6 +770,97 @@ def best_per_motion(motion, start, end, neg):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _first(na, la, ma, sa, a, nb, lb, mb, sb, b):  # pragma: no cover - compiled
+    """Whether row ``a`` ranks before row ``b``, from their (negated rounded score, start -
+    end, motion, start): lower ``neg``, then longer, then lower motion, then earlier start,
+    then the earlier row. (Scalars, not the arrays: an array passed to a helper is counted
+    in and out per call, 30 ns a comparison.)"""
+    return na < nb or (na == nb and (la < lb or (la == lb and (ma < mb or (ma == mb and (
+        sa < sb or (sa == sb and a < b)))))))
+
+
+@njit(cache=True, nogil=True)
+def rank_rows(neg, start, end, motion, k):  # pragma: no cover - compiled
+    """The first ``k`` rows (int64 ``[min(k, n)]``) of ``n`` matches in rank order:
+    ``np.lexsort((start, motion, start - end, neg))[:k]`` (a stable sort: the row itself is
+    the last key), found by keeping the ``k`` best seen in a heap whose top is the worst of
+    them (``n log k``), then ordering those (``k log k``), instead of sorting every row: the
+    ranking of a chain atom's page (``evaluate.CompiledQuery._chain_rows``)."""
+    n = neg.shape[0]
+    if k > n:
+        k = n
+    length = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        length[i] = start[i] - end[i]
+    heap = np.empty(k, dtype=np.int64)  # a max-heap: its top ranks last of the rows kept
+    size = 0
+    for i in range(n):
+        ni, li, mi, si = neg[i], length[i], motion[i], start[i]
+        if size < k:  # (room: the row goes in at the bottom and up)
+            c = size
+            size += 1
+            while c > 0:
+                p = (c - 1) >> 1
+                h = heap[p]
+                if _first(neg[h], length[h], motion[h], start[h], h, ni, li, mi, si, i):
+                    heap[c] = h
+                    c = p
+                else:
+                    break
+            heap[c] = i
+            continue
+        if k == 0:
+            break
+        h = heap[0]
+        if not _first(ni, li, mi, si, i, neg[h], length[h], motion[h], start[h], h):
+            continue
+        x = i  # (ranks before the top: it replaces it and goes down)
+        top = size
+        c = 0
+        while True:
+            a = 2 * c + 1
+            if a >= top:
+                break
+            w = a
+            if a + 1 < top:
+                ha, hb = heap[a], heap[a + 1]
+                if _first(neg[ha], length[ha], motion[ha], start[ha], ha, neg[hb], length[hb], motion[hb],
+                          start[hb], hb):
+                    w = a + 1
+            hw = heap[w]
+            if _first(neg[x], length[x], motion[x], start[x], x, neg[hw], length[hw], motion[hw], start[hw], hw):
+                heap[c] = hw
+                c = w
+            else:
+                break
+        heap[c] = x
+    # the heap's top (its last) to the back, one at a time: rank order
+    for last in range(k - 1, 0, -1):
+        out = heap[0]
+        x = heap[last]
+        c = 0
+        while True:
+            a = 2 * c + 1
+            if a >= last:
+                break
+            w = a
+            if a + 1 < last:
+                ha, hb = heap[a], heap[a + 1]
+                if _first(neg[ha], length[ha], motion[ha], start[ha], ha, neg[hb], length[hb], motion[hb],
+                          start[hb], hb):
+                    w = a + 1
+            hw = heap[w]
+            if _first(neg[x], length[x], motion[x], start[x], x, neg[hw], length[hw], motion[hw], start[hw], hw):
+                heap[c] = hw
+                c = w
+            else:
+                break
+        heap[c] = x
+        heap[last] = out
+    return heap
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _run_places(start, r, least, most):  # pragma: no cover - compiled
     """[a, b): the keyframes of run ``r`` that leave at least ``least`` and at most ``most``
     (-1: any number) keyframes to the run's end (``run_keyframes``)."""
@@ -911,6 +1002,7 @@ def warm_up(kinds=None) -> None:
     greedy_rows(one, one, one, one)
     run_keyframes(start, one, one, 1, -1)  # (run starts are built in memory: always int32, writable)
     best_per_motion(one, one, one, np.zeros(1))
+    rank_rows(np.zeros(1), one, one, one, 1)
     marked_keys(one, np.ones(1, dtype=np.bool_))
     marked_runs(one, np.ones(1, dtype=np.bool_))
     ro = np.zeros(1, dtype=np.int32)
