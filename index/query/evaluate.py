@@ -29,7 +29,7 @@ from index.query import ast
 from index.query.chain import match_chain
 from index.query.compile import CompiledAtomic
 from index.query.errors import QueryLimitError, QueryTimeout
-from index.query.walk import best_per_motion
+from index.query.walk import best_per_motion, rank_rows
 
 DEFAULT_WITHIN_S = 0.5
 MAX_RESULTS = 200_000
@@ -531,16 +531,11 @@ class CompiledQuery:
             raise QueryLimitError(f"query matches more than {max_results} sub-clips; make it more specific")
         stop = total if limit is None else offset + limit
         neg = -cm.score.round(6)  # (np.round's own)
-        rows = None
-        if stop * 4 < total:
-            # only the page is wanted: rank the rows that can reach it, those whose score is
-            # at least the stop-th best (ties at that score all kept, so the order is the same)
-            cut = np.partition(neg, stop - 1)[stop - 1] if stop else neg.min()
-            rows = np.flatnonzero(neg <= cut)
-        if rows is None or len(rows) * 2 > total:
-            order = np.lexsort((cm.start, cm.motion, cm.start - cm.end, neg))
-        else:
-            order = rows[np.lexsort((cm.start[rows], cm.motion[rows], cm.start[rows] - cm.end[rows], neg[rows]))]
+        # the first ``stop`` rows by (neg, longer, motion, start): np.lexsort's order, from a
+        # compiled heap of the ``stop`` best (``walk.rank_rows``) instead of sorting every row
+        i64 = np.int64
+        order = rank_rows(neg, np.ascontiguousarray(cm.start, dtype=i64), np.ascontiguousarray(cm.end, dtype=i64),
+                          np.ascontiguousarray(cm.motion, dtype=i64), min(stop, total))
         return order[offset:stop], total
 
     # -- candidates: a set of motion ids, or None for "every motion"
