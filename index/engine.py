@@ -87,6 +87,7 @@ class IndexSource:
         self.stats = {"factor_lookups": 0, "sequences": 0}
         # plain ndarray views of the maps: slicing a np.memmap builds a memmap per slice
         self._offsets = np.asarray(files.offsets).tolist()
+        self._offsets_array: np.ndarray | None = None  # (``run_arrays``' copy)
         self._times = np.asarray(files.times).view(np.ndarray)
         self._symbols = {k: np.asarray(ka.symbols).view(np.ndarray) for k, ka in files.keys.items()}
         self._texts: dict[str, tuple[str, list[int]]] = {}
@@ -230,8 +231,19 @@ class IndexSource:
         ra = self._runs.get(key)
         if ra is not None:
             return ra
-        from .query.chain import RunArrays
+        from .query.chain import RunArrays, huge_empty
         from .query.deep import DeepAnchors
+
+        if self._offsets_array is None:
+            # the motions' keyframe offsets, which the chain kernels read at random places
+            # (a row's motion start and end), copied once into 2 MB pages where granted
+            # (``chain.huge_empty``; 1.6 MB at 350 h: one page instead of 400), as read-only
+            # as the map (one compiled signature)
+            src = np.asarray(self.files.offsets)
+            copy = huge_empty(len(src), np.int64)
+            copy[:] = src
+            copy.flags.writeable = bool(src.flags.writeable)
+            self._offsets_array = copy
 
         suffix = self.files.keys[key].suffix
         # the closures below hold no reference to ``self``: no cycle keeps a closed index
@@ -319,7 +331,7 @@ class IndexSource:
             # the run text and run offsets are the suffix index's own (memory-mapped, shared
             # by every process); only the run starts are built here
             ra = RunArrays.from_symbols(
-                self._symbols[key], np.asarray(self.files.offsets), self._times, self.files.keys[key].alphabet.size,
+                self._symbols[key], self._offsets_array, self._times, self.files.keys[key].alphabet.size,
                 text=np.asarray(suffix.text).view(np.ndarray),
                 run_offsets=np.asarray(suffix.run_offsets).view(np.ndarray),
                 run_len=np.asarray(suffix.run_len).view(np.ndarray),

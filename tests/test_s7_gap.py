@@ -275,3 +275,15 @@ def test_pages_are_the_ranked_list_cut(dbs):
         for offset, limit in ((0, 1), (0, 7), (3, 5), (10, 100), (len(full) - 2, 10), (len(full) + 3, 4), (5, 0)):
             page = [r.to_json() for r in ix.search(q, offset=offset, limit=limit).results]
             assert page == full[offset:offset + limit], (q, offset, limit)
+
+
+@pytest.mark.parametrize("n, dtype", [(10, np.int32), ((2 << 20) // 4 + 3, np.int32), ((3 << 20) // 8, np.int64)])
+def test_huge_empty_is_an_ordinary_array(n, dtype):
+    """``chain.huge_empty``: an array of the shape and dtype asked for, writable, C-contiguous
+    and (when map-backed) 2 MB-aligned, whose writes read back; small ones are plain arrays."""
+    a = chain_module.huge_empty(n, dtype)
+    assert a.shape == (n,) and a.dtype == np.dtype(dtype) and a.flags.writeable and a.flags.c_contiguous
+    if a.nbytes >= chain_module.HUGE_MIN_BYTES and a.base is not None:
+        assert a.ctypes.data % (2 << 20) == 0
+    a[:] = np.arange(n) % 1000
+    assert np.array_equal(a, np.arange(n) % 1000)

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import mmap
 import time
 from dataclasses import dataclass, field
 from typing import Callable, NamedTuple
@@ -460,13 +461,39 @@ class RunArrays:
                 or text.dtype != text_dtype(size)):
             raise ValueError(f"a run text of {text.dtype} [{T}] with run offsets and lengths for "
                              f"{m} motions is needed, wanted {text_dtype(size)}")
-        start = np.empty(T + 1, dtype=np.int32 if n < np.iinfo(np.int32).max else np.int64)
+        start = huge_empty(T + 1, np.int32 if n < np.iinfo(np.int32).max else np.int64)
         counts = np.zeros(size, dtype=np.int64)
         bad = run_starts(text, run_len, symbols, offsets, start, counts)
         if bad >= 0:
             raise ValueError(f"the run lengths of motion {bad} do not add up to its keyframes")
         return cls(text, start, np.asarray(run_offsets), offsets, symbols, np.asarray(times, dtype=np.float64),
                    size, counts, **kw)
+
+
+#: arrays of at least this many bytes are backed by 2 MB pages where the system allows it
+HUGE_MIN_BYTES = 1 << 20
+
+
+def huge_empty(n: int, dtype) -> np.ndarray:
+    """``np.empty(n, dtype)``, backed by transparent huge pages (2 MB) when it is large
+    (``HUGE_MIN_BYTES``) and the system grants them: an anonymous map asked for them
+    (``madvise``), the array 2 MB-aligned in it. The chain kernels read the run starts
+    (~12 MB a 350 h key) at random places, and with 4 KB pages nearly every such read also
+    misses the address translation cache (~10% of a gap atom's joined walk). Elsewhere, or
+    when refused, an ordinary array (the same values either way)."""
+    dtype = np.dtype(dtype)
+    nbytes = n * dtype.itemsize
+    advise = getattr(mmap, "MADV_HUGEPAGE", None)
+    if nbytes < HUGE_MIN_BYTES or advise is None:
+        return np.empty(n, dtype=dtype)
+    try:
+        m = mmap.mmap(-1, nbytes + (2 << 20), flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+        m.madvise(advise)
+    except (OSError, ValueError, AttributeError):
+        return np.empty(n, dtype=dtype)
+    buf = np.frombuffer(m, dtype=np.uint8)  # (holds the map: freed with the array)
+    skip = -buf.ctypes.data % (2 << 20)
+    return buf[skip:skip + nbytes].view(dtype)
 
 
 @dataclass
