@@ -223,6 +223,18 @@ def pick_packed(symbols, offsets, candidates, first, last, n_keys,
 
 
 @njit(cache=True, nogil=True)
+def offsets_of(lengths):  # pragma: no cover (compiled; tested through pack_symbols)
+    """int64 ``[len(lengths) + 1]``: 0, then the running sum of ``lengths`` (int64): where each
+    key's symbols begin in the packed layout (``capture.querybuild.pack_symbols``); one call
+    instead of numpy's accumulate over a Python iterator (a fused search's plan makes it)."""
+    out = np.empty(lengths.shape[0] + 1, dtype=np.int64)
+    out[0] = 0
+    for i in range(lengths.shape[0]):
+        out[i + 1] = out[i] + lengths[i]
+    return out
+
+
+@njit(cache=True, nogil=True)
 def packed_span(symbols, offsets, stillness):  # pragma: no cover (compiled; tested through active_span)
     """``capture.querybuild.active_span`` over packed symbols: ``(first, last)``."""
     keys = len(offsets) - 1

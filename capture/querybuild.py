@@ -24,7 +24,6 @@ fuses the results per motion (:func:`fuse_results`, from ``index.fuse``, where t
 """
 from __future__ import annotations
 
-import itertools
 import logging
 import math
 from dataclasses import dataclass
@@ -32,6 +31,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from capture.keykernels import offsets_of as _offsets_of
 from capture.keykernels import packed_span as _packed_span
 from capture.keykernels import segment_arrays
 from capture.keykernels import typical_start as _typical_window
@@ -172,7 +172,7 @@ def pack_symbols(sequences: dict[str, KeySequence]) -> tuple[np.ndarray, np.ndar
     seqs = [q.symbols for q in sequences.values()]
     if not seqs:
         return np.zeros(0, dtype=np.int16), np.zeros(1, dtype=np.int64)
-    return np.concatenate(seqs), np.fromiter(itertools.accumulate(map(len, seqs), initial=0), np.int64, len(seqs) + 1)
+    return np.concatenate(seqs), _offsets_of(np.fromiter(map(len, seqs), np.int64, len(seqs)))
 
 
 def active_span(sequences: dict[str, KeySequence], stillness: float = 0.05, *,

@@ -43,3 +43,21 @@ def test_atom_text_equals_every_band_formatted(which, bands, tol, edits, open_en
     p = QueryParams(tolerance=tol, edits=edits, open_ends=open_ends)
     assert _atom_text("k.x", lows, highs, alphabet, t, p, mirror, "one1") == \
         _reference("k.x", lows, highs, alphabet, t, p, mirror, "one1")
+
+
+@settings(max_examples=100, deadline=None, derandomize=True)
+@given(lengths=st.lists(st.integers(0, 40), min_size=1, max_size=70), seed=st.integers(0, 2 ** 16))
+def test_pack_symbols_offsets_are_the_running_sum(lengths, seed):
+    import itertools
+
+    import numpy as np
+
+    from capture.querybuild import pack_symbols
+    from keys.sequence import KeySequence
+
+    rng = np.random.default_rng(seed)
+    seqs = {f"k{i}": KeySequence(f"k{i}", np.arange(n), np.arange(n) / 30.0, rng.integers(0, 9, n).astype(np.int16))
+            for i, n in enumerate(lengths)}
+    symbols, offsets = pack_symbols(seqs)
+    assert offsets.dtype == np.int64 and offsets.tolist() == list(itertools.accumulate(lengths, initial=0))
+    assert symbols.dtype == np.int16 and symbols.tolist() == [x for q in seqs.values() for x in q.symbols.tolist()]

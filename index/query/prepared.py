@@ -74,24 +74,25 @@ def spec_of(atom: PreparedAtom, alphabet) -> np.ndarray | None:
     name on a numeric key, a symbol or band outside it: the general path's error)."""
     names, size = alphabet.names, alphabet.size
     flat: list = []
+    put = flat.extend
     for tok in atom.elements:
         c = tok[0]
         if names is not None:  # categorical: names only
             if c == "(" or c.isdigit() or tok not in names:
                 return None
             v = names.index(tok)
-            flat += (v, v, -1, 0)
-        elif c == "(":  # a tolerance band (c~e)
-            center, _, eps = tok[1:-1].partition("~")
-            c, e = int(center), int(eps)
-            if not (0 <= c < size and 0 <= e <= MAX_REPEAT):
+            put((v, v, -1, 0))
+        elif c == "(":  # a tolerance band (c~e): the symbols within e of c, in the alphabet
+            i = tok.index("~")
+            c, e = int(tok[1:i]), int(tok[i + 1:-1])
+            if c >= size or e > MAX_REPEAT:
                 return None
-            flat += (max(0, c - e), min(size - 1, c + e), c if e > 0 else -1, e)
+            put((c - e if c > e else 0, c + e if c + e < size else size - 1, c if e else -1, e))
         elif c.isdigit():  # an integer symbol
             v = int(tok)
-            if not 0 <= v < size:
+            if v >= size:
                 return None
-            flat += (v, v, -1, 0)
+            put((v, v, -1, 0))
         else:  # a name on a numeric key
             return None
     return np.array(flat, dtype=np.int64)
