@@ -7,6 +7,7 @@ memory-mapped key sequences of just those motions.
 """
 from __future__ import annotations
 
+import itertools
 import json
 import time
 from collections import OrderedDict
@@ -309,23 +310,32 @@ class IndexSource:
 
         n_motions = len(self._offsets) - 1
 
-        def joined(factors, bounds, order) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        def joined(factors, bounds, order=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             # several factors' occurrences in the motions holding all of them, in one
-            # compiled call (``suffix.joined_rows``): each factor's ranges and run bounds
-            lo, hi, rp, least, most, bp = [], [], [0], [], [], [0]
+            # compiled call (``suffix.joined_rows``): each factor's ranges and run bounds,
+            # listed rarest first unless ``order`` says otherwise (one array, sliced)
+            lo, hi, rp, least, most, bp, sizes = [], [], [0], [], [], [0], []
             for f, b in zip(factors, bounds):
-                for a, z in ranges(f):
+                rs = ranges(f)
+                size = 0
+                for a, z in rs:
                     lo.append(a)
                     hi.append(z)
+                    size += z - a
+                sizes.append(size)
                 rp.append(len(lo))
                 if b is not None:
                     least.extend(b[0].tolist())
                     most.extend(b[1].tolist())
                 bp.append(len(least))
-            i64 = np.int64
-            return joined_rows(sa, run_len, sa_motion, np.array(lo, dtype=i64), np.array(hi, dtype=i64),
-                               np.array(rp, dtype=i64), np.array(least, dtype=i64), np.array(most, dtype=i64),
-                               np.array(bp, dtype=i64), np.array(order, dtype=i64), n_motions, LEN_CAP)
+            if order is None:
+                order = sorted(range(len(sizes)), key=sizes.__getitem__)
+            parts = (lo, hi, rp, least, most, bp, order)
+            flat = np.array([x for part in parts for x in part], dtype=np.int64)
+            cut = list(itertools.accumulate(map(len, parts), initial=0))
+            lo_a, hi_a, rp_a, least_a, most_a, bp_a, order_a = (flat[cut[i]:cut[i + 1]] for i in range(7))
+            return joined_rows(sa, run_len, sa_motion, lo_a, hi_a, rp_a, least_a, most_a, bp_a, order_a, n_motions,
+                               LEN_CAP)
 
         try:
             # the run text and run offsets are the suffix index's own (memory-mapped, shared

@@ -410,9 +410,10 @@ class RunArrays:
     anchor_count: Callable | None = None
     occurrences: Callable | None = None
     occurrence_rows: Callable | None = None
-    #: optional ``(factors, bounds, order) -> (key, positions, bounds)``: several factors'
-    #: occurrences in the motions holding all of them (``suffix.joined_rows``, with its
-    #: ``rp``/``bp`` made from each factor's trie ranges and ``Piece.run_bounds``)
+    #: optional ``(factors, bounds, order=None) -> (key, positions, bounds)``: several
+    #: factors' occurrences in the motions holding all of them (``suffix.joined_rows``, with
+    #: its ``rp``/``bp`` made from each factor's trie ranges and ``Piece.run_bounds``; listed
+    #: rarest first when no ``order`` is given)
     joined_rows: Callable | None = None
     #: optional ``index.query.deep.DeepAnchors`` of the key's suffix index: a piece's stretch
     #: starts from the suffix array descended along the piece (``_anchored_starts``)
@@ -644,13 +645,13 @@ def joined_keys(spec: ChainSpec, ra: RunArrays) -> tuple[np.ndarray, np.ndarray,
     them and only what survives is sorted (a later piece's runs as int32: twice as fast). One
     compiled call where the run arrays have ``joined_rows`` (``suffix.joined_rows``)."""
     pieces = spec.pieces
-    order = sorted(range(len(pieces)), key=lambda i: ra.anchor_count(pieces[i].run_factor))
     if ra.joined_rows is not None and len(pieces) < 255:
-        key, occ, ob = ra.joined_rows([p.run_factor for p in pieces], [p.run_bounds for p in pieces], order)
+        key, occ, ob = ra.joined_rows([p.run_factor for p in pieces], [p.run_bounds for p in pieces])
         key.sort()  # (run order, and so motion order)
         for i in range(1, len(pieces)):
             occ[ob[i]:ob[i + 1]].sort()
         return key, occ, ob
+    order = sorted(range(len(pieces)), key=lambda i: ra.anchor_count(pieces[i].run_factor))
     n_m = len(ra.offsets) - 1
     keys: list = [None] * len(pieces)
     mask = None
