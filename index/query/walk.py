@@ -787,35 +787,42 @@ def rank_rows(neg, start, end, motion, k):  # pragma: no cover - compiled
     them (``n log k``), then ordering those (``k log k``), instead of sorting every row: the
     ranking of a chain atom's page (``evaluate.CompiledQuery._chain_rows``)."""
     n = neg.shape[0]
-    if k > n:
-        k = n
+    k = max(min(k, n), 0)
     length = np.empty(n, dtype=np.int64)
     for i in range(n):
         length[i] = start[i] - end[i]
     heap = np.empty(k, dtype=np.int64)  # a max-heap: its top ranks last of the rows kept
+    if k <= 0:
+        return heap
     size = 0
-    for i in range(n):
-        ni, li, mi, si = neg[i], length[i], motion[i], start[i]
-        if size < k:  # (room: the row goes in at the bottom and up)
-            c = size
-            size += 1
-            while c > 0:
-                p = (c - 1) >> 1
-                h = heap[p]
-                if _first(neg[h], length[h], motion[h], start[h], h, ni, li, mi, si, i):
-                    heap[c] = h
-                    c = p
-                else:
-                    break
-            heap[c] = i
-            continue
-        if k == 0:
-            break
-        h = heap[0]
-        if not _first(ni, li, mi, si, i, neg[h], length[h], motion[h], start[h], h):
-            continue
-        x = i  # (ranks before the top: it replaces it and goes down)
-        top = size
+    # steps 0..n-1 offer each row (while there is room it goes in at the bottom and up, else
+    # it replaces the top if it ranks before it); steps n.. then take the top (the worst left)
+    # to the back of the heap one at a time, which leaves the rows in rank order. Both end in
+    # the same sift down of a row ``x`` from the top of ``heap[:top]``, written once.
+    for step in range(n + k - 1):
+        if step < n:
+            i = step
+            ni, li, mi, si = neg[i], length[i], motion[i], start[i]
+            if size < k:
+                c = size
+                size += 1
+                while c > 0:
+                    p = (c - 1) >> 1
+                    h = heap[p]
+                    if _first(neg[h], length[h], motion[h], start[h], h, ni, li, mi, si, i):
+                        heap[c] = h
+                        c = p
+                    else:
+                        break
+                heap[c] = i
+                continue
+            h = heap[0]
+            if not _first(ni, li, mi, si, i, neg[h], length[h], motion[h], start[h], h):
+                continue
+            x, top, out = i, size, -1
+        else:
+            top = k - 1 - (step - n)  # (the back of what is left: k - 1 down to 1)
+            x, out = heap[top], heap[0]
         c = 0
         while True:
             a = 2 * c + 1
@@ -834,29 +841,8 @@ def rank_rows(neg, start, end, motion, k):  # pragma: no cover - compiled
             else:
                 break
         heap[c] = x
-    # the heap's top (its last) to the back, one at a time: rank order
-    for last in range(k - 1, 0, -1):
-        out = heap[0]
-        x = heap[last]
-        c = 0
-        while True:
-            a = 2 * c + 1
-            if a >= last:
-                break
-            w = a
-            if a + 1 < last:
-                ha, hb = heap[a], heap[a + 1]
-                if _first(neg[ha], length[ha], motion[ha], start[ha], ha, neg[hb], length[hb], motion[hb],
-                          start[hb], hb):
-                    w = a + 1
-            hw = heap[w]
-            if _first(neg[x], length[x], motion[x], start[x], x, neg[hw], length[hw], motion[hw], start[hw], hw):
-                heap[c] = hw
-                c = w
-            else:
-                break
-        heap[c] = x
-        heap[last] = out
+        if out >= 0:
+            heap[top] = out
     return heap
 
 
