@@ -11,9 +11,13 @@ with ``walk.scan_single_piece``, then takes each motion's best match (``walk.bes
 and rounds its score. Each step is near its Python floor, and together they are ~70 us of
 which the scan is 12. Here the shape is recognised from the text itself (one regular
 expression, the values looked up in the key's alphabet), and the tables, the scan, the best
-match per motion and the rounding are one compiled call (:func:`_scan_best`) over the same
-kernels with the same arguments, so the result is the general path's, row for row
-(tests/test_s7_prepared.py holds them equal on random atoms and databases).
+match per motion and the rounding are one compiled call (:func:`_scan_best`: the scan of
+``walk.scan_single_piece`` written out for this shape, the same statements in the same
+order), ~16 us in all, so the result is the general path's, row for row
+(tests/test_s7_prepared.py holds the kernel to the chain matcher's kernels on random run
+arrays, and the whole path to ``Index.motion_best`` and the fused search on random atoms
+and databases). ``index.fuse.fuse_search`` asks it first for every text atom on an
+``index.engine.Index``.
 
 Nothing is kept between queries: a text of this shape is read afresh every time (what a
 new performance sends), only the shape's reader is made once. Any text that is not exactly
