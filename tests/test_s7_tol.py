@@ -103,8 +103,9 @@ _scan = st.sampled_from([dict(), dict(scan_below=0), dict(scan_below=10 ** 9), d
 @given(_first, _rest, _motions, _scan)
 def test_the_descent_keeps_exactly_the_anchors_the_automaton_accepts(first, rest, motions, scan):
     """No budget reached (motions of at most 30 runs): the deep anchors are the reference's,
-    however the intervals are finished (searched, scanned suffix by suffix, or both); with
-    at most 3 or 4 automaton states they are a superset of them."""
+    however the intervals are finished (searched, scanned suffix by suffix, or both) and
+    whether the first levels come from the factor tables; with at most 3 or 4 automaton
+    states they are a superset of them."""
     try:
         piece = _piece("k: " + " ".join([first] + rest))
     except Exception:
@@ -114,6 +115,9 @@ def test_the_descent_keeps_exactly_the_anchors_the_automaton_accepts(first, rest
     sx = _index(motions)
     want = _reference(sx, piece)
     assert _anchors(sx, piece, **scan) == want
+    # the first levels' children read from the factor tables (``KeySuffixIndex.grams``,
+    # ``gram4``) instead of searched: the same anchors
+    assert _anchors(sx, piece, grams=deep._tables(sx), **scan) == want
     for cap in (3, 4):
         assert _anchors(sx, piece, max_states=cap, **scan) >= want
 
@@ -166,3 +170,28 @@ def test_the_dense_automaton_moves_as_the_sets_of_elements_do(first, rest, value
             return
         assert got >= deep._LIVE0
         state, mask = got, frozenset(nxt)
+
+
+@settings(max_examples=100, deadline=None)
+@given(_motions)
+def test_the_four_run_table_holds_each_factors_suffixes(motions):
+    """``gram4``: the suffixes whose first four runs are ``(a, b, c, d)`` are exactly those
+    from its entry to the next (read off the suffix array and run text directly)."""
+    sx = _index(motions)
+    b2, b3, b4 = deep._tables(sx)
+    text, sa = np.asarray(sx.text), np.asarray(sx.sa)
+    n = SIZE
+    assert len(b4) == n ** 3 * (n + 1) and np.all(np.diff(b4) >= 0)
+    sep = int(np.iinfo(text.dtype).max)
+    for x in range(len(sa)):
+        runs = []
+        for t in range(4):
+            v = int(text[int(sa[x]) + t])
+            runs.append(v)
+            if v == sep:
+                break
+        if len(runs) < 4 or sep in runs:
+            continue
+        a, b, c, d = runs
+        i = ((a * n + b) * n + c) * (n + 1) + d
+        assert b4[i] <= x < b4[i + 1]

@@ -341,7 +341,7 @@ def _gallop(text, sa, a, phi, depth, c):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_depth, max_work, scan_below,
-              scan, max_states):  # pragma: no cover - compiled
+              scan, max_states, b2, b3, b4):  # pragma: no cover - compiled
     """The suffix-array ranges (int64 rows ``(lo, hi)``, sorted, disjoint) of the anchors of
     boundary ``j`` (a run of element ``j``'s set, then one of element ``j + 1``'s outside it)
     whose following runs the piece's automaton (``_step``) does not reject; see the module
@@ -349,18 +349,23 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
     ``[E, width]``; syms/ptr/unbounded: ``piece_tables``. Needs ``1 <= j + 1 < E <= 62`` and
     element ``j`` unbounded (``chain._anchored_starts``' boundaries). scan: finish intervals
     of at most ``scan_below`` suffixes suffix by suffix (else keep them as they are).
-    max_states: ``_automaton``'s bound on its live states."""
+    max_states: ``_automaton``'s bound on its live states. b2/b3/b4: tables of every two-,
+    three- and four-run factor's range (``KeySuffixIndex.grams``, ``gram4``; empty: none),
+    from which the children at depths 1, 2 and 3 are read instead of searched (the same
+    children: the searches there gallop over the widest intervals, a cache miss per step)."""
     cls, table, cand, cptr = _automaton(luts, unbounded, syms, j, max_states)
+    size = counts.shape[0] - 1
     out = np.empty((64, 2), dtype=np.int64)
     nout = 0
-    # live intervals at the current depth, rows (lo, hi, state); depth 1: the root's children
-    # of element j's set (the anchor run), whose next run must leave that set (``_START``)
-    live = np.empty((ptr[j + 1] - ptr[j] + 1, 3), dtype=np.int64)
+    # live intervals at the current depth, rows (lo, hi, state, runs read: their first three
+    # as (a * size + b) * size + c while the tables can use them); depth 1: the root's children of element
+    # j's set (the anchor run), whose next run must leave that set (``_START``)
+    live = np.empty((ptr[j + 1] - ptr[j] + 1, 4), dtype=np.int64)
     nl = 0
     for q in range(ptr[j], ptr[j + 1]):
         c = syms[q]
         if counts[c] < counts[c + 1]:
-            live[nl, 0], live[nl, 1], live[nl, 2] = counts[c], counts[c + 1], _START
+            live[nl, 0], live[nl, 1], live[nl, 2], live[nl, 3] = counts[c], counts[c + 1], _START, c
             nl += 1
     depth = 1
     work = 0  # child searches and suffixes read so far
@@ -369,10 +374,13 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
     while nl:
         if depth > 1 and (nl > max_live or depth >= max_depth or work > max_work):
             break  # too wide, too deep or out of budget: the live ones are kept as they are
-        new = np.empty((4 * nl + 16, 3), dtype=np.int64)
+        new = np.empty((4 * nl + 16, 4), dtype=np.int64)
         nn = 0
+        # (the two tables index runs below ``size``: a set's values, never the separator)
+        gram = (depth == 1 and b2.shape[0] > 0) or (depth == 2 and b3.shape[0] > 0) or (
+            depth == 3 and b4.shape[0] > 0)
         for i in range(nl):
-            lo, hi, st = live[i, 0], live[i, 1], live[i, 2]
+            lo, hi, st, path = live[i, 0], live[i, 1], live[i, 2], live[i, 3]
             if depth > 1 and (work > max_work or (hi - lo <= scan_below and not scan)):
                 new = _room(new, nn)  # kept as it is, with the live ones at the end
                 new[nn, 0], new[nn, 1], new[nn, 2] = lo, hi, -1
@@ -388,6 +396,23 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
             # node's first and last suffix's values (the others are empty: not searched)
             c0, c1 = cptr[st], cptr[st + 1]
             work += c1 - c0
+            if gram:
+                row = path * (size + 1)
+                for q in range(c0, c1):
+                    c = cand[q]
+                    if depth == 1:
+                        a, b = b2[row + c], b2[row + c + 1]
+                    elif depth == 2:
+                        a, b = b3[row + c], b3[row + c + 1]
+                    else:
+                        a, b = b4[row + c], b4[row + c + 1]
+                    if a < b:
+                        nst = table[st, cls[c]]
+                        new = _room(new, nn)
+                        new[nn, 0], new[nn, 1], new[nn, 2] = a, b, 0 if nst == _DONE else nst
+                        new[nn, 3] = path * size + c if depth < 4 else 0
+                        nn += 1
+                continue
             f = text[sa[lo] + depth]
             last = text[sa[hi - 1] + depth]
             if f == last:  # one child: the whole node
@@ -395,6 +420,7 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
                 if nst != _DEAD:
                     new = _room(new, nn)
                     new[nn, 0], new[nn, 1], new[nn, 2] = lo, hi, 0 if nst == _DONE else nst
+                    new[nn, 3] = path * size + f if depth < 4 else 0
                     nn += 1
                 continue
             plo = lo
@@ -418,6 +444,7 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
                 nst = table[st, cls[c]]
                 new = _room(new, nn)
                 new[nn, 0], new[nn, 1], new[nn, 2] = a, b, 0 if nst == _DONE else nst
+                new[nn, 3] = path * size + c if depth < 4 else 0
                 nn += 1
         # children the last run completed (state 0) or kept as they were (-1) are finished
         nl = 0
@@ -440,16 +467,49 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
     return res[np.argsort(res[:, 0])]
 
 
+#: alphabets up to this size get a table of every four-run factor's suffix range
+#: (``gram4``: size**3 * (size + 1) int64, 88 KB at 10 symbols, 557 KB at 16)
+GRAM4_MAX_SIZE = 16
+
+
+@njit(cache=True, nogil=True)
+def gram4(text, sa, b3, size):  # pragma: no cover - compiled
+    """The suffix ranges of every factor of four runs, one level below
+    ``KeySuffixIndex.grams``' three-run table ``b3`` (same layout): the suffixes starting with
+    runs ``(a, b, c, d)`` (each below ``size``) begin at ``b4[((a * size + b) * size + c) *
+    (size + 1) + d]`` and end at the next entry (``d = size``: where ``(a, b, c)`` followed by
+    its motion's separator begins). One binary search per entry inside its three-run range."""
+    b4 = np.zeros(size * size * size * (size + 1), dtype=np.int64)
+    for abc in range(size * size * size):
+        i3 = (abc // size) * (size + 1) + abc % size  # (a, b, c) in b3
+        lo, hi = b3[i3], b3[i3 + 1]
+        for d in range(size + 1):
+            # the first suffix of [lo, hi) whose fourth run is d or above (the separator, the
+            # dtype's maximum, above every value)
+            a, b = lo, hi
+            while a < b:
+                h = (a + b) >> 1
+                if np.int64(text[np.int64(sa[h]) + 3]) < d:
+                    a = h + 1
+                else:
+                    b = h
+            lo = a
+            b4[abc * (size + 1) + d] = lo
+    return b4
+
+
 def deep_ranges(text: np.ndarray, sa: np.ndarray, counts: np.ndarray, piece, j: int, *,
                 max_live: int = MAX_LIVE, max_depth: int = MAX_DEPTH, max_work: int = MAX_WORK,
-                scan_below: int = SCAN_BELOW, scan: bool = True,
-                max_states: int = MAX_STATES) -> tuple[np.ndarray, np.ndarray] | None:
+                scan_below: int = SCAN_BELOW, scan: bool = True, max_states: int = MAX_STATES,
+                grams: tuple | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """The deep anchors of boundary ``j`` of ``piece`` (``chain.Piece``) as suffix-array
     ranges ``(lo, hi)`` (int64 ``[k]`` each, sorted, disjoint; each inside one of the ranges
     of ``suffix.ranges((S_j, S_{j+1} - S_j))``), or None when the piece is not one this
     descends (``j + 1`` must be an element, element ``j`` unbounded, at most 62 elements:
     then use the boundary factor's ranges). text/sa/counts: the key's suffix index's arrays
-    (plain ndarrays). Every anchor of the boundary from which the piece matches is in them."""
+    (plain ndarrays); grams: its ``KeySuffixIndex.grams`` and their ``gram4`` (b2, b3, b4:
+    the same ranges, found with fewer reads of the suffix array). Every anchor of the boundary from which the piece matches is
+    in them."""
     luts, _, maxs, _ = piece.kernel
     E = luts.shape[0]
     if not (0 <= j and j + 1 < E <= 62) or maxs[j] >= 0:
@@ -457,7 +517,8 @@ def deep_ranges(text: np.ndarray, sa: np.ndarray, counts: np.ndarray, piece, j: 
     size = len(counts) - 1
     syms, ptr, unbounded = piece_tables(luts, maxs, size)
     rows = deep_walk(text, sa, np.asarray(counts, dtype=np.int64), luts, syms, ptr, unbounded, j,
-                     max_live, max_depth, max_work, scan_below, scan, max_states)
+                     max_live, max_depth, max_work, scan_below, scan, max_states,
+                     *(grams if grams is not None else (_NO_INTS, _NO_INTS, _NO_INTS)))
     return np.ascontiguousarray(rows[:, 0]), np.ascontiguousarray(rows[:, 1])
 
 
@@ -485,6 +546,20 @@ def piece_key(piece) -> tuple:
     return tuple((e.symbols, e.max is None) for e in piece.elements)
 
 
+def _tables(suffix) -> tuple | None:
+    """(b2, b3, b4) for ``deep_walk``: the suffix index's two- and three-run factor tables
+    (``KeySuffixIndex.grams``) and the four-run one made from them (``gram4``, 1-2 ms a key
+    at 350 h; from ``GRAM4_MAX_SIZE`` symbols on, or without a three-run table, empty)."""
+    grams = getattr(suffix, "grams", None)
+    if grams is None:
+        return None
+    b2, b3 = grams
+    size = len(suffix.counts) - 1
+    b4 = gram4(np.asarray(suffix.text).view(np.ndarray), np.asarray(suffix.sa).view(np.ndarray), b3, size) \
+        if len(b3) and size <= GRAM4_MAX_SIZE else _NO_INTS
+    return b2, b3, b4
+
+
 class DeepAnchors:
     """One key's deep anchors (``deep_ranges`` at boundary 0), memoised per piece.
 
@@ -499,11 +574,13 @@ class DeepAnchors:
         self._sa_motion = np.asarray(suffix.sa_motion).view(np.ndarray)
         self._run_len = np.asarray(suffix.run_len).view(np.ndarray)
         self._counts = np.asarray(suffix.counts, dtype=np.int64).view(np.ndarray)
+        self._grams = _tables(suffix)
         self._memo: OrderedDict = OrderedDict()
         self._size = cache_size
 
     def clear(self) -> None:
         self._memo.clear()
+
 
     def ranges(self, piece) -> tuple[np.ndarray, np.ndarray, int] | None:
         """(lo, hi, anchors in them) of ``piece``'s deep anchors at boundary 0, or None when
@@ -511,7 +588,7 @@ class DeepAnchors:
         k = piece_key(piece)
         hit = self._memo.get(k)
         if hit is None:
-            r = deep_ranges(self._text, self._sa, self._counts, piece, 0)
+            r = deep_ranges(self._text, self._sa, self._counts, piece, 0, grams=self._grams)
             hit = (np.zeros(0, np.int64), np.zeros(0, np.int64), -1) if r is None else (r[0], r[1], int((r[1] - r[0]).sum()))
             self._memo[k] = hit
         # (least recently used first out; another thread may empty the memo meanwhile: ``clear``)
@@ -626,6 +703,7 @@ def warm_up(kinds=None) -> None:
             a.flags.writeable = writable
         syms, ptr, unb = piece_tables(luts, np.array([-1, -1], dtype=np.int64), 2)
         deep_walk(text, sa, counts, luts, syms, ptr, unb, 0, MAX_LIVE, MAX_DEPTH, MAX_WORK, SCAN_BELOW, True,
-                  MAX_STATES)
+                  MAX_STATES, _NO_INTS, _NO_INTS, _NO_INTS)
+        gram4(text, sa, np.zeros(3 * 4, dtype=np.int64), 2)
         # (the anchors' own passes are suffix.occurrence_rows and walk.split_keys, warmed by
         # suffix.warm_up and walk.warm_up)
