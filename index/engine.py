@@ -559,8 +559,8 @@ class Index:
             sx = self.files.keys[k].suffix
             for a in (sx.text, sx.sa, sx.lcp, sx.sa_motion, sx.run_len):
                 _touch(a)
-            sx.grams  # noqa: B018 - the two- and three-run factors' ranges (a few ms per key)
             self.source.ensure_sound(k)  # a damaged key refuses the index here, before any query
+            sx.grams  # noqa: B018 - the two- and three-run factors' ranges (<1 ms per key; read once sound)
             self.source.run_arrays(k)
             self.source.key_text(k)
         _touch(self.files.times)
