@@ -116,7 +116,7 @@ def test_the_descent_keeps_exactly_the_anchors_the_automaton_accepts(first, rest
     want = _reference(sx, piece)
     assert _anchors(sx, piece, **scan) == want
     # the first levels' children read from the factor tables (``KeySuffixIndex.grams``,
-    # ``gram4``) instead of searched: the same anchors
+    # ``gram_next``) instead of searched: the same anchors
     assert _anchors(sx, piece, grams=deep._tables(sx), **scan) == want
     for cap in (3, 4):
         assert _anchors(sx, piece, max_states=cap, **scan) >= want
@@ -174,24 +174,22 @@ def test_the_dense_automaton_moves_as_the_sets_of_elements_do(first, rest, value
 
 @settings(max_examples=100, deadline=None)
 @given(_motions)
-def test_the_four_run_table_holds_each_factors_suffixes(motions):
-    """``gram4``: the suffixes whose first four runs are ``(a, b, c, d)`` are exactly those
-    from its entry to the next (read off the suffix array and run text directly)."""
+def test_the_four_and_five_run_tables_hold_each_factors_suffixes(motions):
+    """``gram_next``: the suffixes whose first four (five) runs are ``r_0 .. r_3`` (``r_4``)
+    are exactly those from its entry to the next (read off the suffix array and run text)."""
     sx = _index(motions)
-    b2, b3, b4 = deep._tables(sx)
+    _, _, b4, b5 = deep._tables(sx)
     text, sa = np.asarray(sx.text), np.asarray(sx.sa)
     n = SIZE
-    assert len(b4) == n ** 3 * (n + 1) and np.all(np.diff(b4) >= 0)
     sep = int(np.iinfo(text.dtype).max)
-    for x in range(len(sa)):
-        runs = []
-        for t in range(4):
-            v = int(text[int(sa[x]) + t])
-            runs.append(v)
-            if v == sep:
-                break
-        if len(runs) < 4 or sep in runs:
-            continue
-        a, b, c, d = runs
-        i = ((a * n + b) * n + c) * (n + 1) + d
-        assert b4[i] <= x < b4[i + 1]
+    for g, table in ((4, b4), (5, b5)):
+        assert len(table) == n ** (g - 1) * (n + 1) and np.all(np.diff(table) >= 0)
+        for x in range(len(sa)):
+            runs = [int(text[min(int(sa[x]) + t, len(text) - 1)]) for t in range(g)]
+            if sep in runs:
+                continue
+            code = 0
+            for r in runs[:-1]:
+                code = code * n + r
+            i = code * (n + 1) + runs[-1]
+            assert table[i] <= x < table[i + 1]

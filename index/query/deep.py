@@ -58,7 +58,7 @@ MAX_WORK = 65_536
 #: runs the suffix-by-suffix finish may read per unit of ``MAX_WORK`` (then it keeps the rest)
 SCAN_READS_PER_WORK = 16
 #: intervals of at most this many suffixes are finished suffix by suffix (reading runs on)
-SCAN_BELOW = 256
+SCAN_BELOW = 128
 
 
 def piece_tables(luts: np.ndarray, maxs: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -341,7 +341,7 @@ def _gallop(text, sa, a, phi, depth, c):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_depth, max_work, scan_below,
-              scan, max_states, b2, b3, b4):  # pragma: no cover - compiled
+              scan, max_states, b2, b3, b4, b5):  # pragma: no cover - compiled
     """The suffix-array ranges (int64 rows ``(lo, hi)``, sorted, disjoint) of the anchors of
     boundary ``j`` (a run of element ``j``'s set, then one of element ``j + 1``'s outside it)
     whose following runs the piece's automaton (``_step``) does not reject; see the module
@@ -349,16 +349,16 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
     ``[E, width]``; syms/ptr/unbounded: ``piece_tables``. Needs ``1 <= j + 1 < E <= 62`` and
     element ``j`` unbounded (``chain._anchored_starts``' boundaries). scan: finish intervals
     of at most ``scan_below`` suffixes suffix by suffix (else keep them as they are).
-    max_states: ``_automaton``'s bound on its live states. b2/b3/b4: tables of every two-,
-    three- and four-run factor's range (``KeySuffixIndex.grams``, ``gram4``; empty: none),
-    from which the children at depths 1, 2 and 3 are read instead of searched (the same
-    children: the searches there gallop over the widest intervals, a cache miss per step)."""
+    max_states: ``_automaton``'s bound on its live states. b2/b3/b4/b5: tables of every two-
+    to five-run factor's range (``KeySuffixIndex.grams``, ``gram_next``; empty: none), from
+    which the children at depths 1 to 4 are read instead of searched (the same children: the
+    searches there gallop over the widest intervals, a cache miss per step)."""
     cls, table, cand, cptr = _automaton(luts, unbounded, syms, j, max_states)
     size = counts.shape[0] - 1
     out = np.empty((64, 2), dtype=np.int64)
     nout = 0
-    # live intervals at the current depth, rows (lo, hi, state, runs read: their first three
-    # as (a * size + b) * size + c while the tables can use them); depth 1: the root's children of element
+    # live intervals at the current depth, rows (lo, hi, state, runs read: their first four
+    # as a prefix code, ``gram_next``, while the tables can use them); depth 1: the root's children of element
     # j's set (the anchor run), whose next run must leave that set (``_START``)
     live = np.empty((ptr[j + 1] - ptr[j] + 1, 4), dtype=np.int64)
     nl = 0
@@ -378,7 +378,7 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
         nn = 0
         # (the two tables index runs below ``size``: a set's values, never the separator)
         gram = (depth == 1 and b2.shape[0] > 0) or (depth == 2 and b3.shape[0] > 0) or (
-            depth == 3 and b4.shape[0] > 0)
+            depth == 3 and b4.shape[0] > 0) or (depth == 4 and b5.shape[0] > 0)
         for i in range(nl):
             lo, hi, st, path = live[i, 0], live[i, 1], live[i, 2], live[i, 3]
             if depth > 1 and (work > max_work or (hi - lo <= scan_below and not scan)):
@@ -404,13 +404,15 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
                         a, b = b2[row + c], b2[row + c + 1]
                     elif depth == 2:
                         a, b = b3[row + c], b3[row + c + 1]
-                    else:
+                    elif depth == 3:
                         a, b = b4[row + c], b4[row + c + 1]
+                    else:
+                        a, b = b5[row + c], b5[row + c + 1]
                     if a < b:
                         nst = table[st, cls[c]]
                         new = _room(new, nn)
                         new[nn, 0], new[nn, 1], new[nn, 2] = a, b, 0 if nst == _DONE else nst
-                        new[nn, 3] = path * size + c if depth < 4 else 0
+                        new[nn, 3] = path * size + c if depth < 5 else 0
                         nn += 1
                 continue
             f = text[sa[lo] + depth]
@@ -420,7 +422,7 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
                 if nst != _DEAD:
                     new = _room(new, nn)
                     new[nn, 0], new[nn, 1], new[nn, 2] = lo, hi, 0 if nst == _DONE else nst
-                    new[nn, 3] = path * size + f if depth < 4 else 0
+                    new[nn, 3] = path * size + f if depth < 5 else 0
                     nn += 1
                 continue
             plo = lo
@@ -444,7 +446,7 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
                 nst = table[st, cls[c]]
                 new = _room(new, nn)
                 new[nn, 0], new[nn, 1], new[nn, 2] = a, b, 0 if nst == _DONE else nst
-                new[nn, 3] = path * size + c if depth < 4 else 0
+                new[nn, 3] = path * size + c if depth < 5 else 0
                 nn += 1
         # children the last run completed (state 0) or kept as they were (-1) are finished
         nl = 0
@@ -467,35 +469,40 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
     return res[np.argsort(res[:, 0])]
 
 
-#: alphabets up to this size get a table of every four-run factor's suffix range
-#: (``gram4``: size**3 * (size + 1) int64, 88 KB at 10 symbols, 557 KB at 16)
+#: alphabets up to these sizes get a table of every four-run (five-run) factor's suffix range
+#: (``gram_next``: size**(g - 1) * (size + 1) int64: 88 KB (880 KB) at 10 symbols)
 GRAM4_MAX_SIZE = 16
+GRAM5_MAX_SIZE = 10
 
 
 @njit(cache=True, nogil=True)
-def gram4(text, sa, b3, size):  # pragma: no cover - compiled
-    """The suffix ranges of every factor of four runs, one level below
-    ``KeySuffixIndex.grams``' three-run table ``b3`` (same layout): the suffixes starting with
-    runs ``(a, b, c, d)`` (each below ``size``) begin at ``b4[((a * size + b) * size + c) *
-    (size + 1) + d]`` and end at the next entry (``d = size``: where ``(a, b, c)`` followed by
-    its motion's separator begins). One binary search per entry inside its three-run range."""
-    b4 = np.zeros(size * size * size * (size + 1), dtype=np.int64)
-    for abc in range(size * size * size):
-        i3 = (abc // size) * (size + 1) + abc % size  # (a, b, c) in b3
-        lo, hi = b3[i3], b3[i3 + 1]
+def gram_next(text, sa, prev, size, g):  # pragma: no cover - compiled
+    """The suffix ranges of every factor of ``g + 1`` runs, one level below the table ``prev``
+    of ``g``-run factors (``KeySuffixIndex.grams``' layout, ``g`` >= 2): the suffixes starting
+    with runs ``r_0 .. r_g`` (each below ``size``; prefix code ``P = (..(r_0 * size + r_1)..) *
+    size + r_{g-1}``) begin at ``out[P * (size + 1) + r_g]`` and end at the next entry
+    (``r_g = size``: where the prefix followed by its motion's separator begins). One binary
+    search per entry inside its prefix's range."""
+    n = 1
+    for _ in range(g):
+        n *= size
+    out = np.zeros(n * (size + 1), dtype=np.int64)
+    for code in range(n):
+        i = (code // size) * (size + 1) + code % size  # (the prefix in ``prev``)
+        lo, hi = prev[i], prev[i + 1]
         for d in range(size + 1):
-            # the first suffix of [lo, hi) whose fourth run is d or above (the separator, the
-            # dtype's maximum, above every value)
+            # the first suffix of [lo, hi) whose run at depth g is d or above (the separator,
+            # the dtype's maximum, above every value)
             a, b = lo, hi
             while a < b:
                 h = (a + b) >> 1
-                if np.int64(text[np.int64(sa[h]) + 3]) < d:
+                if np.int64(text[np.int64(sa[h]) + g]) < d:
                     a = h + 1
                 else:
                     b = h
             lo = a
-            b4[abc * (size + 1) + d] = lo
-    return b4
+            out[code * (size + 1) + d] = lo
+    return out
 
 
 def deep_ranges(text: np.ndarray, sa: np.ndarray, counts: np.ndarray, piece, j: int, *,
@@ -507,8 +514,8 @@ def deep_ranges(text: np.ndarray, sa: np.ndarray, counts: np.ndarray, piece, j: 
     of ``suffix.ranges((S_j, S_{j+1} - S_j))``), or None when the piece is not one this
     descends (``j + 1`` must be an element, element ``j`` unbounded, at most 62 elements:
     then use the boundary factor's ranges). text/sa/counts: the key's suffix index's arrays
-    (plain ndarrays); grams: its ``KeySuffixIndex.grams`` and their ``gram4`` (b2, b3, b4:
-    the same ranges, found with fewer reads of the suffix array). Every anchor of the boundary from which the piece matches is
+    (plain ndarrays); grams: its ``KeySuffixIndex.grams`` and the tables below them
+    (``_tables``: b2 to b5, the same ranges found with fewer reads of the suffix array). Every anchor of the boundary from which the piece matches is
     in them."""
     luts, _, maxs, _ = piece.kernel
     E = luts.shape[0]
@@ -518,7 +525,7 @@ def deep_ranges(text: np.ndarray, sa: np.ndarray, counts: np.ndarray, piece, j: 
     syms, ptr, unbounded = piece_tables(luts, maxs, size)
     rows = deep_walk(text, sa, np.asarray(counts, dtype=np.int64), luts, syms, ptr, unbounded, j,
                      max_live, max_depth, max_work, scan_below, scan, max_states,
-                     *(grams if grams is not None else (_NO_INTS, _NO_INTS, _NO_INTS)))
+                     *(grams if grams is not None else (_NO_INTS,) * 4))
     return np.ascontiguousarray(rows[:, 0]), np.ascontiguousarray(rows[:, 1])
 
 
@@ -547,17 +554,19 @@ def piece_key(piece) -> tuple:
 
 
 def _tables(suffix) -> tuple | None:
-    """(b2, b3, b4) for ``deep_walk``: the suffix index's two- and three-run factor tables
-    (``KeySuffixIndex.grams``) and the four-run one made from them (``gram4``, 1-2 ms a key
-    at 350 h; from ``GRAM4_MAX_SIZE`` symbols on, or without a three-run table, empty)."""
+    """(b2, b3, b4, b5) for ``deep_walk``: the suffix index's two- and three-run factor
+    tables (``KeySuffixIndex.grams``) and the four- and five-run ones made from them
+    (``gram_next``: 1-2 and ~10 ms a key at 350 h; above ``GRAM4_MAX_SIZE`` /
+    ``GRAM5_MAX_SIZE`` symbols, or without the level above, empty)."""
     grams = getattr(suffix, "grams", None)
     if grams is None:
         return None
     b2, b3 = grams
     size = len(suffix.counts) - 1
-    b4 = gram4(np.asarray(suffix.text).view(np.ndarray), np.asarray(suffix.sa).view(np.ndarray), b3, size) \
-        if len(b3) and size <= GRAM4_MAX_SIZE else _NO_INTS
-    return b2, b3, b4
+    text, sa = np.asarray(suffix.text).view(np.ndarray), np.asarray(suffix.sa).view(np.ndarray)
+    b4 = gram_next(text, sa, b3, size, 3) if len(b3) and size <= GRAM4_MAX_SIZE else _NO_INTS
+    b5 = gram_next(text, sa, b4, size, 4) if len(b4) and size <= GRAM5_MAX_SIZE else _NO_INTS
+    return b2, b3, b4, b5
 
 
 class DeepAnchors:
@@ -703,7 +712,7 @@ def warm_up(kinds=None) -> None:
             a.flags.writeable = writable
         syms, ptr, unb = piece_tables(luts, np.array([-1, -1], dtype=np.int64), 2)
         deep_walk(text, sa, counts, luts, syms, ptr, unb, 0, MAX_LIVE, MAX_DEPTH, MAX_WORK, SCAN_BELOW, True,
-                  MAX_STATES, _NO_INTS, _NO_INTS, _NO_INTS)
-        gram4(text, sa, np.zeros(3 * 4, dtype=np.int64), 2)
+                  MAX_STATES, _NO_INTS, _NO_INTS, _NO_INTS, _NO_INTS)
+        gram_next(text, sa, np.zeros(2 * 2 * 3, dtype=np.int64), 2, 3)
         # (the anchors' own passes are suffix.occurrence_rows and walk.split_keys, warmed by
         # suffix.warm_up and walk.warm_up)
