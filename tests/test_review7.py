@@ -431,3 +431,44 @@ def test_huge_empty_without_madv_hugepage(monkeypatch):
     monkeypatch.setattr(chain, "mmap", NoAdvise())
     a = chain.huge_empty(chain.HUGE_MIN_BYTES, np.int64)
     assert a.shape == (chain.HUGE_MIN_BYTES,) and a.dtype == np.int64
+
+
+# -- chain_spec's one pass ------------------------------------------------------------------
+
+def _fresh_spec(spec):
+    """The same chain with every derived field worked out by its class's own properties."""
+    pieces = tuple(chain.Piece(p.elements, p.gap_min, p.gap_path) for p in spec.pieces)
+    return chain.ChainSpec(pieces, spec.before, spec.after, spec.size)
+
+
+def _lists(x):
+    if x is None:
+        return None
+    if isinstance(x, np.ndarray):
+        return (x.dtype.str, x.tolist())
+    return [_lists(y) for y in x]
+
+
+@settings(max_examples=200, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(data=st.data(), tol=st.booleans(), tags=st.sampled_from(["", "", " $a", " @#1", "_* "]))
+def test_chain_spec_one_pass_equals_the_properties(g_dbs, data, tol, tags):
+    from index.query import compile_query
+
+    pal = g_dbs[0][2]
+    q = data.draw(tol_query(pal) if tol else gap_query(pal))
+    if tags == "_* ":
+        q = q.replace(": ", ": _{2,} ", 1)  # an open-end minimum
+    else:
+        q += tags
+    atom = compile_query(q, G_ALPH).atoms[0]
+    spec = atom.chain
+    if spec is None:
+        return
+    ref = _fresh_spec(spec)
+    assert _lists(spec.whole_runs) == _lists(ref.whole_runs), q
+    assert _lists(spec.chain_kernel) == _lists(ref.chain_kernel), q
+    for a, b in zip(spec.pieces, ref.pieces):
+        assert a.run_factor == b.run_factor and _lists(a.run_bounds) == _lists(b.run_bounds), q
+        assert a.lead_span == b.lead_span and a.plain == b.plain, q
+        assert _lists(a.kernel) == _lists(b.kernel) and a.tol_eps.tolist() == b.tol_eps.tolist(), q
