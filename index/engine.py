@@ -346,7 +346,8 @@ class IndexSource:
                 run_offsets=np.asarray(suffix.run_offsets).view(np.ndarray),
                 run_len=np.asarray(suffix.run_len).view(np.ndarray),
                 anchors=anchors, anchor_count=lambda factor: sum(b - a for a, b in ranges(factor)),
-                occurrences=occurrences, occurrence_rows=rows, joined_rows=joined,
+                occurrences=occurrences, occurrence_rows=rows,
+                joined_rows=joined if sa.dtype == np.int32 else None,  # (an int64 one: the passes it had)
                 deep=DeepAnchors(suffix))
         except ValueError as exc:
             raise MotionkeysError(f"key {key!r}: the index's run text does not match its symbols ({exc}); "

@@ -212,10 +212,12 @@ class KeySuffixIndex:
         returns those nodes: every match passes through one of them, so the answer stays a
         superset (it just filters on a prefix of the factor).
         """
-        exact = _run_symbols(factor, len(self.counts) - 1)
+        exact = _run_symbols(factor, len(self.counts) - 1) if self._sa_view.dtype == np.int32 else None
         if exact is not None:
             # one run per element (single values, neighbours different): one range, its
-            # first two or three runs read from ``grams``, the rest by binary search
+            # first two or three runs read from ``grams``, the rest by binary search (for the
+            # int32 suffix arrays the kernels are warmed for: an int64 one, from 2^31 runs,
+            # keeps to the walk rather than compile more on its first query)
             if exact == ():
                 return []
             b2, b3 = self.grams
