@@ -39,8 +39,8 @@ NAMES = ("LF", "ANDx", "a.b", "N-1", "x_1", "OR_", "still", "BF")
 #: prepared keys: categorical, 2, 4, 10 and 300 symbols (uint16 run text)
 P_ALPH = {"cat": Alphabet.categorical(NAMES), "two": Alphabet(0.0, 1.0, 1.0), "four": Alphabet(0.0, 3.0, 1.0),
           "ten": Alphabet(0.0, 9.0, 1.0), "wide": Alphabet(0.0, 299.0, 1.0)}
-#: gap keys: around the gram tables' limits (16/17 three-run, 64/65 two-run) and uint16
-G_SIZES = {"a2": 2, "a3": 3, "a16": 16, "a17": 17, "a64": 64, "a65": 65, "a255": 255, "a300": 300}
+#: gap keys: around the gram tables' limits (10/11 five-run, 16/17 three- and four-run, 64/65 two-run) and uint16
+G_SIZES = {"a2": 2, "a3": 3, "a10": 10, "a11": 11, "a16": 16, "a17": 17, "a64": 64, "a65": 65, "a255": 255, "a300": 300}
 G_ALPH = {k: Alphabet(0.0, float(n - 1), 1.0) for k, n in G_SIZES.items()}
 ARABIC = "٠١٢٣٤٥٦٧٨٩"
 
@@ -309,17 +309,23 @@ def tol_query(draw, pal):
     return f"{key}: {draw(st.sampled_from(['', '', '_* ']))}{' '.join(els)}{draw(st.sampled_from(['', '', ' _*']))}"
 
 
-@settings(max_examples=120, deadline=None, derandomize=True,
+def _tight(fn, which: int):
+    """``deep.deep_ranges`` with its bounds tight (its defaults are bound at import)."""
+    kw = [{}, dict(max_work=8, scan_below=2, max_live=3, max_depth=3, max_states=4),
+          dict(scan_below=0, max_depth=5, max_states=3), dict(scan=False, max_live=1)][which]
+    return lambda *a, **k: fn(*a, **{**k, **kw})
+
+
+@settings(max_examples=160, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
-@given(data=st.data(), which=st.integers(0, 2), tight=st.booleans(), limit=st.sampled_from([1, 3, MAX_LIMIT]))
+@given(data=st.data(), which=st.integers(0, 2), tight=st.integers(0, 3), limit=st.sampled_from([1, 3, MAX_LIMIT]))
 def test_tolerance_atoms_equal_the_oracle(g_dbs, data, which, tight, limit):
     ix, oracle, pal = g_dbs[which]
     q = data.draw(tol_query(pal))
     with pytest.MonkeyPatch.context() as mp:
         _index_paths(mp)
         if tight:  # every bound of the descent reached: what is kept must stay a superset
-            for name, v in (("MAX_WORK", 8), ("SCAN_BELOW", 2), ("MAX_LIVE", 3), ("MAX_DEPTH", 3)):
-                mp.setattr(deep, name, v)
+            mp.setattr(deep, "deep_ranges", _tight(deep.deep_ranges, tight))
         ix.clear_caches()
         got = _page(ix, q, limit, 0)
         ix.clear_caches()
