@@ -478,3 +478,63 @@ def test_chain_spec_one_pass_equals_the_properties(g_dbs, data, tol, tags):
         assert a.run_factor == b.run_factor and _lists(a.run_bounds) == _lists(b.run_bounds), q
         assert a.lead_span == b.lead_span and a.plain == b.plain, q
         assert _lists(a.kernel) == _lists(b.kernel) and a.tol_eps.tolist() == b.tol_eps.tolist(), q
+
+
+# -- bugs found -----------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def many_symbols():
+    """40 motions of 200 keyframes drawn from 3,000 symbols (~8,000 runs: past
+    ``chain.ANCHOR_MIN_RUNS``, so a one-piece chain of sets starts from its deep anchors)."""
+    rng = np.random.default_rng(0)
+    alph = {"w": Alphabet(0.0, 2999.0, 1.0)}
+    db = []
+    for m in range(40):
+        frames = np.arange(200, dtype=np.int64) * 2
+        seq = KeySequence("w", frames, frames / 30.0, rng.integers(0, 3000, size=200).astype(np.int16))
+        db.append(MotionKeys(f"w{m}", 400 / 30.0, 30.0, {"w": seq}, f"w/{m}"))
+    ix = _open(db, alph)
+    yield ix
+    ix.close()
+
+
+@pytest.mark.xfail(strict=True, reason="bug: deep._automaton/_moves cost E * (sum of the sets' sizes) * E "
+                   "before any deadline check (62 ranges of 3,000 symbols: ~1.4 s; 10,000 symbols: ~5-6 s)")
+def test_bug_deep_automaton_of_wide_sets_runs_past_its_budget(many_symbols):
+    q = "w: " + " ".join(["0..2999+"] * 62)
+    many_symbols.clear_caches()
+    t = time.perf_counter()
+    try:
+        many_symbols.search(q, limit=5, time_budget_s=0.1)
+    except QueryTimeout:
+        pass
+    assert time.perf_counter() - t < 0.5
+
+
+@pytest.fixture(scope="module")
+def huge_alphabet():
+    """10 motions of 50 keyframes of a 30,000-symbol key."""
+    rng = np.random.default_rng(1)
+    alph = {"w": Alphabet(0.0, 29999.0, 1.0)}
+    db = []
+    for m in range(10):
+        frames = np.arange(50, dtype=np.int64) * 2
+        seq = KeySequence("w", frames, frames / 30.0, rng.integers(0, 30000, size=50).astype(np.int16))
+        db.append(MotionKeys(f"h{m}", 100 / 30.0, 30.0, {"w": seq}, f"h/{m}"))
+    ix = _open(db, alph)
+    yield ix
+    ix.close()
+
+
+@pytest.mark.xfail(strict=True, reason="bug (pre-existing, kept by chain_spec's one pass): a query's wide ranges "
+                   "are made element by element, symbol by symbol, before any deadline check "
+                   "(validate.symbol_set's frozensets, chain_spec's `for x in sym` loop): 382 ranges of a 30,000-"
+                   "symbol key in 4 KB of text take ~1.6 s and ~1.1 GB under a 0.2 s budget")
+def test_bug_wide_ranges_compile_past_the_budget(huge_alphabet):
+    q = "w: " + " ".join(f"{i}..29999" for i in range(120))
+    t = time.perf_counter()
+    try:
+        huge_alphabet.search(q, limit=5, time_budget_s=0.05)
+    except QueryTimeout:
+        pass
+    assert time.perf_counter() - t < 0.25
