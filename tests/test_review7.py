@@ -538,3 +538,25 @@ def test_bug_wide_ranges_compile_past_the_budget(huge_alphabet):
     except QueryTimeout:
         pass
     assert time.perf_counter() - t < 0.25
+
+
+@settings(max_examples=150, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(data=st.data(), which=st.integers(0, 1))
+def test_deep_ranges_from_the_gram_tables_equal_the_searches(g_dbs, data, which):
+    """The descent's first levels read from the two- to five-run tables (``deep._tables``,
+    alphabets up to 64 / 16 / 16 / 10 symbols) find the same anchors as searching them."""
+    from index.query import compile_query
+
+    ix, _, pal = g_dbs[which]
+    q = data.draw(tol_query(pal))
+    atom = compile_query(q, G_ALPH).atoms[0]
+    if atom.chain is None:
+        return
+    sx = ix.files.keys[atom.key].suffix
+    da = deep.DeepAnchors(sx)
+    args = (da._text, da._sa, da._counts, atom.chain.pieces[0], 0)
+    got, ref = deep.deep_ranges(*args, grams=da._grams), deep.deep_ranges(*args, grams=None)
+    assert (got is None) == (ref is None), q
+    if got is not None:
+        assert got[0].tolist() == ref[0].tolist() and got[1].tolist() == ref[1].tolist(), q
