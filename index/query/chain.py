@@ -264,6 +264,38 @@ def is_chain(items: list) -> bool:
     return all(chunk and all(_shape(it) is not None for _, it in chunk) for chunk in pieces)
 
 
+def _split_untagged(items: list) -> tuple[list, list] | None:
+    """``split_at_gaps(items)`` with each element already in ``_shape``'s form, in one pass,
+    when every item is an untagged repetition of a leaf (``v+``, ``[1 2]{2,3}``) or an
+    unbounded gap (``_*``, ``_+``, ``_{m,}``: consecutive ones merge, the first one's path
+    kept); None for anything else (a tag, a single keyframe, a bounded gap), which the
+    general reading takes."""
+    R, A, leaves = ast.Repeat, ast.Any, _LEAF
+    pieces: list = [[]]
+    gaps: list = [(0, None)]
+    prev_gap = False
+    for path, it in items:
+        if type(it) is not R:
+            return None
+        sub = it.item
+        if type(sub) is A:
+            if it.max is not None:
+                return None
+            if prev_gap:
+                gaps[-1] = (gaps[-1][0] + it.min, gaps[-1][1])
+            else:
+                pieces.append([])
+                gaps.append((it.min, path))
+            prev_gap = True
+            continue
+        lo, hi = it.min, it.max
+        if type(sub) not in leaves or lo < 1 or (hi is not None and hi < lo):
+            return None
+        prev_gap = False
+        pieces[-1].append((path, (None, (), sub, lo, hi)))
+    return pieces, gaps
+
+
 def chain_spec(items: list, sets: dict, size: int, before: int, after: int) -> ChainSpec | None:
     """The chain form of an atom's core (``items``: (path, node) of its top level, as
     ``CompiledAtomic._top_items``), or None when the core is not a chain. Unbounded gaps
@@ -276,7 +308,13 @@ def chain_spec(items: list, sets: dict, size: int, before: int, after: int) -> C
     is those arrays as they are; each piece's ``run_factor`` (and ``run_bounds`` when every
     element is ``v+``) and the chain's ``whole_runs`` are worked out on the way, as their
     properties would (``Piece.made``, ``ChainSpec.made``)."""
-    pieces, gaps = split_at_gaps(items)
+    split = _split_untagged(items)
+    if split is None:  # (tags, bounded gaps, single keyframes: the general reading)
+        pieces, gaps = split_at_gaps(items)
+        shapes = None
+    else:
+        pieces, gaps = split
+        shapes = pieces
     width = lut_width(size)
     E = 0
     for chunk in pieces:
@@ -295,7 +333,7 @@ def chain_spec(items: list, sets: dict, size: int, before: int, after: int) -> C
         rows = []
         prev = None
         for path, node in chunk:
-            shape = _shape(node)
+            shape = _shape(node) if shapes is None else node
             if shape is None:
                 return None
             label, at, item, lo, hi = shape
@@ -325,6 +363,7 @@ def chain_spec(items: list, sets: dict, size: int, before: int, after: int) -> C
     out = []
     b0 = 0
     lut_rows = list(luts)  # (each element's row of the table, made at once)
+    new_element = tuple.__new__  # (an Element from its fields in order, without its keyword __new__)
     for rows, (gmin, gpath) in zip(shaped, gaps):
         b1 = b0 + len(rows)
         els = []
@@ -342,7 +381,7 @@ def chain_spec(items: list, sets: dict, size: int, before: int, after: int) -> C
                     vals = None
                 elif not vals or vals[-1] != sym:
                     vals.append(sym)
-            els.append(Element(lut_rows[b0 + i], sym, lo, hi, path or None, tol, label, tuple(at)))
+            els.append(new_element(Element, (lut_rows[b0 + i], sym, lo, hi, path or None, tol, label, tuple(at))))
         whole_chain = len(shaped) == 1
         piece = Piece.made(tuple(els), gmin, gpath, luts if whole_chain else luts[b0:b1],
                            ints_a if whole_chain else ints_a[:, b0:b1].copy(),  # (each row contiguous)
