@@ -86,32 +86,6 @@ def _symbol_lists(luts, size):  # pragma: no cover - compiled
     return syms[:n], ptr
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _step(state, v, luts, unbounded, E):  # pragma: no cover - compiled
-    """The automaton's move on a run of value ``v``: from ``state`` (bit ``e``: the previous
-    run's last keyframe may lie in element ``e``) to the elements this run's last keyframe
-    may lie in (0: none, the prefix is dead)."""
-    starts = np.int64(0)
-    for s in range(E):
-        if (state >> s) & 1:
-            if luts[s, v]:
-                starts |= np.int64(1) << s
-                if unbounded[s]:
-                    continue  # possessive: an unbounded element takes every run of its set
-            if s + 1 < E and luts[s + 1, v]:
-                starts |= np.int64(1) << (s + 1)
-    out = np.int64(0)
-    for s in range(E):
-        if (starts >> s) & 1:
-            e = s
-            out |= np.int64(1) << e
-            # a bounded element may end inside the run: the next ones holding v take the rest
-            while not unbounded[e] and e + 1 < E and luts[e + 1, v]:
-                e += 1
-                out |= np.int64(1) << e
-    return out
-
-
 @njit(cache=True, nogil=True)
 def _room(rows, n):  # pragma: no cover - compiled
     """``rows`` (2-D) with room for row ``n``: twice as many rows when it is full. (Here, not
@@ -123,36 +97,55 @@ def _room(rows, n):  # pragma: no cover - compiled
     return grown
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _step1(e, v, luts, unbounded, E):  # pragma: no cover - compiled
+    """The automaton's move on a run of value ``v`` from element ``e`` alone (the previous
+    run's last keyframe lies in ``e``): the elements this run's last keyframe may lie in, a
+    bitmask (0: none, the prefix is dead). The run starts in ``e`` (when its set holds ``v``)
+    or in ``e + 1`` (unless ``e`` is unbounded and takes it), and a bounded element may end
+    inside it, the next ones holding ``v`` taking the rest. A state's move is the union of
+    its elements' (``_moves``)."""
+    out = np.int64(0)
+    for s in (e, e + 1):
+        if s >= E or not luts[s, v]:
+            continue
+        if s == e + 1 and luts[e, v] and unbounded[e]:
+            continue  # possessive: an unbounded element takes every run of its set
+        x = s
+        out |= np.int64(1) << x
+        # a bounded element may end inside the run: the next ones holding v take the rest
+        while not unbounded[x] and x + 1 < E and luts[x + 1, v]:
+            x += 1
+            out |= np.int64(1) << x
+    return out
+
+
 @njit(cache=True, nogil=True)
-def _moves(luts, unbounded, syms):  # pragma: no cover - compiled
-    """int64 ``[E, width]``: ``_step`` from each element alone on each run value (the
-    automaton's move from a state is the union of its elements' moves, ``_move``), filled
-    for the values of some element's set (``syms``), 0 elsewhere: a value in no set, the
-    separator included, kills every prefix; without the elements that cannot lead to the
-    last one."""
-    E, width = luts.shape
-    out = np.zeros((E, width), dtype=np.int64)
+def _moves(luts, unbounded, vals):  # pragma: no cover - compiled
+    """int64 ``[E, len(vals)]``: ``_step1`` from each element alone on each value ``vals[q]``
+    (the distinct values of the elements' sets; the automaton's move from a state is the
+    union of its elements' moves; any other value, the separator included, kills every
+    prefix), without the elements that cannot lead to the last one. ``E * len(vals)`` steps
+    of a few elements each (not ``E`` per step, nor once per set holding a value)."""
+    E = luts.shape[0]
+    V = vals.shape[0]
+    out = np.zeros((E, V), dtype=np.int64)
     for e in range(E):
-        for q in range(syms.shape[0]):
-            v = syms[q]
-            out[e, v] = _step(np.int64(1) << e, v, luts, unbounded, E)
+        for q in range(V):
+            out[e, q] = _step1(e, vals[q], luts, unbounded, E)
     # only elements from which the last can still be reached are kept in a state: a prefix
     # that can never complete dies at once (``(5~1)+ (5~2)+ (5~1)+``: the middle element takes
-    # every run the last could start with), instead of being read to its motion's end
+    # every run the last could start with), instead of being read to its motion's end. A move
+    # only goes forward (to ``e`` or later), so one pass from the last element back decides
     good = np.int64(1) << (E - 1)
-    grew = True
-    while grew:
-        grew = False
-        for e in range(E):
-            if not (good >> e) & 1:
-                for q in range(syms.shape[0]):
-                    if out[e, syms[q]] & good:
-                        good |= np.int64(1) << e
-                        grew = True
-                        break
+    for e in range(E - 2, -1, -1):
+        for q in range(V):
+            if out[e, q] & good:
+                good |= np.int64(1) << e
+                break
     for e in range(E):
-        for q in range(syms.shape[0]):
-            out[e, syms[q]] &= good
+        for q in range(V):
+            out[e, q] &= good
     return out
 
 
@@ -181,33 +174,51 @@ def _automaton(luts, unbounded, syms, j, max_states):  # pragma: no cover - comp
     the last run read can end in (a bitmask), numbered as first reached; past
     ``max_states`` states a new one is ``_DONE``."""
     E, width = luts.shape
-    moves = _moves(luts, unbounded, syms)
     done = np.int64(1) << (E - 1)
-    # the distinct values of the sets, increasing, and their classes (distinct move columns)
+    # the distinct values of the sets, increasing, and their classes (distinct move columns,
+    # found by sorting the columns' hashes: values times classes would be quadratic)
     mark = np.zeros(width, dtype=np.bool_)
     for q in range(syms.shape[0]):
         mark[syms[q]] = True
     vals = np.flatnonzero(mark)
+    V = vals.shape[0]
+    moves = _moves(luts, unbounded, vals)
+    h = np.empty(V, dtype=np.int64)
+    for q in range(V):
+        x = np.int64(1469598103934665603) ^ np.int64(luts[j, vals[q]])
+        for e in range(E):
+            x = (x ^ moves[e, q]) * np.int64(1099511628211)
+        h[q] = x
+    order = np.argsort(h)
     cls = np.zeros(width, dtype=np.int32)
-    rep = np.empty(vals.shape[0] + 1, dtype=np.int64)  # a value of each class (class 0: none)
+    rep = np.empty(V + 1, dtype=np.int64)  # a column of each class (class 0: none)
     ncls = 1
-    for q in range(vals.shape[0]):
-        v = vals[q]
-        k = 1
-        while k < ncls:
+    first = 1  # the first class of the current run of equal hashes
+    for z in range(V):
+        q = order[z]
+        if z and h[q] != h[order[z - 1]]:
+            first = ncls
+        k = first
+        while k < ncls:  # (equal hashes: compare the columns)
             u = rep[k]
-            same = luts[j, u] == luts[j, v]
+            same = luts[j, vals[u]] == luts[j, vals[q]]
             for e in range(E):
-                if moves[e, u] != moves[e, v]:
+                if moves[e, u] != moves[e, q]:
                     same = False
                     break
             if same:
                 break
             k += 1
         if k == ncls:
-            rep[ncls] = v
+            rep[ncls] = q
             ncls += 1
-        cls[v] = k
+        cls[vals[q]] = k
+    # the states, numbered as first reached; a hash of their masks finds a state's number
+    slots = 1
+    while slots < 4 * max_states:
+        slots *= 2
+    key = np.zeros(slots, dtype=np.int64)  # (a mask is never 0: 0 is an empty slot)
+    num = np.zeros(slots, dtype=np.int64)
     masks = np.empty(16, dtype=np.int64)
     masks[_START] = np.int64(1) << j
     table = np.zeros((16, ncls), dtype=np.int32)
@@ -215,15 +226,15 @@ def _automaton(luts, unbounded, syms, j, max_states):  # pragma: no cover - comp
     i = _START
     while i < n:
         for k in range(1, ncls):
-            v = rep[k]
-            if i == _START and luts[j, v]:
+            c = rep[k]
+            if i == _START and luts[j, vals[c]]:
                 continue  # the anchor run is the last of element j's stretch
             out = np.int64(0)
             st = masks[i]
             e = 0
             while st:
                 if st & 1:
-                    out |= moves[e, v]
+                    out |= moves[e, c]
                 st >>= 1
                 e += 1
             if out == 0:
@@ -231,23 +242,26 @@ def _automaton(luts, unbounded, syms, j, max_states):  # pragma: no cover - comp
             if out & done:
                 table[i, k] = _DONE
                 continue
-            t = _LIVE0
-            while t < n and masks[t] != out:
-                t += 1
-            if t == n:
-                if n >= max_states:
-                    table[i, k] = _DONE  # (too many states: kept as they are, a superset)
-                    continue
-                if n == masks.shape[0]:
-                    grown = np.empty(2 * n, dtype=np.int64)
-                    grown[:n] = masks
-                    masks = grown
-                    gt = np.zeros((2 * n, ncls), dtype=np.int32)
-                    gt[:n] = table[:n]
-                    table = gt
-                masks[n] = out
-                n += 1
-            table[i, k] = t
+            slot = (out * np.int64(-7046029254386353131)) & (slots - 1)
+            while key[slot] != 0 and key[slot] != out:
+                slot = (slot + 1) & (slots - 1)
+            if key[slot] == out:
+                table[i, k] = num[slot]
+                continue
+            if n >= max_states:
+                table[i, k] = _DONE  # (too many states: kept as they are, a superset)
+                continue
+            if n == masks.shape[0]:
+                grown = np.empty(2 * n, dtype=np.int64)
+                grown[:n] = masks
+                masks = grown
+                gt = np.zeros((2 * n, ncls), dtype=np.int32)
+                gt[:n] = table[:n]
+                table = gt
+            masks[n] = out
+            key[slot], num[slot] = out, n
+            table[i, k] = n
+            n += 1
         i += 1
     cptr = np.zeros(n + 1, dtype=np.int64)
     cand = np.empty(max(1, n * vals.shape[0]), dtype=np.int64)
@@ -344,7 +358,7 @@ def deep_walk(text, sa, counts, luts, syms, ptr, unbounded, j, max_live, max_dep
               scan, max_states, b2, b3, b4, b5):  # pragma: no cover - compiled
     """The suffix-array ranges (int64 rows ``(lo, hi)``, sorted, disjoint) of the anchors of
     boundary ``j`` (a run of element ``j``'s set, then one of element ``j + 1``'s outside it)
-    whose following runs the piece's automaton (``_step``) does not reject; see the module
+    whose following runs the piece's automaton (``_step1``, ``_automaton``) does not reject; see the module
     docstring. text/sa/counts: the key's suffix index (``KeySuffixIndex``); luts: bool
     ``[E, width]``; syms/ptr/unbounded: ``piece_tables``. Needs ``1 <= j + 1 < E <= 62`` and
     element ``j`` unbounded (``chain._anchored_starts``' boundaries). scan: finish intervals
