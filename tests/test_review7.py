@@ -480,7 +480,7 @@ def test_chain_spec_one_pass_equals_the_properties(g_dbs, data, tol, tags):
         assert _lists(a.kernel) == _lists(b.kernel) and a.tol_eps.tolist() == b.tol_eps.tolist(), q
 
 
-# -- bugs found -----------------------------------------------------------------------------
+# -- bugs found (fixed ones kept as regressions) -----------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
 def many_symbols():
@@ -498,9 +498,9 @@ def many_symbols():
     ix.close()
 
 
-@pytest.mark.xfail(strict=True, reason="bug: deep._automaton/_moves cost E * (sum of the sets' sizes) * E "
-                   "before any deadline check (62 ranges of 3,000 symbols: ~1.4 s; 10,000 symbols: ~5-6 s)")
-def test_bug_deep_automaton_of_wide_sets_runs_past_its_budget(many_symbols):
+def test_deep_automaton_of_wide_sets_ends_within_its_budget(many_symbols):
+    """Review 7's bug 1, fixed in e4d1e7a: deep._automaton/_moves cost E * (sum of the sets'
+    sizes) * E before any deadline check (62 ranges of 3,000 symbols: ~1.4 s)."""
     q = "w: " + " ".join(["0..2999+"] * 62)
     many_symbols.clear_caches()
     t = time.perf_counter()
