@@ -560,3 +560,33 @@ def test_deep_ranges_from_the_gram_tables_equal_the_searches(g_dbs, data, which)
     assert (got is None) == (ref is None), q
     if got is not None:
         assert got[0].tolist() == ref[0].tolist() and got[1].tolist() == ref[1].tolist(), q
+
+
+def _spec_fields(spec):
+    return (spec.before, spec.after, spec.size, _lists(spec.whole_runs), _lists(spec.chain_kernel),
+            [(p.gap_min, p.gap_path, p.plain, p.run_factor, _lists(p.run_bounds), p.lead_span, _lists(p.kernel),
+              p.tol_eps.tolist(), [(e.symbols, e.min, e.max, e.path, e.tol, e.label, e.at, e.lut.tolist())
+                                   for e in p.elements]) for p in spec.pieces])
+
+
+@settings(max_examples=200, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@given(data=st.data(), gaps=st.sampled_from([None, " _* _+ ", " _{2,} _{0,} _* ", " _{3,} ", " _* _ "]))
+def test_chain_spec_untagged_reading_equals_the_general_one(g_dbs, data, gaps):
+    """``chain._split_untagged`` (6395dc2: a core of untagged repetitions and unbounded gaps
+    read in one pass) builds the chain the general reading (``split_at_gaps``, ``_shape``)
+    builds: every element, path, gap minimum and gap path."""
+    from index.query import compile_query
+
+    q = data.draw(gap_query(g_dbs[0][2]))
+    if gaps is not None:
+        q = q.replace(" _* ", gaps)
+    atom = compile_query(q, G_ALPH).atoms[0]
+    items = atom._top_items() if callable(getattr(atom, "_top_items", None)) else None
+    got = atom.chain
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(chain, "_split_untagged", lambda items: None)
+        ref = compile_query(q, G_ALPH).atoms[0].chain
+    assert (got is None) == (ref is None), q
+    if got is not None:
+        assert _spec_fields(got) == _spec_fields(ref), (q, items)
