@@ -217,7 +217,9 @@ def test_int64_suffix_arrays_and_uint32_suffix_motions(tmp_path):
         widen_suffix_arrays(ix)
         oracle = Oracle(db, ALPH)
         for q in ("k: 1+ 2+", "k: 0 1{1,2}", "w: 255 254+", "k: 2+ _* 0 1", "u: 253{2,} 252"):
-            page = ix.search(q, limit=MAX_LIMIT)
+            # (a generous budget: the widened arrays are types no warm-up compiled, so with an
+            # empty numba cache, as on a fresh clone, the first query compiles the kernels)
+            page = ix.search(q, limit=MAX_LIMIT, time_budget_s=600)
             assert page.results == oracle.search(q, limit=MAX_LIMIT).results, q
         assert ix.source.run_arrays("k").occurrences((frozenset({1}),))[0].dtype == np.int64
     finally:
