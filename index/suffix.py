@@ -722,6 +722,10 @@ def _merge(ranges: list[tuple[int, int]]) -> list[tuple[int, int]]:
     return out
 
 
+#: text positions (runs plus one separator per motion) an int32 suffix array can hold
+MAX_TEXT_POSITIONS = int(np.iinfo(np.int32).max)
+
+
 def build_key_index(symbols: np.ndarray, offsets: np.ndarray, alphabet_size: int) -> KeySuffixIndex:
     """Build the suffix index of one key.
 
@@ -739,6 +743,10 @@ def build_key_index(symbols: np.ndarray, offsets: np.ndarray, alphabet_size: int
     run_syms, run_starts, mro = run_lengths(symbols, offsets)
     n_motions = len(offsets) - 1
     r = len(run_syms)
+    # the suffix array holds positions in the text, which has a separator after every motion
+    if r + n_motions > MAX_TEXT_POSITIONS:
+        raise ValueError(f"key has {r} runs in {n_motions} motions, {r + n_motions} text positions: "
+                         f"more than an int32 suffix array holds")
     # text with one separator after each motion: motion m's runs shift by m
     text_offsets = mro + np.arange(n_motions + 1)
     keep = np.ones(r + n_motions, dtype=bool)
@@ -753,8 +761,6 @@ def build_key_index(symbols: np.ndarray, offsets: np.ndarray, alphabet_size: int
     lcp = lcp_array(text, sa, sep_pos)
     counts = np.zeros(alphabet_size + 1, dtype=np.int64)
     np.cumsum(np.bincount(run_syms.astype(np.int64), minlength=alphabet_size), out=counts[1:])
-    if r >= np.iinfo(np.int32).max:
-        raise ValueError(f"key has {r} runs, more than an int32 suffix array holds")
     run_len = np.zeros(r + n_motions, dtype=np.uint8)
     run_len[keep] = np.minimum(np.diff(np.r_[run_starts, len(symbols)]), LEN_CAP)
     motion_dtype = np.uint16 if n_motions <= np.iinfo(np.uint16).max + 1 else np.uint32

@@ -301,3 +301,17 @@ def test_compiled_length_check_equals_numpy(seed, k, cap_p):
             ok &= (length >= c) | (length == LEN_CAP)
     got = _length_checked(sa, run_len, sa_motion, lo, hi, counts, LEN_CAP)
     assert got.dtype == sa_motion.dtype and got.tolist() == sa_motion[lo:hi][ok].tolist()
+
+
+def test_text_positions_past_int32_are_refused_counting_the_separators(monkeypatch):
+    """The int32 suffix array holds text positions: runs plus one separator per motion. A
+    key of 6 runs in 3 motions has 9 positions: refused under a limit of 8, built under 9."""
+    import index.suffix as suffix
+
+    symbols = np.array([0, 1, 0, 1, 2, 2, 1], dtype=np.int64)  # runs: 0 1 | 0 1 | 2 1
+    offsets = np.array([0, 2, 4, 7], dtype=np.int64)
+    monkeypatch.setattr(suffix, "MAX_TEXT_POSITIONS", 8)
+    with pytest.raises(ValueError, match="6 runs in 3 motions, 9 text positions"):
+        build_key_index(symbols, offsets, 3)
+    monkeypatch.setattr(suffix, "MAX_TEXT_POSITIONS", 9)
+    assert len(build_key_index(symbols, offsets, 3).sa) == 6
