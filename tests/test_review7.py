@@ -526,18 +526,31 @@ def huge_alphabet():
     ix.close()
 
 
-@pytest.mark.xfail(strict=True, reason="bug (pre-existing, kept by chain_spec's one pass): a query's wide ranges "
-                   "are made element by element, symbol by symbol, before any deadline check "
-                   "(validate.symbol_set's frozensets, chain_spec's `for x in sym` loop): 382 ranges of a 30,000-"
-                   "symbol key in 4 KB of text take ~1.6 s and ~1.1 GB under a 0.2 s budget")
-def test_bug_wide_ranges_compile_past_the_budget(huge_alphabet):
-    q = "w: " + " ".join(f"{i}..29999" for i in range(120))
+@pytest.mark.parametrize("q", [
+    "w: " + " ".join(f"{i}..29999" for i in range(120)),  # ranges, each made symbol by symbol
+    "w: [" + " ".join(["0..29999"] * 60) + "]+",  # one set of many ranges
+    "w: " + " ".join(["_"] * 60),  # every _ is the whole alphabet
+])
+def test_wide_value_sets_are_refused_before_they_are_built(huge_alphabet, q):
+    """Was a bug (pre-existing, kept by chain_spec's one pass): a query's wide ranges were made
+    element by element, symbol by symbol, before any deadline check (validate.symbol_set's
+    frozensets, chain_spec's per-symbol loop): 382 ranges of a 30,000-symbol key in 4 KB of
+    text took ~1.6 s and ~1.1 GB under a 0.2 s budget. Now the symbols a query's sets name
+    are counted as they are made (``validate.MAX_SET_SYMBOLS``) and a query past it is refused."""
+    from index.query import QueryLimitError
+    from index.query.validate import MAX_SET_SYMBOLS
+
     t = time.perf_counter()
-    try:
+    with pytest.raises(QueryLimitError, match=f"the limit is {MAX_SET_SYMBOLS}"):
         huge_alphabet.search(q, limit=5, time_budget_s=0.05)
-    except QueryTimeout:
-        pass
     assert time.perf_counter() - t < 0.25
+
+
+def test_value_sets_below_the_limit_still_run(huge_alphabet):
+    """Twenty whole-alphabet ranges (600,000 symbols) are under the limit and answered: any
+    20 keyframes, leftmost and not overlapping, so two matches in each motion of 50."""
+    page = huge_alphabet.search("w: " + " ".join(["0..29999"] * 20), limit=5, time_budget_s=10)
+    assert page.total == 20 and [(r.start_keyframe, r.end_keyframe) for r in page.results[:2]] == [(0, 19), (20, 39)]
 
 
 @settings(max_examples=150, deadline=None, derandomize=True,

@@ -21,6 +21,10 @@ MAX_REPEAT = 1000
 MAX_EDITS = 5
 MAX_LABELS = 32
 MAX_UNBOUNDED_GAPS = 12
+#: symbols the value sets of a query may name in all (a full alphabet per ``_``, ``..`` range
+#: or ``[^ ]`` set counted whole): every set is built, and each chain's tables set symbol by
+#: symbol, before a query's time budget is first checked
+MAX_SET_SYMBOLS = 1 << 20
 
 
 def symbol_set(node: object, alphabet: Alphabet, key: str) -> frozenset[int]:
@@ -44,8 +48,13 @@ def symbol_set(node: object, alphabet: Alphabet, key: str) -> frozenset[int]:
         return frozenset(range(max(0, node.center - node.eps), min(size - 1, node.center + node.eps) + 1))
     if isinstance(node, ast.Set):
         out: frozenset[int] = frozenset()
+        named = 0
         for it in node.items:
-            out |= symbol_set(it, alphabet, key)
+            one = symbol_set(it, alphabet, key)
+            named += len(one)
+            if named > MAX_SET_SYMBOLS:  # (``[0..9999 0..9999 ...]``: each range is built)
+                _too_many_symbols(key, named)
+            out |= one
         return frozenset(range(size)) - out if node.negated else out
     raise TypeError(f"not a single-keyframe node: {node!r}")
 
@@ -110,11 +119,12 @@ def validate(query: ast.Query, alphabets: dict[str, Alphabet], facts: list | Non
         raise QueryValueError(f"WITHIN {query.within}s must be between 0 and 3600 seconds")
     defined: dict[str, int] = {}
     referenced: set[str] = set()
+    named = [0]  # symbols of the query's sets so far (MAX_SET_SYMBOLS)
     for ai, atom in enumerate(atoms):
         alphabet = alphabets[atom.key] if atom.key in alphabets else check_key(atom.key, alphabets)
         if not 0 <= atom.edits <= MAX_EDITS:
             raise QueryLimitError(f"{atom.key}: ~{atom.edits} edits; the limit is {MAX_EDITS}")
-        found = _walk(atom, alphabet, defined, referenced, ai)
+        found = _walk(atom, alphabet, defined, referenced, ai, named)
         if facts is not None:
             facts.append(found)
     if type(query.expr) is not ast.Atom:  # (one atom has no NOT)
@@ -165,11 +175,14 @@ def _flat_sets(items: tuple, alphabet: Alphabet) -> dict | None:
     return sets
 
 
-def _walk(atom: ast.Atom, alphabet: Alphabet, defined: dict, referenced: set, ai: int) -> AtomFacts:
+def _walk(atom: ast.Atom, alphabet: Alphabet, defined: dict, referenced: set, ai: int, named: list) -> AtomFacts:
     """Check every node of ``atom``'s pattern in pre-order (the first problem met is the one
     raised) and resolve its single-keyframe nodes; one loop over a stack, dispatching on the
     node's type (the commonest nodes, values and runs of them, first). A flat sequence of
-    valid values and runs of them takes ``_flat_sets`` (the same sets, nothing to raise)."""
+    valid values and runs of them takes ``_flat_sets`` (the same sets, nothing to raise:
+    at most 199 sets of 2,001 symbols). ``named``: ``[n]``, the symbols of the query's sets
+    before this atom, counted on (``MAX_SET_SYMBOLS``; a set's size is known before it is
+    built only for ranges, so the count is checked as each set is made)."""
     if type(atom.pattern) is ast.Seq:
         flat = _flat_sets(atom.pattern.items, alphabet)
         if flat is not None:
@@ -190,8 +203,11 @@ def _walk(atom: ast.Atom, alphabet: Alphabet, defined: dict, referenced: set, ai
         t = type(p)
         if t in _LEAF_TYPES:
             i = id(p)
-            if i in sets:
-                continue  # a node the query uses twice (``parse`` shares equal elements)
+            if i in sets:  # a node the query uses twice (``parse`` shares equal elements)
+                named[0] += len(sets[i])  # (each use is a chain element with its own table)
+                if named[0] > MAX_SET_SYMBOLS:
+                    _too_many_symbols(key, named[0])
+                continue
             if t is ast.Value:
                 v = p.value
                 # the common values inline; anything else (and every error) through ``symbol_set``
@@ -204,7 +220,12 @@ def _walk(atom: ast.Atom, alphabet: Alphabet, defined: dict, referenced: set, ai
             elif t is ast.Tolerance and names is None and 0 <= p.center < size and 0 <= p.eps <= MAX_REPEAT:
                 sets[i] = frozenset(range(max(0, p.center - p.eps), min(size - 1, p.center + p.eps) + 1))
             else:
+                if t is ast.Range and type(p.lo) is int and type(p.hi) is int and p.hi - p.lo >= MAX_SET_SYMBOLS:
+                    _too_many_symbols(key, named[0] + p.hi - p.lo + 1)
                 sets[i] = symbol_set(p, alphabet, key)
+            named[0] += len(sets[i])
+            if named[0] > MAX_SET_SYMBOLS:
+                _too_many_symbols(key, named[0])
         elif t is ast.Repeat:
             top = p.max if p.max is not None else p.min
             if top > MAX_REPEAT:
@@ -239,9 +260,17 @@ def _walk(atom: ast.Atom, alphabet: Alphabet, defined: dict, referenced: set, ai
             push((p.item, repeated))
         elif isinstance(p, _LEAVES):  # (a subclass of a leaf)
             sets[id(p)] = symbol_set(p, alphabet, key)
+            named[0] += len(sets[id(p)])
+            if named[0] > MAX_SET_SYMBOLS:
+                _too_many_symbols(key, named[0])
         else:
             raise QueryValueError(f"{key}: not a pattern element: {p!r}")
     return AtomFacts(sets, frozenset(labels), atom)
+
+
+def _too_many_symbols(key: str, n: int) -> None:
+    raise QueryLimitError(f"{key}: the query's value sets name {n} symbols or more in all (each _ or [^ ] "
+                          f"counts its whole alphabet); the limit is {MAX_SET_SYMBOLS}")
 
 
 def _check_not_labels(e, under_not: bool) -> None:
