@@ -21,7 +21,7 @@ from keys.errors import MotionkeysError
 
 from .api import SearchPage
 from .format import IndexFiles, IndexFormatError, check_key_bounds, read_index
-from .query import QueryLimitError, ast, compile_query
+from .query import QueryLimitError, ast, compile_query, prepared
 from .query.chain import starts_from_index
 from .query.sets import as_bitmap, intersect_hits
 from .suffix import LEN_CAP, MAX_STATES, joined_rows, keep_members, occurrence_rows, runs_fitting, unique_ids
@@ -501,7 +501,28 @@ class Index:
     def motion_best(self, query: str | dict, *, time_budget_s: float | None = None):
         """Each motion's best match of ``query`` as arrays (``index.query.evaluate.MotionBest``:
         what ``search`` would rank first per motion, without a Result per match): what the
-        fused search (``index.fuse``) needs of an atom. The same limits and errors as ``search``."""
+        fused search (``index.fuse``) needs of an atom. The same limits and errors as ``search``.
+        An atom of the shape perform writes, on a small key, takes the prepared path
+        (:meth:`prepared_best`); anything else, and every error, the general one
+        (:meth:`general_motion_best`): the same answer either way."""
+        got = self.prepared_best(query, time_budget_s=time_budget_s)
+        return got if got is not None else self.general_motion_best(query, time_budget_s=time_budget_s)
+
+    def prepared_best(self, query: str | dict, *, time_budget_s: float | None = None):
+        """:meth:`motion_best` of ``query`` by the prepared path (``index.query.prepared``: the
+        atoms perform writes, ``key: E+ E+ E+``, on a key of at most ``SCAN_ALL_RUNS`` run
+        positions, matched in one compiled call without the general compile), or None where
+        the query is not such an atom (a JSON tree, a text past ``MAX_QUERY_CHARS``, any other
+        shape, any value the alphabet lacks, a large key): then the general path answers,
+        and raises every error."""
+        if type(query) is not str or len(query) > MAX_QUERY_CHARS:
+            return None
+        budget = DEFAULT_TIME_BUDGET_S if time_budget_s is None else float(time_budget_s)
+        return prepared.motion_best(query, self.alphabets, self.source, time.monotonic() + budget, SCAN_ALL_RUNS)
+
+    def general_motion_best(self, query: str | dict, *, time_budget_s: float | None = None):
+        """:meth:`motion_best` by the general path: the query compiled (through the cache),
+        its candidates looked up and its atoms evaluated."""
         compiled, deadline = self._start(query, 0, 0, time_budget_s)
         cands = query_candidates(compiled, self.source)
         return compiled.motion_best(_Narrowed(self.source, cands), deadline=deadline)
@@ -556,6 +577,7 @@ class Index:
         sets.warm_up()
         suffix_warm_up({(dt, w) for dt, _, w in kinds})
         deep.warm_up({(dt, w) for dt, _, w in kinds})
+        prepared.warm_up(kinds)
         for k in (self.files.keys if keys is None else keys):
             sx = self.files.keys[k].suffix
             for a in (sx.text, sx.sa, sx.lcp, sx.sa_motion, sx.run_len):

@@ -468,12 +468,9 @@ def _rank_best(bests: Sequence["MotionBest | None"], keyframes: np.ndarray | Non
 def warm() -> None:
     """Load (or, on a machine's first run, compile: ~1 s) the fusion's compiled ranking, as a
     server worker does before it reports ready, so that the first ``fuse`` does not pay for it.
-    An empty ranking passes the same argument types as every real one. Also the prepared
-    atoms' compiled scan (``index.query.prepared``) for the index's usual array types."""
+    An empty ranking passes the same argument types as every real one. (The prepared atoms'
+    scan, ``index.query.prepared``, is the index's: ``Index.warm`` loads it.)"""
     rank_best([None])
-    from index.query import prepared
-
-    prepared.warm_up([(np.uint8, np.uint8, False), (np.uint16, np.uint16, False)])
 
 
 def fuse_best(bests: Sequence["MotionBest | None"], *, limit: int = 100, keyframes: np.ndarray | None = None,
@@ -584,43 +581,9 @@ def motion_best_fn(searcher) -> "Callable[[Any, float | None], MotionBest] | Non
     (``index.query.evaluate.MotionBest``): its own ``motion_best`` method (``index.engine.Index``,
     ``index.oracle.Oracle``), else None (the searcher only answers pages: a remote client, a fake)."""
     own = getattr(searcher, "motion_best", None)
-    if not callable(own):
-        return None
-    prepared = _prepared_parts(searcher)
-    if prepared is None:
+    if callable(own):
         return lambda q, budget: own(q, time_budget_s=budget)
-
-    def best(q, budget):
-        got = _prepared_best(prepared, q, budget)
-        return got if got is not None else own(q, time_budget_s=budget)
-
-    return best
-
-
-def _prepared_parts(searcher) -> tuple | None:
-    """For an ``index.engine.Index`` (exactly: a subclass may answer differently), what its
-    ``motion_best`` of an atom of the prepared shape (``index.query.prepared``: the atoms
-    perform writes, on a small key) needs, without the general compile: ``(prepared.motion_best,
-    alphabets, source, default budget, most query characters, index.engine.SCAN_ALL_RUNS)``
-    (:func:`_prepared_best` asks it); None for any other searcher."""
-    cls = type(searcher)
-    if cls.__name__ != "Index" or cls.__module__ != "index.engine":  # (no import of the engine here)
-        return None
-    from index import engine
-    from index.query import prepared
-
-    return (prepared.motion_best, searcher.alphabets, searcher.source, engine.DEFAULT_TIME_BUDGET_S,
-            engine.MAX_QUERY_CHARS, engine.SCAN_ALL_RUNS)
-
-
-def _prepared_best(parts: tuple, query, budget: float | None) -> "MotionBest | None":
-    """``Index.motion_best(query, time_budget_s=budget)`` by the prepared path (``parts``:
-    :func:`_prepared_parts`), or None where the query is not a prepared atom (the caller asks
-    ``motion_best`` then): the same results, limits and errors."""
-    match, alphabets, source, default, max_chars, scan_all = parts
-    if type(query) is not str or len(query) > max_chars:
-        return None  # (a JSON tree; a text past Index.motion_best's QueryLimitError)
-    return match(query, alphabets, source, time.monotonic() + (default if budget is None else float(budget)), scan_all)
+    return None
 
 
 def fuse_search(searcher: Searcher, atoms: Sequence[Any], *, limit: int = 100,
@@ -649,9 +612,7 @@ def fuse_search(searcher: Searcher, atoms: Sequence[Any], *, limit: int = 100,
     """
     t0 = time.perf_counter()
     deadline = None if time_budget_s is None else time.monotonic() + float(time_budget_s)
-    # (an Index's prepared atoms asked here directly: motion_best_fn's, without its calls)
-    prepared = _prepared_parts(searcher) if per_motion else None
-    best_fn = searcher.motion_best if prepared is not None else motion_best_fn(searcher) if per_motion else None
+    best_fn = motion_best_fn(searcher) if per_motion else None
     pages, bests, times = [], [], []
     for i, atom in enumerate(atoms):
         # the budget is shared: each atom gets what the ones before it left (a spent budget
@@ -662,13 +623,7 @@ def fuse_search(searcher: Searcher, atoms: Sequence[Any], *, limit: int = 100,
                 pages.append(searcher.search(atom, limit=atom_limit, time_budget_s=budget))
             else:
                 ta = time.perf_counter()
-                if prepared is None:
-                    got = best_fn(atom, budget)
-                else:
-                    got = _prepared_best(prepared, atom, budget)
-                    if got is None:
-                        got = searcher.motion_best(atom, time_budget_s=budget)
-                bests.append(got)
+                bests.append(best_fn(atom, budget))
                 times.append((time.perf_counter() - ta) * 1000.0)
         except MotionkeysError as exc:
             raise AtomError(i, len(atoms), atom, exc) from exc

@@ -1,5 +1,5 @@
 """Review of session 7's engine changes (9b08445..): prepared atoms (``index.query.prepared``
-through ``index.fuse._prepared_parts`` / ``_prepared_best``), gap atoms of whole runs from the
+through ``Index.prepared_best``), gap atoms of whole runs from the
 index (``walk.runs_chain``, ``suffix.joined_rows``, ``KeySuffixIndex.grams``), the page order's
 compiled heap (``walk.rank_rows``), the one-pass ``chain_spec``, huge-page run starts
 (``chain.huge_empty``) and the deep descent's dense automaton (``index.query.deep``).
@@ -172,8 +172,8 @@ def odd_text(draw):
 @given(text=odd_text(), which=st.integers(0, 2))
 def test_prepared_equals_general_and_oracle_on_odd_texts(p_dbs, text, which):
     ix, oracle = p_dbs[which]
-    got = _call(lambda: fuse._prepared_best(fuse._prepared_parts(ix), text, None))
-    general = _call(lambda: ix.motion_best(text))
+    got = _call(lambda: ix.prepared_best(text))
+    general = _call(lambda: ix.general_motion_best(text))
     assert got is None or _same_best(got, general), text
     assert _same_best(general, _call(lambda: oracle.motion_best(text))), text
 
@@ -187,18 +187,19 @@ def test_prepared_equals_general_and_oracle_on_odd_texts(p_dbs, text, which):
 ])
 def test_prepared_edge_texts(p_dbs, text, is_prepared):
     ix, oracle = p_dbs[0]
-    got = _call(lambda: fuse._prepared_best(fuse._prepared_parts(ix), text, None))
+    got = _call(lambda: ix.prepared_best(text))
     assert (got is not None) == is_prepared
-    general = _call(lambda: ix.motion_best(text))
+    general = _call(lambda: ix.general_motion_best(text))
     if got is not None:
         assert _same_best(got, general)
     assert _same_best(general, _call(lambda: oracle.motion_best(text)))
 
 
 def _fused(searcher, atoms, limit, kf, general=False):
-    old = fuse._prepared_parts
-    if general:
-        fuse._prepared_parts = lambda s: None
+    cls = type(searcher)
+    old = getattr(cls, "prepared_best", None)
+    if general and old is not None:
+        cls.prepared_best = lambda self, q, time_budget_s=None: None
     try:
         p = fuse_search(searcher, atoms, limit=limit, atom_limit=10_000, keyframes=kf, ranking=True)
         return ([r.to_json() for r in p.results], p.total, {k: v.tolist() for k, v in p.stats["ranking"].items()},
@@ -206,7 +207,8 @@ def _fused(searcher, atoms, limit, kf, general=False):
     except AtomError as exc:
         return ("AtomError", exc.atom, type(exc.cause).__name__)
     finally:
-        fuse._prepared_parts = old
+        if general and old is not None:
+            cls.prepared_best = old
 
 
 @settings(max_examples=40, deadline=None, derandomize=True,

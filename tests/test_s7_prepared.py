@@ -63,8 +63,7 @@ def shaped_atom(draw, alphabets):
 
 def _prepared(index):
     """The prepared path of ``index`` as ``fn(text, budget)`` (None: not prepared)."""
-    parts = fuse._prepared_parts(index)
-    return lambda q, budget: fuse._prepared_best(parts, q, budget)
+    return lambda q, budget: index.prepared_best(q, time_budget_s=budget)
 
 
 def _equal_best(a, b):
@@ -86,7 +85,7 @@ def test_prepared_equals_general_motion_best(indexes, data, which):
     q = data.draw(shaped_atom(index.alphabets))
     fn = _prepared(index)
     try:
-        ref = index.motion_best(q)  # the general path (Index.motion_best compiles)
+        ref = index.general_motion_best(q)  # the general path (compiles)
     except QueryValueError as exc:  # a bad value: the prepared path leaves it to the general one
         assert fn(q, None) is None, (q, exc)
         return
@@ -113,7 +112,7 @@ def test_fused_search_with_prepared_atoms_equals_general(indexes, data, which, l
 
     got = run()
     with monkeypatch_module.context() as mp:
-        mp.setattr(fuse, "_prepared_parts", lambda searcher: None)
+        mp.setattr(type(index), "prepared_best", lambda self, q, time_budget_s=None: None)
         ref = run()
     assert got == ref
 
@@ -180,14 +179,19 @@ def test_a_key_of_many_runs_takes_the_general_path(indexes):
     assert prepared.motion_best("support: BF+", index.alphabets, index.source, None, SCAN_ALL_RUNS) is not None
 
 
-def test_only_an_index_itself_is_prepared(indexes):
+def test_motion_best_asks_the_prepared_path_first(indexes, monkeypatch):
+    """``Index.motion_best`` answers a prepared atom by ``prepared_best`` and anything else by
+    ``general_motion_best``; a subclass of the Index inherits both."""
     class Sub(type(indexes[0])):
         pass
 
-    assert fuse._prepared_parts(object()) is None
     sub = object.__new__(Sub)
     sub.__dict__.update(indexes[0].__dict__)
-    assert fuse._prepared_parts(sub) is None and fuse._prepared_parts(indexes[0]) is not None
+    ref = indexes[0].general_motion_best("support: BF+ RF+")
+    monkeypatch.setattr(type(indexes[0]), "general_motion_best", lambda *a, **k: pytest.fail("asked the general path"))
+    _equal_best(sub.motion_best("support: BF+ RF+"), ref)
+    with pytest.raises(pytest.fail.Exception, match="general path"):
+        sub.motion_best("support: BF+ _* RF+")  # not of the shape
 
 
 def _reference_scan(ra, spec: np.ndarray):
@@ -242,16 +246,15 @@ def test_scan_kernel_equals_the_chain_matchers_kernels(seed, size, motions, run_
 
 def test_a_json_tree_or_a_long_text_takes_the_general_path(indexes):
     index = indexes[0]
-    parts = fuse._prepared_parts(index)
     tree = {"atom": {"key": "support", "pattern": "BF+"}}
-    assert fuse._prepared_best(parts, tree, None) is None
-    assert fuse._prepared_best(parts, "support: " + "BF+ RF+ " * 600 + "BF+", None) is None
+    assert index.prepared_best(tree) is None
+    assert index.prepared_best("support: " + "BF+ RF+ " * 600 + "BF+") is None
 
 
 def test_motion_best_fn_of_an_index_takes_the_prepared_path(indexes, monkeypatch):
     index = indexes[2]
     best = fuse.motion_best_fn(index)
     q = "support: BF+ RF+"
-    ref = index.motion_best(q)
-    monkeypatch.setattr(type(index), "motion_best", lambda *a, **k: pytest.fail("asked the general path"))
+    ref = index.general_motion_best(q)
+    monkeypatch.setattr(type(index), "general_motion_best", lambda *a, **k: pytest.fail("asked the general path"))
     _equal_best(best(q, None), ref)
