@@ -471,6 +471,7 @@ def warm() -> None:
     An empty ranking passes the same argument types as every real one. (The prepared atoms'
     scan, ``index.query.prepared``, is the index's: ``Index.warm`` loads it.)"""
     rank_best([None])
+    _round6_rows(np.zeros(1))  # (a chain atom's per-motion scores, rounded: fuse.round_scores)
 
 
 def fuse_best(bests: Sequence["MotionBest | None"], *, limit: int = 100, keyframes: np.ndarray | None = None,
