@@ -273,6 +273,25 @@ def single_piece(sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _seek(occ, lo, hi, a, r):  # pragma: no cover - compiled
+    """The first place in ``occ[lo:hi]`` (listed runs, sorted) whose run is ``r`` or later,
+    from ``a``, the answer for an earlier row: forward from it (rows come in order, so this is
+    a merge, O(rows + runs listed) in all), or a binary search from ``lo`` when ``a`` is
+    already past ``r`` (``plain_chain``'s and ``runs_chain``'s later pieces)."""
+    if a > lo and occ[a - 1] >= r:
+        a, b = lo, a
+        while a < b:
+            mid = (a + b) >> 1
+            if occ[mid] < r:
+                a = mid + 1
+            else:
+                b = mid
+    while a < hi and occ[a] < r:
+        a += 1
+    return a
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _walk_into(sym, start, luts, mins, maxs, tol_center, e0, e1, p, r, es, ee, dev, k):  # pragma: no cover - compiled
     """Walk elements ``e0..e1-1`` from keyframe ``p`` in run ``r`` (``walk_rows``' walk of one
     row), writing each element's span into column ``k`` of ``es``/``ee`` and its deviation
@@ -406,18 +425,7 @@ def plain_chain(sym, start, symbols, offsets, luts, mins, maxs, tol_center, tol_
                     # the first listed run at or after x's (rows come in order, so this moves
                     # forward from the last one: a merge, O(rows + runs listed) in all; back
                     # to a binary search from the start when it does not), then the next ones
-                    a = ptr[j]
-                    if a > ob[j] and occ[a - 1] >= r:
-                        a, b = ob[j], a
-                        while a < b:
-                            mid = (a + b) >> 1
-                            if occ[mid] < r:
-                                a = mid + 1
-                            else:
-                                b = mid
-                    while a < ob[j + 1] and occ[a] < r:
-                        a += 1
-                    ptr[j] = a
+                    a = ptr[j] = _seek(occ, ob[j], ob[j + 1], ptr[j], r)
                     while not found and a < ob[j + 1]:
                         ro = occ[a]
                         q = start[ro] if start[ro] > x else x
@@ -578,18 +586,7 @@ def runs_chain(start, offsets, key, runs, occ, ob, gap_min, gap_weight):  # prag
                 break
             while start[rr + 1] <= x:  # the run holding x (a separator starts at mend > x)
                 rr += 1
-            a = ptr[j]
-            if a > ob[j] and occ[a - 1] >= rr:  # (behind: a binary search from the start)
-                a, b = ob[j], a
-                while a < b:
-                    mid = (a + b) >> 1
-                    if occ[mid] < rr:
-                        a = mid + 1
-                    else:
-                        b = mid
-            while a < ob[j + 1] and occ[a] < rr:
-                a += 1
-            ptr[j] = a
+            a = ptr[j] = _seek(occ, ob[j], ob[j + 1], ptr[j], rr)
             if a == ob[j + 1] or start[occ[a]] >= mend:  # (none left in this motion)
                 fail[j] = x
                 ok = False
