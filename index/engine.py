@@ -75,6 +75,10 @@ def _implied(factor, runs: list) -> bool:
                for r in runs for i in range(len(r) - k + 1))
 
 
+#: what a query on a closed index (``Index.close``) is told
+_CLOSED = "the index is closed (Index.close): open it again to query it"
+
+
 class IndexSource:
     """``MatchSource`` over a loaded index (see index.query)."""
 
@@ -492,6 +496,8 @@ class Index:
         """A query's start (``search``, ``search_json``, ``motion_best``): the page checked
         against the limits, its deadline (a ``time.monotonic()`` value) set, the query compiled
         (through the cache, with its size limit); ``(compiled, deadline)``."""
+        if self.source is None:
+            raise MotionkeysError(_CLOSED)
         if not (0 <= limit <= MAX_LIMIT) or offset < 0:
             raise QueryLimitError(f"limit must be in 0..{MAX_LIMIT} and offset >= 0, got limit {limit}, offset {offset}")
         budget = DEFAULT_TIME_BUDGET_S if time_budget_s is None else float(time_budget_s)
@@ -515,8 +521,8 @@ class Index:
         the query is not such an atom (a JSON tree, a text past ``MAX_QUERY_CHARS``, any other
         shape, any value the alphabet lacks, a large key): then the general path answers,
         and raises every error."""
-        if type(query) is not str or len(query) > MAX_QUERY_CHARS:
-            return None
+        if type(query) is not str or len(query) > MAX_QUERY_CHARS or self.source is None:
+            return None  # (a closed index: the general path says so)
         budget = DEFAULT_TIME_BUDGET_S if time_budget_s is None else float(time_budget_s)
         return prepared.motion_best(query, self.alphabets, self.source, time.monotonic() + budget, SCAN_ALL_RUNS)
 

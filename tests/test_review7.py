@@ -605,3 +605,23 @@ def test_chain_spec_untagged_reading_equals_the_general_one(g_dbs, data, gaps):
     assert (got is None) == (ref is None), q
     if got is not None:
         assert _spec_fields(got) == _spec_fields(ref), (q, items)
+
+
+def test_a_closed_index_says_so():
+    """Was (before this session too): every query on a closed Index raised AttributeError
+    from deep inside the engine. Now one clear error, on every entry point, the fused search's
+    included (its atom named)."""
+    from keys.errors import MotionkeysError
+
+    db = _prepared_db(3, 12)
+    ix = _open(db, P_ALPH)
+    key = next(iter(P_ALPH))
+    text = f"{key}: " + ("1+" if P_ALPH[key].names is None else f"{P_ALPH[key].names[0]}+")
+    assert ix.motion_best(text).total == Oracle(db, P_ALPH).motion_best(text).total  # (open: answered)
+    ix.close()
+    for call in (lambda: ix.search(text), lambda: ix.search_json(text), lambda: ix.motion_best(text),
+                 lambda: ix.search({"atom": {"key": key, "pattern": "_"}})):
+        with pytest.raises(MotionkeysError, match="the index is closed"):
+            call()
+    with pytest.raises(AtomError, match="the index is closed"):
+        fuse_search(ix, [text])
