@@ -484,18 +484,24 @@ def test_chain_spec_one_pass_equals_the_properties(g_dbs, data, tol, tags):
 
 # -- bugs found (fixed ones kept as regressions) -----------------------------------------------------------------------------
 
+def _one_key_index(motions: int, keyframes: int, symbols: int, seed: int, name: str):
+    """An index of ``motions`` motions of ``keyframes`` keyframes each of one key ``w`` whose
+    symbols (0..``symbols`` - 1) are drawn uniformly (seeded)."""
+    rng = np.random.default_rng(seed)
+    alph = {"w": Alphabet(0.0, float(symbols - 1), 1.0)}
+    db = []
+    for m in range(motions):
+        frames = np.arange(keyframes, dtype=np.int64) * 2
+        seq = KeySequence("w", frames, frames / 30.0, rng.integers(0, symbols, size=keyframes).astype(np.int16))
+        db.append(MotionKeys(f"{name}{m}", 2 * keyframes / 30.0, 30.0, {"w": seq}, f"{name}/{m}"))
+    return _open(db, alph)
+
+
 @pytest.fixture(scope="module")
 def many_symbols():
     """40 motions of 200 keyframes drawn from 3,000 symbols (~8,000 runs: past
     ``chain.ANCHOR_MIN_RUNS``, so a one-piece chain of sets starts from its deep anchors)."""
-    rng = np.random.default_rng(0)
-    alph = {"w": Alphabet(0.0, 2999.0, 1.0)}
-    db = []
-    for m in range(40):
-        frames = np.arange(200, dtype=np.int64) * 2
-        seq = KeySequence("w", frames, frames / 30.0, rng.integers(0, 3000, size=200).astype(np.int16))
-        db.append(MotionKeys(f"w{m}", 400 / 30.0, 30.0, {"w": seq}, f"w/{m}"))
-    ix = _open(db, alph)
+    ix = _one_key_index(40, 200, 3000, 0, "w")
     yield ix
     ix.close()
 
@@ -516,14 +522,7 @@ def test_deep_automaton_of_wide_sets_ends_within_its_budget(many_symbols):
 @pytest.fixture(scope="module")
 def huge_alphabet():
     """10 motions of 50 keyframes of a 30,000-symbol key."""
-    rng = np.random.default_rng(1)
-    alph = {"w": Alphabet(0.0, 29999.0, 1.0)}
-    db = []
-    for m in range(10):
-        frames = np.arange(50, dtype=np.int64) * 2
-        seq = KeySequence("w", frames, frames / 30.0, rng.integers(0, 30000, size=50).astype(np.int16))
-        db.append(MotionKeys(f"h{m}", 100 / 30.0, 30.0, {"w": seq}, f"h/{m}"))
-    ix = _open(db, alph)
+    ix = _one_key_index(10, 50, 30000, 1, "h")
     yield ix
     ix.close()
 
